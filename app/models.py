@@ -1,0 +1,112 @@
+"""Database models (SQLAlchemy 2.0, typed): sites, levels, nodes, edges.
+
+A level row records one imported map bundle (path and sha256 of the files on disk); its
+sampled graph is copied into ``nodes`` and ``edges`` so listings need no bundle load.
+Poses are ``T_world_camera`` with OpenCV camera axes; quaternions scalar last.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, MetaData, String,
+                        UniqueConstraint)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+
+
+class Site(Base):
+    __tablename__ = "sites"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    site_id: Mapped[str] = mapped_column(String(128), unique=True, index=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    levels: Mapped[list["Level"]] = relationship(back_populates="site", cascade="all, delete-orphan",
+                                                 passive_deletes=True, order_by="Level.elevation")
+
+
+class Level(Base):
+    __tablename__ = "levels"
+    __table_args__ = (UniqueConstraint("site_pk", "level_name", name="uq_levels_site_level"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    site_pk: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"), index=True)
+    level_name: Mapped[str] = mapped_column(String(128))
+    elevation: Mapped[float] = mapped_column(Float, default=0.0)
+    bundle_path: Mapped[str] = mapped_column(String(1024))
+    sha256: Mapped[str] = mapped_column(String(64))
+    encoder_id: Mapped[str] = mapped_column(String(256))
+    dimension: Mapped[int] = mapped_column(Integer)
+    version: Mapped[int] = mapped_column(Integer, default=1)
+    """Increments on every replacement of this level's map."""
+    map_id: Mapped[str] = mapped_column(String(64), default="")
+    """The bundle's own id (``bundle.json`` ``map_id``)."""
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    simulated: Mapped[bool] = mapped_column(Boolean, default=False)
+    """The map was built from a simulated sensor (``lamp_core.sim``)."""
+    node_count: Mapped[int] = mapped_column(Integer, default=0)
+    edge_count: Mapped[int] = mapped_column(Integer, default=0)
+    bounds: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """``{"min": [x, y, z], "max": [x, y, z]}`` in metres."""
+
+    site: Mapped[Site] = relationship(back_populates="levels")
+    nodes: Mapped[list["Node"]] = relationship(back_populates="level", cascade="all, delete-orphan",
+                                               passive_deletes=True, order_by="Node.node_index")
+    edges: Mapped[list["Edge"]] = relationship(back_populates="level", cascade="all, delete-orphan",
+                                               passive_deletes=True, order_by="Edge.id")
+
+
+class Node(Base):
+    __tablename__ = "nodes"
+    __table_args__ = (UniqueConstraint("level_pk", "node_index", name="uq_nodes_level_index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    level_pk: Mapped[int] = mapped_column(ForeignKey("levels.id", ondelete="CASCADE"), index=True)
+    node_index: Mapped[int] = mapped_column(Integer)
+    """Index of the node in the bundle's sampled graph (the API's ``node_id``)."""
+    tx: Mapped[float] = mapped_column(Float)
+    ty: Mapped[float] = mapped_column(Float)
+    tz: Mapped[float] = mapped_column(Float)
+    qx: Mapped[float] = mapped_column(Float)
+    qy: Mapped[float] = mapped_column(Float)
+    qz: Mapped[float] = mapped_column(Float)
+    qw: Mapped[float] = mapped_column(Float)
+    yaw: Mapped[float] = mapped_column(Float)
+    """Heading (rad, CCW from +x) of the camera's optical axis."""
+    scores: Mapped[dict[str, float]] = mapped_column(JSON, default=dict)
+    """Sampling score terms (``view_coverage``, ``uncertainty``, ``sensitivity``, ``total``)."""
+
+    level: Mapped[Level] = relationship(back_populates="nodes")
+
+
+class Edge(Base):
+    __tablename__ = "edges"
+    __table_args__ = (Index("ix_edges_level_u_v", "level_pk", "u", "v"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    level_pk: Mapped[int] = mapped_column(ForeignKey("levels.id", ondelete="CASCADE"), index=True)
+    u: Mapped[int] = mapped_column(Integer)
+    v: Mapped[int] = mapped_column(Integer)
+    length_m: Mapped[float] = mapped_column(Float)
+    polyline: Mapped[list[list[float]]] = mapped_column(JSON, default=list)
+    """Traversed positions from ``u`` to ``v``, endpoints included, ``[[x, y, z], ...]``."""
+
+    level: Mapped[Level] = relationship(back_populates="edges")

@@ -1,0 +1,185 @@
+"""Service settings: one pydantic-settings class read from ``LAMP_*`` environment variables.
+
+Every value is validated at start-up; :func:`load_settings` turns a validation failure
+into one :class:`SettingsError` whose message names each bad variable and its value.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from lamp_core.errors import ConfigError
+
+ENV_PREFIX = "LAMP_"
+DEMO_PRESETS = ("tiny", "small", "campus")
+"""Simulator presets the embedded demo can build (``none`` disables the demo)."""
+_DEVICE_RE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
+
+
+class SettingsError(ConfigError):
+    """Bad service settings; the message names every offending ``LAMP_*`` variable."""
+
+    code = "BAD_SETTINGS"
+
+
+class Settings(BaseSettings):
+    """Configuration of the LAMP service (environment variables ``LAMP_<NAME>``)."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", validate_default=True,
+                                      frozen=True)
+
+    data_dir: Path = Path("./data")
+    """Where the database (SQLite default), imported map bundles and the demo cache live."""
+    database_url: str | None = None
+    """SQLAlchemy URL; default ``sqlite:///<data_dir>/lamp.db``. PostgreSQL:
+    ``postgresql+psycopg://user:pass@host/db``."""
+    admin_keys: str = ""
+    """Comma-separated Bearer keys for ``/v1/admin`` (empty: admin writes are refused)."""
+    host: str = "127.0.0.1"
+    """Interface the HTTP server binds to."""
+    port: int = Field(8000, ge=1, le=65535)
+    """HTTP port."""
+    viewer: bool = True
+    """Start the viser 3D viewer beside the API (when the ``web`` package is present)."""
+    viewer_port: int = Field(8080, ge=1, le=65535)
+    """Port of the viser viewer."""
+    device: str = "cpu"
+    """Torch device for fields and encoders: ``cpu``, ``cuda``, ``cuda:N`` or ``mps``."""
+    demo_preset: str = "small"
+    """Simulated site built and served when the data dir holds no map: ``tiny``, ``small``,
+    ``campus`` or ``none``. The demo's sensor is simulated (see docs/api.md)."""
+    demo_seed: int = Field(0, ge=0)
+    """Seed of the simulated demo site."""
+    max_text_length: int = Field(1000, ge=1, le=100_000)
+    """Longest accepted goal text (characters)."""
+    max_body_bytes: int = Field(1 << 20, ge=1024)
+    """Largest accepted request body outside admin uploads (bytes)."""
+    max_upload_bytes: int = Field(1 << 30, ge=1024)
+    """Largest accepted admin upload (bundle archive, bytes); also caps the extracted size."""
+    max_top_k: int = Field(50, ge=1, le=10_000)
+    """Largest ``options.top_k`` a query may ask for."""
+    max_heatmap_cells: int = Field(250_000, ge=16, le=25_000_000)
+    """Most cells a heatmap may have (the grid is coarsened to fit)."""
+    allow_random_weights: bool = False
+    """Accept bundles marked ``random_weights`` (test-only open_clip weights). Never in production."""
+    log_level: str = "info"
+    """Python logging level of the service: debug, info, warning, error."""
+    startup_timeout_s: float = Field(3600.0, gt=0)
+    """How long a blocking wait for readiness (``lamp serve --wait``) may take."""
+
+    # ------------------------------------------------------------------ validators
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        v = v.strip()
+        if not _DEVICE_RE.match(v):
+            raise ValueError("must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
+        return v
+
+    @field_validator("demo_preset")
+    @classmethod
+    def _preset(cls, v: str) -> str:
+        v = v.strip().lower()
+        if v not in DEMO_PRESETS + ("none",):
+            raise ValueError(f"must be one of {', '.join(DEMO_PRESETS + ('none',))}")
+        return v
+
+    @field_validator("log_level")
+    @classmethod
+    def _log_level(cls, v: str) -> str:
+        v = v.strip().lower()
+        if v not in ("debug", "info", "warning", "error", "critical"):
+            raise ValueError("must be debug, info, warning, error or critical")
+        return v
+
+    @field_validator("admin_keys")
+    @classmethod
+    def _keys(cls, v: str) -> str:
+        keys = [k.strip() for k in v.split(",") if k.strip()]
+        for k in keys:
+            if len(k) < 16:
+                raise ValueError("every admin key must be at least 16 characters long")
+            if any(c.isspace() for c in k) or not k.isprintable():
+                raise ValueError("admin keys must be printable and contain no whitespace")
+        return ",".join(keys)
+
+    @field_validator("database_url")
+    @classmethod
+    def _db_url(cls, v: str | None) -> str | None:
+        if v is None or not v.strip():
+            return None
+        from sqlalchemy.engine import make_url
+        from sqlalchemy.exc import ArgumentError
+
+        try:
+            make_url(v.strip())
+        except ArgumentError as e:
+            raise ValueError(f"not a SQLAlchemy URL ({e})") from None
+        return v.strip()
+
+    @model_validator(mode="after")
+    def _ports_differ(self) -> "Settings":
+        if self.viewer and self.viewer_port == self.port:
+            raise ValueError(f"LAMP_VIEWER_PORT ({self.viewer_port}) must differ from LAMP_PORT ({self.port})")
+        return self
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def admin_key_list(self) -> list[str]:
+        """The admin keys, split."""
+        return [k for k in self.admin_keys.split(",") if k]
+
+    @property
+    def resolved_data_dir(self) -> Path:
+        """Absolute data directory (symlinks resolved)."""
+        return self.data_dir.expanduser().resolve()
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        """The database URL, defaulting to a SQLite file inside the data dir."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{self.resolved_data_dir / 'lamp.db'}"
+
+    @property
+    def maps_dir(self) -> Path:
+        """Managed storage of imported bundles: ``<data_dir>/maps/<site>/<level>/v<version>``."""
+        return self.resolved_data_dir / "maps"
+
+    @property
+    def demo_dir(self) -> Path:
+        """Cache of simulated demo sites: ``<data_dir>/demo/<preset>-seed<seed>``."""
+        return self.resolved_data_dir / "demo"
+
+
+def load_settings(**overrides: Any) -> Settings:
+    """Read the environment (plus keyword overrides); raise :class:`SettingsError` naming
+    every bad ``LAMP_*`` variable and its value."""
+    try:
+        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as e:
+        raise SettingsError(format_validation_error(e)) from None
+
+
+_SECRET_FIELDS = {"admin_keys", "database_url"}
+
+
+def format_validation_error(e: ValidationError) -> str:
+    parts = []
+    for err in e.errors():
+        loc = [str(x) for x in err.get("loc", ())]
+        name = f"{ENV_PREFIX}{loc[0].upper()}" if loc else "settings"
+        value = err.get("input")
+        if loc and loc[0] in _SECRET_FIELDS:
+            value = "<redacted>"
+        msg = err.get("msg", "invalid").removeprefix("Value error, ")
+        if loc:
+            parts.append(f"{name}={value!r}: {msg}")
+        else:
+            parts.append(msg)
+    return "invalid service settings: " + "; ".join(parts)

@@ -1,0 +1,151 @@
+"""Capture -> map bundle: train the field, build the traversal graph, sample it, save."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .capture import Capture
+from .config import require
+from .errors import CaptureError
+from .graph import GraphConfig, build_graph
+from .planner import PlannerConfig
+from .sampling import SamplingConfig, sample_graph
+from .train import TRAIN_PRESETS, TrainConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    field_preset: str = "default"
+    """Name in ``lamp_core.field.FIELD_PRESETS`` (architecture; the dimension comes from the capture)."""
+    train: TrainConfig = field(default_factory=lambda: TRAIN_PRESETS["default"])
+    """Trainer settings."""
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    """Keyframe graph settings."""
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    """Graph sampling settings (method and node count)."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    """Default query settings stored in the bundle."""
+    traversal_step_m: float = 0.5
+    """Spacing (m) of the downsampled traversal kept in the bundle for display and the fine stage."""
+
+    def __post_init__(self) -> None:
+        from .field import FIELD_PRESETS
+
+        require(self.field_preset in FIELD_PRESETS, "BuildConfig", "field_preset", self.field_preset,
+                f"must be one of {sorted(FIELD_PRESETS)}")
+        require(self.traversal_step_m > 0, "BuildConfig", "traversal_step_m", self.traversal_step_m, "must be > 0")
+
+    @staticmethod
+    def preset(name: str, **overrides: Any) -> "BuildConfig":
+        if name not in BUILD_PRESETS:
+            raise ValueError(f"unknown build preset {name!r}; choose from {sorted(BUILD_PRESETS)}")
+        cfg = BUILD_PRESETS[name]
+        if overrides:
+            d = {f: getattr(cfg, f) for f in cfg.__dataclass_fields__}
+            d.update(overrides)
+            cfg = BuildConfig(**d)
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _presets() -> dict[str, BuildConfig]:
+    return {
+        "tiny": BuildConfig(field_preset="tiny", train=TRAIN_PRESETS["tiny"],
+                            sampling=SamplingConfig(n_nodes=120)),
+        "small": BuildConfig(field_preset="small", train=TRAIN_PRESETS["small"],
+                             sampling=SamplingConfig(n_nodes=600)),
+        "campus": BuildConfig(field_preset="default", train=TRAIN_PRESETS["default"],
+                              sampling=SamplingConfig(n_nodes=2000)),
+        "default": BuildConfig(),
+    }
+
+
+BUILD_PRESETS: dict[str, BuildConfig] = _presets()
+
+
+def robot_positions(capture: Capture) -> np.ndarray:
+    """Mean camera position of each trajectory step, in step order ``[S, 3]``."""
+    steps = capture.steps
+    uniq, inv = np.unique(steps, return_inverse=True)
+    pos = np.zeros((len(uniq), 3))
+    np.add.at(pos, inv, capture.poses[:, :3])
+    pos /= np.bincount(inv, minlength=len(uniq))[:, None]
+    return pos
+
+
+def downsample_path(points: np.ndarray, step: float) -> np.ndarray:
+    keep = [0]
+    last = points[0]
+    for i in range(1, len(points)):
+        if np.linalg.norm(points[i] - last) >= step:
+            keep.append(i)
+            last = points[i]
+    return points[keep]
+
+
+def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progress: bool = True,
+              device: str = "cpu") -> tuple[Path, dict[str, Any]]:
+    """Build a bundle from ``capture``; returns ``(bundle_dir, report)``."""
+    from .bundle import save_bundle
+    from .field import FIELD_PRESETS, FieldConfig
+    from .train import train_field
+
+    t0 = time.perf_counter()
+    emb = capture.embeddings
+    random_weights = bool(capture.meta.get("random_weights", False))
+    if emb is None:
+        if capture.images is None:
+            raise CaptureError("capture has neither embeddings.npy nor images", file=str(capture.root))
+        from .embed import ensure_embeddings
+        from .encoders import get_encoder
+
+        enc = get_encoder(capture.encoder, device=device)
+        random_weights = random_weights or bool(getattr(enc, "random_weights", False))
+        emb = ensure_embeddings(capture, enc, device=device, progress=progress)
+    if capture.embedding_dim is not None and emb.shape[1] != capture.embedding_dim:
+        raise CaptureError(f"embeddings have dimension {emb.shape[1]}, capture.json says {capture.embedding_dim}",
+                           file="embeddings.npy")
+    dim = int(emb.shape[1])
+    base = FIELD_PRESETS[cfg.field_preset]
+    fcfg = FieldConfig(**{**asdict(base), "dim": dim})
+    train_cfg = cfg.train if device == "cpu" else TrainConfig(**{**asdict(cfg.train), "device": device})
+    if progress != train_cfg.progress:
+        train_cfg = TrainConfig(**{**asdict(train_cfg), "progress": progress})
+    log.info("training field on %d poses (dim %d)", len(capture), dim)
+    field_model, report = train_field(capture.poses, emb, fcfg, train_cfg)
+    field_model = field_model.to("cpu").eval()
+    t1 = time.perf_counter()
+    full = build_graph(capture.poses, capture.steps, cfg.graph)
+    full_connected = full.is_connected()
+    if not full_connected:
+        full = full.largest_component()
+    sampled = sample_graph(full, field_model, cfg.sampling)
+    t2 = time.perf_counter()
+    explicit = emb[sampled.source_index]
+    traversal = downsample_path(robot_positions(capture), cfg.traversal_step_m)
+    meta = {
+        "site": capture.site, "level": capture.level, "elevation": capture.elevation,
+        "frame_id": capture.frame_id, "encoder": capture.encoder, "embedding_dim": dim,
+        "simulated": bool(capture.meta.get("simulated", False)), "random_weights": random_weights,
+        "training": report.to_dict(),
+        "graph": {"full_nodes": full.num_nodes, "full_edges": full.num_edges,
+                  "full_connected": full_connected, "nodes": sampled.num_nodes, "edges": sampled.num_edges},
+        "graph_config": asdict(cfg.graph), "sampling": asdict(cfg.sampling), "planner": asdict(cfg.planner),
+        "capture": {"poses": len(capture), "steps": int(len(np.unique(capture.steps)))},
+    }
+    t3 = time.perf_counter()
+    out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,
+                      traversal=traversal)
+    t4 = time.perf_counter()
+    timing = {"train_s": t1 - t0, "graph_s": t2 - t1, "save_s": t4 - t3, "total_s": t4 - t0}
+    return out, {**meta, "timing": timing}

@@ -1,0 +1,214 @@
+"""The ``lamp`` command line: sim, build, query, eval, import (+ commands from plugins).
+
+Other packages add sub-commands through the entry-point group ``lamp.commands``: each
+entry is a function ``add(subparsers)`` that registers a parser whose ``func`` handles it
+(the service's ``lamp serve`` comes this way, so the core never imports the service).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from importlib.metadata import entry_points
+from pathlib import Path
+
+import numpy as np
+
+from .errors import LampError
+
+
+def _parse_start(s: str | None, lamp_map) -> np.ndarray:
+    from .geometry import camera_quat_from_yaw
+
+    if s is None:
+        return lamp_map.graph.poses[0].copy()
+    try:
+        vals = [float(v) for v in s.split(",")]
+    except ValueError:
+        raise LampError(f"--start {s!r}: expected x,y,z[,yaw] numbers", code="BAD_POSE") from None
+    if len(vals) not in (3, 4) or not all(np.isfinite(vals)):
+        raise LampError(f"--start {s!r}: expected 3 or 4 finite numbers x,y,z[,yaw]", code="BAD_POSE")
+    yaw = vals[3] if len(vals) == 4 else 0.0
+    return np.concatenate([vals[:3], camera_quat_from_yaw(yaw)])
+
+
+def _start_from_list(v, lamp_map) -> np.ndarray:
+    if v is None:
+        return _parse_start(None, lamp_map)
+    if not isinstance(v, list):
+        raise LampError(f"start must be [x, y, z, yaw], got {v!r}", code="BAD_POSE")
+    return _parse_start(",".join(str(x) for x in v), lamp_map)
+
+
+def cmd_sim(args) -> int:
+    from .sim import write_sim
+
+    out = write_sim(args.out, preset=args.preset, seed=args.seed)
+    print(json.dumps({"capture": str(out), "truth": str(Path(out) / "truth.json")}))
+    return 0
+
+
+def cmd_build(args) -> int:
+    from dataclasses import replace
+
+    from .build import BuildConfig, build_map
+    from .capture import read_capture
+    from .sampling import SamplingConfig
+
+    cap = read_capture(args.capture)
+    preset = args.preset or cap.meta.get("preset") or "default"
+    cfg = BuildConfig.preset(preset)
+    if args.nodes is not None or args.sampling is not None:
+        s = cfg.sampling
+        cfg = replace(cfg, sampling=SamplingConfig(**{**s.__dict__,
+                                                      **({"n_nodes": args.nodes} if args.nodes else {}),
+                                                      **({"method": args.sampling} if args.sampling else {})}))
+    out, report = build_map(cap, cfg, args.out, progress=not args.quiet, device=args.device)
+    print(json.dumps({"bundle": str(out), "preset": preset, "graph": report["graph"],
+                      "training": report["training"], "timing": report["timing"]}, default=float))
+    return 0
+
+
+def _goal_embedding(lamp_map, text: str | None, image: str | None, device: str) -> tuple[np.ndarray, dict]:
+    import time
+
+    from .encoders import get_encoder
+
+    t = time.perf_counter()
+    enc = get_encoder(lamp_map.encoder_id, device=device)
+    if image is not None:
+        if not hasattr(enc, "embed_images"):
+            raise LampError(f"encoder {lamp_map.encoder_id} has no image tower; use --text",
+                            code="GOAL_NOT_SUPPORTED")
+        from PIL import Image
+
+        with Image.open(image) as im:
+            z = enc.embed_images([im.convert("RGB")])[0]
+        return z, {"image_embed": (time.perf_counter() - t) * 1e3}
+    if not text or not text.strip():
+        raise LampError("goal text is empty", code="EMPTY_TEXT")
+    z = enc.embed_text([text])[0]
+    return z, {"text_embed": (time.perf_counter() - t) * 1e3}
+
+
+def cmd_query(args) -> int:
+    from .bundle import load_bundle
+    from .serialize import query_result_to_dict
+
+    m = load_bundle(args.bundle)
+    opts = {"top_k": args.top_k}
+    if args.no_fine:
+        opts["fine"] = False
+
+    def one(text, image, start) -> dict:
+        z, timing = _goal_embedding(m, text, image, args.device)
+        res = m.query(z, start, **opts)
+        return query_result_to_dict(res, m, timing_extra=timing)
+
+    if args.batch:
+        for ln, line in enumerate(Path(args.batch).read_text().splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                item = json.loads(line)
+                out = one(item.get("text"), item.get("image"), _start_from_list(item.get("start"), m))
+            except json.JSONDecodeError as e:
+                out = {"error": {"code": "BAD_REQUEST", "detail": f"{args.batch} line {ln}: {e}"}}
+            except LampError as e:
+                out = {"error": {"code": e.code, "detail": f"{args.batch} line {ln}: {e}"}}
+            print(json.dumps(out))
+        return 0
+    if args.text is None and args.image is None:
+        raise LampError("give --text, --image or --batch", code="BAD_GOAL")
+    print(json.dumps(one(args.text, args.image, _parse_start(args.start, m)), indent=None if args.compact else 2))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .bundle import load_bundle
+    from .evaluate import EvalConfig, evaluate, format_table
+
+    m = load_bundle(args.bundle)
+    truth = json.loads(Path(args.truth).read_text())
+    cfg = EvalConfig(queries_per_object=args.queries_per_object, starts=args.starts)
+    rep = evaluate(m, truth, cfg)
+    if args.json:
+        print(json.dumps(rep, indent=2, default=float))
+    else:
+        print(format_table(rep))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lamp", description="LAMP: implicit language maps for robot navigation")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress at INFO level")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="simulate a site (simulated semantic camera) as a lamp-capture/1 directory")
+    s.add_argument("--preset", default="tiny", choices=["tiny", "small", "campus"])
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_sim)
+
+    b = sub.add_parser("build", help="build a map bundle from a capture")
+    b.add_argument("capture")
+    b.add_argument("--out", required=True)
+    b.add_argument("--preset", default=None, help="tiny|small|campus|default (default: the capture's sim preset)")
+    b.add_argument("--nodes", type=int, default=None, help="number of graph nodes kept by sampling")
+    b.add_argument("--sampling", default=None,
+                   help="lamp|random_node|random_degree|random_walk|forest_fire")
+    b.add_argument("--device", default="cpu")
+    b.add_argument("--quiet", action="store_true", help="no progress bars")
+    b.set_defaults(func=cmd_build)
+
+    q = sub.add_parser("query", help="answer a language goal on a bundle; prints JSON")
+    q.add_argument("bundle")
+    q.add_argument("--text")
+    q.add_argument("--image", help="an image file as the goal (maps with an image encoder)")
+    q.add_argument("--start", help="x,y,z[,yaw] (default: the first graph node)")
+    q.add_argument("--top-k", type=int, default=5)
+    q.add_argument("--batch", help="JSONL file, one {\"text\": ..., \"start\": [x,y,z,yaw]} a line")
+    q.add_argument("--no-fine", action="store_true", help="skip the fine stage")
+    q.add_argument("--compact", action="store_true", help="one-line JSON")
+    q.add_argument("--device", default="cpu")
+    q.set_defaults(func=cmd_query)
+
+    e = sub.add_parser("eval", help="success rate, SPL and GDist against simulator ground truth")
+    e.add_argument("bundle")
+    e.add_argument("--truth", required=True)
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--queries-per-object", type=int, default=2)
+    e.add_argument("--starts", type=int, default=3)
+    e.set_defaults(func=cmd_eval)
+
+    try:
+        from .importers.cli import add_import_subparser
+    except ImportError:  # pragma: no cover - importers missing from a partial install
+        pass
+    else:
+        add_import_subparser(sub)
+
+    for ep in entry_points(group="lamp.commands"):
+        try:
+            ep.load()(sub)
+        except Exception as ex:  # noqa: BLE001 - a broken plugin must not break the core CLI
+            logging.getLogger(__name__).warning("plugin command %s unavailable: %s", ep.name, ex)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except LampError as e:
+        print(f"lamp {args.command}: error [{e.code}]: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""Evaluation against simulator ground truth (DESIGN.md §8).
+
+- Success: the final goal position is within ``R`` (the truth file's ``success_radius_m``)
+  of the target object's centre, measured in the floor plane (x, y).
+- SPL: ``S · l* / max(l, l*)``; ``l*`` is the shortest obstacle-free path from the start to
+  the success disc (``lamp_core.sim.free_space_distance``), ``l`` the returned path length
+  (start → coarse path → fine path).
+- GDist: mean goal-to-object distance over successes.
+Reported for easy (large) and hard (small) objects apart, for the implicit map (coarse +
+fine), the implicit map without the fine stage, and the explicit node baseline with the
+same sparse nodes; plus memory at rest and query time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .baselines import ExplicitNodeMap
+from .config import require
+from .encoders import get_encoder
+from .geometry import camera_quat_from_yaw
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    queries_per_object: int = 2
+    """How many of each object's query phrasings are asked."""
+    starts: int = 3
+    """How many of the truth file's start poses each query is asked from."""
+
+    def __post_init__(self) -> None:
+        for f in ("queries_per_object", "starts"):
+            v = getattr(self, f)
+            require(isinstance(v, int) and v >= 1, "EvalConfig", f, v, "must be an integer >= 1")
+
+
+def _summ(rows: list[dict]) -> dict[str, Any]:
+    if not rows:
+        return {"n": 0, "success_rate": None, "spl": None, "gdist_m": None}
+    s = np.array([r["success"] for r in rows], dtype=float)
+    spl = np.array([r["spl"] for r in rows])
+    d = np.array([r["dist"] for r in rows])
+    return {"n": len(rows), "success_rate": float(s.mean()), "spl": float(spl.mean()),
+            "gdist_m": float(d[s > 0].mean()) if s.any() else None,
+            "mean_dist_m": float(d.mean())}
+
+
+def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, Any]:
+    from .sim import free_space_distance
+
+    cfg = cfg or EvalConfig()
+    R = float(truth["success_radius_m"])
+    enc = get_encoder(lamp_map.encoder_id)
+    explicit = ExplicitNodeMap(lamp_map) if lamp_map.explicit is not None else None
+    starts = [np.asarray(s, dtype=np.float64) for s in truth["starts"][: cfg.starts]]
+    start_poses = [np.concatenate([s[:3], camera_quat_from_yaw(s[3] if len(s) > 3 else 0.0)]) for s in starts]
+    rows: dict[str, list[dict]] = {"implicit": [], "implicit_coarse_only": [], "explicit": []}
+    times: dict[str, list[float]] = {"implicit": [], "explicit": []}
+    lstar_cache: dict[tuple[int, str], float] = {}
+    _ = lamp_map.planner  # build the node cache outside the timings
+
+    def record(method: str, obj: dict, si: int, goal_xy: np.ndarray, length: float) -> None:
+        c = np.asarray(obj["center"], dtype=np.float64)[:2]
+        key = (si, obj["id"])
+        if key not in lstar_cache:
+            lstar_cache[key] = float(free_space_distance(truth, starts[si][:2], c, R))
+        lstar = lstar_cache[key]
+        dist = float(np.linalg.norm(goal_xy - c))
+        success = dist <= R
+        spl = float(success) * (lstar / max(length, lstar, 1e-9))
+        rows[method].append({"object": obj["id"], "size_class": obj["size_class"], "start": si,
+                             "success": success, "spl": spl, "dist": dist, "length": length})
+
+    for obj in truth["objects"]:
+        for text in obj["queries"][: cfg.queries_per_object]:
+            t = time.perf_counter()
+            z = enc.embed_text([text])[0]
+            t_embed = (time.perf_counter() - t) * 1e3
+            for si, sp in enumerate(start_poses):
+                t = time.perf_counter()
+                res = lamp_map.query(z, sp)
+                times["implicit"].append(t_embed + (time.perf_counter() - t) * 1e3)
+                record("implicit", obj, si, res.goal_pose[:2], res.length_m)
+                node_xy = lamp_map.graph.poses[res.goal_node, :2]
+                record("implicit_coarse_only", obj, si, node_xy, res.coarse_length_m)
+                if explicit is not None:
+                    t = time.perf_counter()
+                    b = explicit.query(z, sp)
+                    times["explicit"].append(t_embed + (time.perf_counter() - t) * 1e3)
+                    record("explicit", obj, si, b.goal_pose[:2], b.length_m)
+
+    sizes = (lamp_map.meta.get("sizes") or {})
+    graph_b = int(sizes.get("graph.npz", 0))
+    field_b = int(sizes.get("field.safetensors", 0))
+    n_caps = int(lamp_map.meta.get("capture", {}).get("poses", 0))
+    memory = {
+        "implicit_bytes": field_b + graph_b,
+        "explicit_bytes": graph_b + (explicit.nbytes() if explicit is not None else 0),
+        "dense_explicit_bytes": graph_b + n_caps * lamp_map.dim * 4,
+        "field_bytes": field_b, "graph_bytes": graph_b,
+    }
+    out: dict[str, Any] = {
+        "site": lamp_map.site, "level": lamp_map.level, "success_radius_m": R,
+        "nodes": lamp_map.graph.num_nodes, "queries": len(rows["implicit"]), "memory": memory,
+        "methods": {}, "query_ms": {},
+    }
+    for m, rs in rows.items():
+        if not rs:
+            continue
+        out["methods"][m] = {"all": _summ(rs),
+                             "easy": _summ([r for r in rs if r["size_class"] == "large"]),
+                             "hard": _summ([r for r in rs if r["size_class"] == "small"])}
+    for m, ts in times.items():
+        if ts:
+            out["query_ms"][m] = {"p50": float(np.percentile(ts, 50)), "p95": float(np.percentile(ts, 95)),
+                                  "mean": float(np.mean(ts))}
+    return out
+
+
+def format_table(rep: dict[str, Any]) -> str:
+    def f(v, pct=False):
+        if v is None:
+            return "—"
+        return f"{100 * v:.1f}%" if pct else f"{v:.2f}"
+
+    lines = [f"site {rep['site']} level {rep['level']}: {rep['nodes']} nodes, {rep['queries']} queries, "
+             f"success radius {rep['success_radius_m']} m",
+             "",
+             "| method | subset | n | success | SPL | GDist (m) |",
+             "|---|---|---|---|---|---|"]
+    for m, subsets in rep["methods"].items():
+        for sub, s in subsets.items():
+            lines.append(f"| {m} | {sub} | {s['n']} | {f(s['success_rate'], True)} | {f(s['spl'])} | "
+                         f"{f(s['gdist_m'])} |")
+    mem = rep["memory"]
+    lines += ["", f"memory at rest: implicit {mem['implicit_bytes'] / 1e6:.2f} MB, explicit (same nodes) "
+                  f"{mem['explicit_bytes'] / 1e6:.2f} MB, dense explicit (every capture pose) "
+                  f"{mem['dense_explicit_bytes'] / 1e6:.2f} MB"]
+    for m, q in rep["query_ms"].items():
+        lines.append(f"query time {m}: p50 {q['p50']:.1f} ms, p95 {q['p95']:.1f} ms")
+    return "\n".join(lines)

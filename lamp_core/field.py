@@ -1,0 +1,339 @@
+"""The implicit language field ``F(pose) -> vMF(μ, κ)``.
+
+A small NeRF-style MLP maps a camera pose ``[tx, ty, tz, qx, qy, qz, qw]``
+(``T_world_camera``, quaternion scalar last) to a von Mises–Fisher distribution over
+the embedding sphere: mean direction ``μ`` (what a camera at that pose would see, in
+the encoder's embedding space) and concentration ``κ`` (how sure the field is).
+
+Inputs:
+- position, normalised per axis as ``(p − pos_offset) / pos_scale`` (see
+  ``bounds_normalisation``) so the capture lies in about [−1, 1], then a NeRF
+  positional encoding ``[p, sin(2^k π p), cos(2^k π p)]``, k < ``pos_freqs``;
+- orientation through the 9 entries of the rotation matrix of the (normalised)
+  quaternion. They are quadratic in ``q``, so ``q`` and ``−q`` give bit-identical
+  inputs and outputs (one rotation, one answer). They get their own, lower-frequency
+  encoding (``rot_freqs``).
+
+The MLP (ReLU, ``depth`` layers of width ``hidden``) concatenates the encoding back in
+at layer ``skip_at``. Heads: ``μ = normalize(W_μ h)``, ``ℓ = log κ = ℓmin + (ℓmax−ℓmin)·
+sigmoid(w·h + b)`` with ``b`` set so that κ ≈ ``init_kappa`` (default: ``dim``) at init.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from .config import require
+from .errors import BundleError, ConfigError, QueryError
+from .vmf import MIN_DIM
+
+FIELD_ARCH = "lamp-field/1"
+"""Architecture tag written by ``describe`` and checked by ``from_description``."""
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """Architecture of a ``LanguageField``."""
+
+    dim: int
+    """Output embedding dimension d (that of the encoder: 512 for CLIP ViT-B/32, 384 for MiniLM)."""
+    hidden: int = 256
+    """Width of every hidden layer."""
+    depth: int = 8
+    """Number of hidden layers."""
+    skip_at: int | None = 4
+    """Hidden layer (1 ≤ skip_at < depth) whose input is concatenated with the encoding; None: no skip."""
+    pos_freqs: int = 10
+    """Octaves of the positional encoding of the normalised position (0: raw position only)."""
+    rot_freqs: int = 4
+    """Octaves of the encoding of the rotation-matrix entries (0: raw entries only)."""
+    log_kappa_min: float = math.log(1e-2)
+    """Lower bound of ℓ = log κ."""
+    log_kappa_max: float = math.log(1e5)
+    """Upper bound of ℓ = log κ."""
+    init_kappa: float | None = None
+    """κ everywhere at initialisation; None means κ ≈ dim."""
+
+    def __post_init__(self) -> None:
+        c = "FieldConfig"
+
+        def is_int(x: Any) -> bool:
+            return isinstance(x, int) and not isinstance(x, bool)
+
+        require(is_int(self.dim) and self.dim >= MIN_DIM, c, "dim", self.dim,
+                f"must be an integer >= {MIN_DIM} (the vMF loss needs d >= {MIN_DIM})")
+        require(is_int(self.hidden) and self.hidden >= 1, c, "hidden", self.hidden, "must be an integer >= 1")
+        require(is_int(self.depth) and self.depth >= 1, c, "depth", self.depth, "must be an integer >= 1")
+        require(self.skip_at is None or (is_int(self.skip_at) and 1 <= self.skip_at < self.depth),
+                c, "skip_at", self.skip_at, f"must be None or an integer in [1, depth={self.depth})")
+        require(is_int(self.pos_freqs) and 0 <= self.pos_freqs <= 16, c, "pos_freqs", self.pos_freqs,
+                "must be an integer in [0, 16]")
+        require(is_int(self.rot_freqs) and 0 <= self.rot_freqs <= 16, c, "rot_freqs", self.rot_freqs,
+                "must be an integer in [0, 16]")
+        for f in ("log_kappa_min", "log_kappa_max"):
+            v = getattr(self, f)
+            require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+                    c, f, v, "must be a finite number")
+        require(self.log_kappa_max > self.log_kappa_min, c, "log_kappa_max", self.log_kappa_max,
+                f"must be > log_kappa_min = {self.log_kappa_min}")
+        require(self.log_kappa_max <= math.log(1e7), c, "log_kappa_max", self.log_kappa_max,
+                "must be <= log(1e7)")
+        if self.init_kappa is not None:
+            ok = isinstance(self.init_kappa, (int, float)) and math.isfinite(self.init_kappa) and self.init_kappa > 0
+            require(ok and self.log_kappa_min < math.log(self.init_kappa) < self.log_kappa_max,
+                    c, "init_kappa", self.init_kappa,
+                    f"must be None or a number strictly between exp(log_kappa_min) = {math.exp(self.log_kappa_min):g} "
+                    f"and exp(log_kappa_max) = {math.exp(self.log_kappa_max):g}")
+        else:
+            require(self.log_kappa_min < math.log(self.dim) < self.log_kappa_max, c, "init_kappa", None,
+                    f"the default κ = dim = {self.dim} lies outside the κ bounds; set init_kappa")
+
+    @property
+    def initial_kappa(self) -> float:
+        """κ at initialisation (``init_kappa`` or ``dim``)."""
+        return float(self.dim) if self.init_kappa is None else float(self.init_kappa)
+
+    @property
+    def encoding_dim(self) -> int:
+        """Width of the input encoding: 3·(1 + 2·pos_freqs) + 9·(1 + 2·rot_freqs)."""
+        return 3 * (1 + 2 * self.pos_freqs) + 9 * (1 + 2 * self.rot_freqs)
+
+
+FIELD_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(hidden=128, depth=4, skip_at=2, pos_freqs=6, rot_freqs=3),
+    "small": dict(hidden=256, depth=4, skip_at=2, pos_freqs=8, rot_freqs=4),
+    "default": dict(hidden=256, depth=8, skip_at=4, pos_freqs=10, rot_freqs=4),
+}
+"""Named architectures (everything but ``dim``, which comes from the encoder); see ``field_preset``.
+``tiny`` is for tests, ``small`` for fast planning on CPU, ``default`` the NeRF-like 8×256."""
+
+
+def field_preset(name: str, dim: int, **overrides: Any) -> FieldConfig:
+    """``FieldConfig`` of preset ``name`` for embedding dimension ``dim``, with ``overrides`` applied."""
+    require(name in FIELD_PRESETS, "FieldConfig", "preset", name, f"must be one of {sorted(FIELD_PRESETS)}")
+    return FieldConfig(dim=dim, **{**FIELD_PRESETS[name], **overrides})
+
+
+def bounds_normalisation(positions: np.ndarray, margin: float = 0.1,
+                         min_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis ``(offset [3], scale [3])`` with ``(p − offset)/scale`` in about [−1, 1].
+
+    ``offset`` is the centre of the bounding box of ``positions [N, 3]``; ``scale`` is its
+    half-extent enlarged by ``margin`` (0.1: 10 %), at least ``min_scale`` (metres), so a
+    flat capture (every camera at one height) does not blow up the z axis.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise ConfigError(f"bounds_normalisation: positions must be [N, 3] with N >= 1, got {p.shape}")
+    if not np.isfinite(p).all():
+        bad = int(np.argwhere(~np.isfinite(p))[0, 0])
+        raise ConfigError(f"bounds_normalisation: position row {bad} is not finite: {p[bad].tolist()}")
+    require(math.isfinite(margin) and margin >= 0, "bounds_normalisation", "margin", margin, "must be >= 0")
+    require(math.isfinite(min_scale) and min_scale > 0, "bounds_normalisation", "min_scale", min_scale,
+            "must be > 0")
+    lo, hi = p.min(0), p.max(0)
+    offset = 0.5 * (lo + hi)
+    scale = np.maximum(0.5 * (hi - lo) * (1.0 + margin), min_scale)
+    return offset, scale
+
+
+def quat_to_matrix_entries(q: torch.Tensor) -> torch.Tensor:
+    """``[N, 4]`` xyzw (any norm > 0) -> ``[N, 9]`` row-major rotation matrix entries.
+
+    Every entry is a product of two normalised components, so ``q`` and ``−q`` give
+    bit-identical results. Differentiable (the planner back-propagates to ``q``).
+    """
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    x, y, z, w = q.unbind(-1)  # each [N]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    return torch.stack([
+        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+    ], dim=-1)
+
+
+def _fourier(x: torch.Tensor, bands: torch.Tensor) -> torch.Tensor:
+    """``x [N, c]``, ``bands [L]`` -> ``[N, c·(1 + 2L)]`` = ``[x, sin(x·b), cos(x·b)]``."""
+    if bands.numel() == 0:
+        return x
+    xb = (x[:, :, None] * bands).flatten(1)  # [N, c·L]
+    return torch.cat([x, torch.sin(xb), torch.cos(xb)], dim=-1)
+
+
+class LanguageField(nn.Module):
+    """``F(pose) -> (μ, log κ)``; see the module docstring for the architecture.
+
+    Args:
+        cfg: architecture.
+        pos_offset: ``[3]`` position subtracted before scaling (metres).
+        pos_scale: ``[3]`` per-axis divisor (metres, > 0); see ``bounds_normalisation``.
+    """
+
+    def __init__(self, cfg: FieldConfig, pos_offset: np.ndarray | torch.Tensor | list[float],
+                 pos_scale: np.ndarray | torch.Tensor | list[float]):
+        super().__init__()
+        if not isinstance(cfg, FieldConfig):
+            raise ConfigError(f"LanguageField: cfg must be a FieldConfig, got {type(cfg).__name__}")
+        off = torch.as_tensor(np.asarray(pos_offset, dtype=np.float64), dtype=torch.float32)
+        sc = torch.as_tensor(np.asarray(pos_scale, dtype=np.float64), dtype=torch.float32)
+        require(off.shape == (3,) and bool(torch.isfinite(off).all()), "LanguageField", "pos_offset",
+                off.tolist(), "must be 3 finite numbers")
+        require(sc.shape == (3,) and bool(torch.isfinite(sc).all()) and bool((sc > 0).all()),
+                "LanguageField", "pos_scale", sc.tolist(), "must be 3 finite numbers > 0")
+        self.cfg = cfg
+        self.register_buffer("pos_offset", off)  # [3]
+        self.register_buffer("pos_scale", sc)  # [3]
+        self.register_buffer("pos_bands", math.pi * 2.0 ** torch.arange(cfg.pos_freqs, dtype=torch.float32),
+                             persistent=False)  # [Lp]
+        self.register_buffer("rot_bands", math.pi * 2.0 ** torch.arange(cfg.rot_freqs, dtype=torch.float32),
+                             persistent=False)  # [Lr]
+        enc = cfg.encoding_dim
+        layers = []
+        for i in range(cfg.depth):
+            fan_in = enc if i == 0 else cfg.hidden
+            if cfg.skip_at is not None and i == cfg.skip_at:
+                fan_in = cfg.hidden + enc
+            layers.append(nn.Linear(fan_in, cfg.hidden))
+        self.layers = nn.ModuleList(layers)
+        self.mu_head = nn.Linear(cfg.hidden, cfg.dim)
+        self.kappa_head = nn.Linear(cfg.hidden, 1)
+        # κ ≈ initial_kappa everywhere at init: zero weight, bias = logit of its place in [ℓmin, ℓmax].
+        frac = (math.log(cfg.initial_kappa) - cfg.log_kappa_min) / (cfg.log_kappa_max - cfg.log_kappa_min)
+        nn.init.zeros_(self.kappa_head.weight)
+        nn.init.constant_(self.kappa_head.bias, math.log(frac / (1.0 - frac)))
+
+    @property
+    def device(self) -> torch.device:
+        return self.pos_offset.device
+
+    def encode(self, poses: torch.Tensor) -> torch.Tensor:
+        """``poses [N, 7]`` -> input encoding ``[N, cfg.encoding_dim]`` (sign-invariant in q)."""
+        p = (poses[:, :3] - self.pos_offset) / self.pos_scale  # [N, 3]
+        r = quat_to_matrix_entries(poses[:, 3:7])  # [N, 9]
+        return torch.cat([_fourier(p, self.pos_bands), _fourier(r, self.rot_bands)], dim=-1)
+
+    def forward(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``poses [N, 7]`` (xyz + quaternion xyzw, any dtype) -> ``(μ [N, d] unit, log κ [N])``.
+
+        Differentiable with respect to ``poses`` (the fine planner optimises them).
+        """
+        if poses.ndim != 2 or poses.shape[1] != 7:
+            raise QueryError(f"LanguageField.forward: poses must be [N, 7], got {tuple(poses.shape)}",
+                             code="BAD_POSE")
+        poses = poses.to(device=self.pos_offset.device, dtype=self.pos_offset.dtype)
+        x = self.encode(poses)  # [N, E]
+        h = x
+        for i, layer in enumerate(self.layers):
+            if i == self.cfg.skip_at:
+                h = torch.cat([h, x], dim=-1)  # [N, hidden + E]
+            h = torch.relu(layer(h))  # [N, hidden]
+        mu = F.normalize(self.mu_head(h), dim=-1)  # [N, d]
+        lo, hi = self.cfg.log_kappa_min, self.cfg.log_kappa_max
+        log_kappa = lo + (hi - lo) * torch.sigmoid(self.kappa_head(h)[:, 0])  # [N]
+        return mu, log_kappa
+
+    def predict(self, poses: np.ndarray, batch_size: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+        """``poses [N, 7]`` numpy -> ``(μ float32 [N, d], κ float32 [N])``, batched, without autograd."""
+        arr = np.asarray(poses, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != 7:
+            raise QueryError(f"LanguageField.predict: poses must be [N, 7], got {arr.shape}", code="BAD_POSE")
+        if not np.isfinite(arr).all():
+            bad = int(np.argwhere(~np.isfinite(arr))[0, 0])
+            raise QueryError(f"LanguageField.predict: pose row {bad} is not finite", code="BAD_POSE")
+        if len(arr) and not (np.linalg.norm(arr[:, 3:], axis=1) > 1e-12).all():
+            bad = int(np.argmin(np.linalg.norm(arr[:, 3:], axis=1)))
+            raise QueryError(f"LanguageField.predict: pose row {bad} has a zero quaternion", code="BAD_POSE")
+        require(isinstance(batch_size, int) and batch_size >= 1, "LanguageField.predict", "batch_size",
+                batch_size, "must be an integer >= 1")
+        mus = [np.zeros((0, self.cfg.dim), np.float32)]
+        kappas = [np.zeros((0,), np.float32)]
+        with torch.inference_mode():
+            for i in range(0, len(arr), batch_size):
+                t = torch.as_tensor(arr[i:i + batch_size], dtype=torch.float32, device=self.device)
+                mu, lk = self(t)
+                mus.append(mu.float().cpu().numpy())
+                kappas.append(torch.exp(lk).float().cpu().numpy())
+        return np.concatenate(mus), np.concatenate(kappas)
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-able description: ``arch``, every ``FieldConfig`` field, ``pos_offset``, ``pos_scale``."""
+        return {"arch": FIELD_ARCH, **dataclasses.asdict(self.cfg),
+                "pos_offset": [float(x) for x in self.pos_offset.cpu()],
+                "pos_scale": [float(x) for x in self.pos_scale.cpu()]}
+
+    @classmethod
+    def from_description(cls, desc: dict[str, Any]) -> "LanguageField":
+        """A freshly initialised field with the architecture and normalisation of ``desc``."""
+        if not isinstance(desc, dict):
+            raise BundleError(f"field description must be a dict, got {type(desc).__name__}")
+        if desc.get("arch") != FIELD_ARCH:
+            raise BundleError(f"field description has arch {desc.get('arch')!r}, expected {FIELD_ARCH!r}",
+                              pointer="arch")
+        names = {f.name for f in dataclasses.fields(FieldConfig)}
+        known = names | {"arch", "pos_offset", "pos_scale"}
+        unknown = sorted(set(desc) - known)
+        if unknown:
+            raise BundleError(f"field description has unknown keys {unknown}", pointer=unknown[0])
+        missing = [k for k in ("dim", "pos_offset", "pos_scale") if k not in desc]
+        if missing:
+            raise BundleError(f"field description lacks {missing}", pointer=missing[0])
+        cfg = FieldConfig(**{k: desc[k] for k in names if k in desc})
+        return cls(cfg, desc["pos_offset"], desc["pos_scale"])
+
+
+def save_field(field: LanguageField, path: str | Path) -> None:
+    """Write the weights and normalisation to ``path`` (safetensors; the description goes in
+    the header metadata under ``lamp_field``)."""
+    tensors = {k: v.detach().to("cpu", copy=True).contiguous() for k, v in field.state_dict().items()}
+    save_file(tensors, str(path), metadata={"arch": FIELD_ARCH, "lamp_field": json.dumps(field.describe())})
+
+
+def load_field(path: str | Path, desc: dict[str, Any] | None = None, device: str | torch.device = "cpu"
+               ) -> LanguageField:
+    """Load a field written by ``save_field``, in eval mode on ``device``.
+
+    ``desc`` is the description recorded beside the weights (``bundle.json``); when None
+    the copy in the file's metadata is used. The normalisation stored in the file must
+    match ``desc``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise BundleError(f"field weights not found: {path}")
+    try:
+        if desc is None:
+            with safe_open(str(path), framework="pt") as f:
+                meta = f.metadata() or {}
+            if "lamp_field" not in meta:
+                raise BundleError(f"{path}: no field description in the file metadata; pass desc")
+            desc = json.loads(meta["lamp_field"])
+        state = load_file(str(path), device="cpu")
+    except BundleError:
+        raise
+    except Exception as e:  # safetensors raises its own error types on corrupt files
+        raise BundleError(f"{path}: cannot read safetensors file: {e}") from e
+    field = LanguageField.from_description(desc)
+    try:
+        field.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise BundleError(f"{path}: weights do not match the field description: {e}") from e
+    for name in ("pos_offset", "pos_scale"):
+        want = torch.as_tensor(np.asarray(desc[name], dtype=np.float64), dtype=torch.float32)
+        if not torch.allclose(getattr(field, name), want, rtol=1e-6, atol=1e-6):
+            raise BundleError(f"{path}: stored {name} {getattr(field, name).tolist()} differs from the "
+                              f"description's {want.tolist()}", pointer=name)
+    return field.to(device).eval()

@@ -1,0 +1,329 @@
+"""Two-stage goal search over an implicit language map.
+
+Coarse: evaluate the field at every sampled graph node (cached), take the node of
+highest cosine similarity to the goal embedding and plan A* from the node nearest the
+start. Fine: sample candidate poses around that node (kept near positions the robot
+visited), take the best ``x_best``, then run Adam on a pose offset ``dx`` maximising
+``sim(F(x_best + dx), z) - λ·‖t_best - t‖`` (``t`` in the field's normalised position
+coordinates, λ = 5 as in the paper). The refined goal stays within
+``max_offset_from_visited_m`` of a visited position.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
+
+import networkx as nx
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .config import require, require_nonneg, require_positive
+from .errors import QueryError
+from .geometry import canonicalize_quat, quat_to_matrix, yaw_from_camera_quat
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .graph import TopoGraph
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    lambda_dist: float = 5.0
+    """Weight of the distance penalty in the fine stage (paper: 5), per unit of normalised position."""
+    n_candidates: int = 192
+    """Candidate poses sampled around the coarse goal node in the fine stage."""
+    candidate_radius_m: float = 4.0
+    """Radius (m) around the coarse goal node in which candidates are sampled."""
+    candidate_yaws: int = 8
+    """Candidate headings per sampled position (evenly spaced, random phase)."""
+    refine_top: int = 4
+    """How many of the best candidates are refined by Adam (in one batch)."""
+    refine_steps: int = 25
+    """Adam steps of the fine stage."""
+    refine_lr: float = 0.02
+    """Adam learning rate (on normalised position and on yaw in radians)."""
+    max_offset_from_visited_m: float = 2.0
+    """The refined goal is kept within this distance of a position the robot visited."""
+    top_k: int = 5
+    """Number of candidate goals returned (distinct places, see ``candidate_separation_m``)."""
+    candidate_separation_m: float = 3.0
+    """Top-k candidate goals are at least this far apart (non-maximum suppression)."""
+    fine: bool = True
+    """Run the fine stage; when False the goal is the best node's pose."""
+    fine_path_points: int = 6
+    """Poses in the fine path from the coarse goal node to the refined goal."""
+    seed: int = 0
+    """Seed of candidate sampling (queries are deterministic)."""
+
+    def __post_init__(self) -> None:
+        require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m")
+        require_positive(self, "candidate_radius_m", "refine_lr")
+        for f in ("n_candidates", "candidate_yaws", "refine_top", "top_k", "fine_path_points"):
+            v = getattr(self, f)
+            require(isinstance(v, int) and v >= 1, "PlannerConfig", f, v, "must be an integer >= 1")
+        require(isinstance(self.refine_steps, int) and self.refine_steps >= 0, "PlannerConfig",
+                "refine_steps", self.refine_steps, "must be an integer >= 0")
+
+    def replace(self, **kw) -> "PlannerConfig":
+        d = asdict(self)
+        unknown = set(kw) - set(d)
+        if unknown:
+            raise QueryError(f"unknown planner option(s) {sorted(unknown)}", code="BAD_OPTIONS")
+        d.update({k: v for k, v in kw.items() if v is not None})
+        return PlannerConfig(**d)
+
+
+@dataclass
+class Candidate:
+    node: int
+    pose: np.ndarray  # [7]
+    score: float
+    kappa: float
+
+
+@dataclass
+class QueryResult:
+    goal_pose: np.ndarray  # [7] T_world_camera, xyzw
+    goal_yaw: float
+    goal_score: float
+    goal_kappa: float
+    goal_mean_cosine: float
+    goal_node: int
+    start_node: int
+    candidates: list[Candidate]
+    coarse_nodes: list[int]
+    coarse_waypoints: np.ndarray  # [P, 3]
+    coarse_length_m: float
+    fine_poses: np.ndarray  # [M, 7]
+    fine_length_m: float
+    node_scores: np.ndarray  # [K] cosine of every sampled node to the goal
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def length_m(self) -> float:
+        return self.coarse_length_m + self.fine_length_m
+
+
+def _qmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of xyzw quaternions ``[..., 4]``."""
+    ax, ay, az, aw = a.unbind(-1)
+    bx, by, bz, bw = b.unbind(-1)
+    return torch.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], -1)
+
+
+def _yaw_quat(a: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros_like(a)
+    return torch.stack([z, z, torch.sin(a / 2), torch.cos(a / 2)], -1)
+
+
+def _np_yaw_quat(a: np.ndarray) -> np.ndarray:
+    z = np.zeros_like(a)
+    return np.stack([z, z, np.sin(a / 2), np.cos(a / 2)], -1)
+
+
+def _np_qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return _qmul(torch.from_numpy(np.asarray(a, np.float64)), torch.from_numpy(np.asarray(b, np.float64))).numpy()
+
+
+class Planner:
+    """Coarse + fine goal search on one level's map (field + sampled graph)."""
+
+    def __init__(self, field_model, graph: "TopoGraph", node_mu: np.ndarray, node_kappa: np.ndarray,
+                 config: PlannerConfig | None = None, visited: np.ndarray | None = None):
+        self.field = field_model
+        self.graph = graph
+        self.config = config or PlannerConfig()
+        self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d]
+        self.node_kappa = np.asarray(node_kappa, dtype=np.float32)  # [K]
+        self.dim = int(self.node_mu.shape[1])
+        self.node_pos = np.asarray(graph.poses[:, :3], dtype=np.float64)
+        self._node_tree = cKDTree(self.node_pos)
+        pts = [self.node_pos] + [np.asarray(p, dtype=np.float64) for p in graph.polylines if len(p)]
+        if visited is not None and len(visited):
+            pts.append(np.asarray(visited, dtype=np.float64)[:, :3])
+        self.visited = np.unique(np.concatenate(pts, 0).round(3), axis=0)
+        self._visited_tree = cKDTree(self.visited)
+        self.nx = graph.to_networkx()
+        desc = field_model.describe()
+        self.pos_scale = np.asarray(desc["pos_scale"], dtype=np.float64)
+        self.device = next(field_model.parameters()).device
+
+    # ---------------------------------------------------------------- coarse
+    def node_similarities(self, goal: np.ndarray) -> np.ndarray:
+        z = self._check_goal(goal)
+        return self.node_mu @ z  # [K]
+
+    def _check_goal(self, goal: np.ndarray) -> np.ndarray:
+        z = np.asarray(goal, dtype=np.float32).reshape(-1)
+        if z.shape[0] != self.dim:
+            raise QueryError(f"goal embedding has dimension {z.shape[0]}, this map's encoder uses {self.dim}",
+                             code="WRONG_DIMENSION", pointer="/goal/embedding")
+        if not np.all(np.isfinite(z)):
+            raise QueryError("goal embedding has non-finite values", code="BAD_GOAL", pointer="/goal/embedding")
+        n = float(np.linalg.norm(z))
+        if n < 1e-8:
+            raise QueryError("goal embedding is the zero vector", code="BAD_GOAL", pointer="/goal/embedding")
+        return z / n
+
+    def nearest_node(self, position: np.ndarray) -> int:
+        return int(self._node_tree.query(np.asarray(position, dtype=np.float64)[:3])[1])
+
+    def route(self, start: int, goal: int) -> list[int]:
+        pos = self.node_pos
+
+        def h(a: int, b: int) -> float:
+            return float(np.linalg.norm(pos[a] - pos[b]))
+
+        try:
+            return nx.astar_path(self.nx, start, goal, heuristic=h, weight="length")
+        except (nx.NetworkXNoPath, nx.NodeNotFound):
+            raise QueryError(f"no traversable route from node {start} to node {goal} on this level",
+                             code="NO_VALID_ROUTE") from None
+
+    def route_polyline(self, nodes: list[int]) -> np.ndarray:
+        pts = [self.node_pos[nodes[0]][None]]
+        for a, b in zip(nodes[:-1], nodes[1:]):
+            e = self.nx.edges[a, b]["index"]
+            pl = self.graph.polyline(e, a)
+            pts.append(pl[1:])
+        return np.concatenate(pts, 0)
+
+    def top_candidates(self, sims: np.ndarray, k: int) -> list[int]:
+        order = np.argsort(-sims, kind="stable")
+        chosen: list[int] = []
+        sep = self.config.candidate_separation_m
+        for i in order:
+            if all(np.linalg.norm(self.node_pos[i] - self.node_pos[j]) >= sep for j in chosen):
+                chosen.append(int(i))
+            if len(chosen) >= k:
+                break
+        return chosen
+
+    # ---------------------------------------------------------------- fine
+    def _fine(self, z: np.ndarray, node: int, cfg: PlannerConfig) -> tuple[np.ndarray, float, float]:
+        rng = np.random.default_rng(cfg.seed + node)
+        base = self.graph.poses[node]
+        # Candidate positions: uniform in a disc at the node's height, kept near visited positions.
+        n = cfg.n_candidates
+        r = cfg.candidate_radius_m * np.sqrt(rng.random(n))
+        a = rng.random(n) * 2 * np.pi
+        pos = np.repeat(base[None, :3], n, 0)
+        pos[:, 0] += r * np.cos(a)
+        pos[:, 1] += r * np.sin(a)
+        d, _ = self._visited_tree.query(pos)
+        pos = pos[d <= cfg.max_offset_from_visited_m]
+        pos = np.concatenate([base[None, :3], pos], 0)
+        # Headings: the node's own orientation rotated about world z.
+        nyaw = cfg.candidate_yaws
+        dyaw = (np.arange(nyaw) / nyaw) * 2 * np.pi + rng.random() * 2 * np.pi / nyaw
+        dyaw[0] = 0.0
+        quats = _np_qmul(_np_yaw_quat(dyaw), np.repeat(base[None, 3:], nyaw, 0))  # [Y, 4]
+        P = np.concatenate([np.repeat(pos, nyaw, 0), np.tile(quats, (len(pos), 1))], 1)  # [C, 7]
+        P[:, 3:] = canonicalize_quat(P[:, 3:])
+        with torch.inference_mode():
+            mu, _ = self.field(torch.as_tensor(P, dtype=torch.float32, device=self.device))
+            s = (mu @ torch.as_tensor(z, device=self.device)).cpu().numpy()
+        best = np.argsort(-s)[: cfg.refine_top]
+        x0 = P[best]  # [B, 7]
+        if cfg.refine_steps > 0:
+            x = self._refine(z, x0, cfg)
+        else:
+            x = x0
+        # Keep the refined goals near visited positions (project back if they drifted).
+        d, idx = self._visited_tree.query(x[:, :3])
+        far = d > cfg.max_offset_from_visited_m
+        if far.any():
+            v = self.visited[idx[far]]
+            x[far, :3] = v + (x[far, :3] - v) * (cfg.max_offset_from_visited_m / d[far])[:, None]
+        with torch.inference_mode():
+            mu, logk = self.field(torch.as_tensor(x, dtype=torch.float32, device=self.device))
+            s = (mu @ torch.as_tensor(z, device=self.device)).cpu().numpy()
+            k = torch.exp(logk).cpu().numpy()
+        j = int(np.argmax(s))
+        return x[j], float(s[j]), float(k[j])
+
+    def _refine(self, z: np.ndarray, x0: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
+        dev = self.device
+        scale = torch.as_tensor(self.pos_scale, dtype=torch.float32, device=dev)
+        t0 = torch.as_tensor(x0[:, :3], dtype=torch.float32, device=dev)
+        q0 = torch.as_tensor(x0[:, 3:], dtype=torch.float32, device=dev)
+        zt = torch.as_tensor(z, dtype=torch.float32, device=dev)
+        dt = torch.zeros(len(x0), 2, device=dev, requires_grad=True)  # normalised x, y offset
+        dyaw = torch.zeros(len(x0), device=dev, requires_grad=True)
+        opt = torch.optim.Adam([dt, dyaw], lr=cfg.refine_lr)
+        # Gradients only w.r.t. the offsets (autograd.grad): the shared field's parameters
+        # are never written, so concurrent queries on one map are safe.
+        for _ in range(cfg.refine_steps):
+            t = torch.cat([t0[:, :2] + dt * scale[:2], t0[:, 2:]], 1)
+            q = _qmul(_yaw_quat(dyaw), q0)
+            mu, _ = self.field(torch.cat([t, q], 1))
+            sim = mu @ zt
+            dist = torch.sqrt((dt ** 2).sum(1) + 1e-12)
+            loss = (-(sim) + cfg.lambda_dist * dist).sum()
+            g_dt, g_yaw = torch.autograd.grad(loss, [dt, dyaw])
+            dt.grad, dyaw.grad = g_dt, g_yaw
+            opt.step()
+        with torch.no_grad():
+            t = torch.cat([t0[:, :2] + dt * scale[:2], t0[:, 2:]], 1)
+            q = _qmul(_yaw_quat(dyaw), q0)
+        out = torch.cat([t, q], 1).double().cpu().numpy()
+        out[:, 3:] = canonicalize_quat(out[:, 3:])
+        return out
+
+    # ---------------------------------------------------------------- query
+    def query(self, goal: np.ndarray, start_pose: np.ndarray, config: PlannerConfig | None = None) -> QueryResult:
+        cfg = config or self.config
+        t0 = time.perf_counter()
+        z = self._check_goal(goal)
+        start = np.asarray(start_pose, dtype=np.float64).reshape(-1)
+        if start.shape[0] != 7 or not np.all(np.isfinite(start)):
+            raise QueryError("start pose must be 7 finite numbers [tx,ty,tz,qx,qy,qz,qw]",
+                             code="BAD_POSE", pointer="/start/pose")
+        sims = self.node_mu @ z
+        goal_node = int(np.argmax(sims))
+        start_node = self.nearest_node(start[:3])
+        nodes = self.route(start_node, goal_node)
+        waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
+        coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
+        cands = [Candidate(i, self.graph.poses[i].copy(), float(sims[i]), float(self.node_kappa[i]))
+                 for i in self.top_candidates(sims, cfg.top_k)]
+        t1 = time.perf_counter()
+        node_pose = self.graph.poses[goal_node]
+        if cfg.fine:
+            gpose, gscore, gkappa = self._fine(z, goal_node, cfg)
+        else:
+            gpose, gscore, gkappa = node_pose.copy(), float(sims[goal_node]), float(self.node_kappa[goal_node])
+        m = cfg.fine_path_points
+        w = np.linspace(0.0, 1.0, m)[:, None]
+        yaw0 = float(yaw_from_camera_quat(node_pose[3:]))
+        yaw1 = float(yaw_from_camera_quat(gpose[3:]))
+        dyaw = math.remainder(yaw1 - yaw0, 2 * math.pi)
+        fine = np.zeros((m, 7))
+        fine[:, :3] = node_pose[:3] + w * (gpose[:3] - node_pose[:3])
+        fine[:, 3:] = canonicalize_quat(_np_qmul(_np_yaw_quat(w[:, 0] * dyaw), np.repeat(node_pose[None, 3:], m, 0)))
+        fine[-1] = gpose
+        fine_len = float(np.linalg.norm(gpose[:3] - node_pose[:3]))
+        t2 = time.perf_counter()
+        from .vmf import mean_cosine
+
+        mc = float(mean_cosine(torch.tensor([gkappa], dtype=torch.float64), self.dim)[0])
+        return QueryResult(
+            goal_pose=gpose, goal_yaw=yaw1, goal_score=gscore, goal_kappa=gkappa, goal_mean_cosine=mc,
+            goal_node=goal_node, start_node=start_node, candidates=cands, coarse_nodes=nodes,
+            coarse_waypoints=waypoints, coarse_length_m=coarse_len, fine_poses=fine, fine_length_m=fine_len,
+            node_scores=sims, timing_ms={"coarse": (t1 - t0) * 1e3, "fine": (t2 - t1) * 1e3},
+        )
+
+
+def camera_pitch(q: np.ndarray) -> np.ndarray:
+    """Downward tilt (rad) of an OpenCV camera's optical axis."""
+    fwd = quat_to_matrix(q)[..., :, 2]
+    return -np.arcsin(np.clip(fwd[..., 2], -1, 1))
