@@ -1,0 +1,104 @@
+"""JSON <-> array conversions at the viewer boundary.
+
+Query JSON carries poses in ROS message shape (``{"position": {x, y, z},
+"orientation": {x, y, z, w}}``, scalar-last); arrays in ``lamp_core`` are
+``[tx, ty, tz, qx, qy, qz, qw]``; viser wants ``wxyz``. ``xyzw_to_wxyz`` is the
+only place the order changes.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from lamp_core.errors import LampError
+
+
+class ResponseError(LampError, ValueError):
+    """A query response the viewer cannot draw (names the JSON pointer)."""
+
+    code = "BAD_RESPONSE"
+
+
+def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    """``[..., 4]`` scalar-last -> scalar-first (viser)."""
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([q[..., 3:4], q[..., :3]], -1)
+
+
+def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], -1)
+
+
+def _num(d: Any, key: str, pointer: str) -> float:
+    if not isinstance(d, dict) or key not in d:
+        raise ResponseError(f"missing {pointer}/{key}", pointer=f"{pointer}/{key}")
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise ResponseError(f"{pointer}/{key} = {v!r} is not a finite number", pointer=f"{pointer}/{key}")
+    return float(v)
+
+
+def point_from_json(p: Any, pointer: str = "") -> np.ndarray:
+    """``{"x", "y", "z"}`` -> ``[3]``."""
+    return np.array([_num(p, k, pointer) for k in ("x", "y", "z")])
+
+
+def point_to_json(p: np.ndarray) -> dict:
+    p = np.asarray(p, dtype=np.float64)
+    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+
+
+def pose_from_json(pose: Any, pointer: str = "") -> np.ndarray:
+    """ROS-shaped pose dict -> ``[7]`` (position, quaternion xyzw normalised)."""
+    if not isinstance(pose, dict):
+        raise ResponseError(f"{pointer or '/'} is not a pose object", pointer=pointer)
+    t = point_from_json(pose.get("position"), f"{pointer}/position")
+    q = np.array([_num(pose.get("orientation"), k, f"{pointer}/orientation") for k in "xyzw"])
+    n = np.linalg.norm(q)
+    if n < 1e-9:
+        raise ResponseError(f"{pointer}/orientation is a zero quaternion", pointer=f"{pointer}/orientation")
+    return np.concatenate([t, q / n])
+
+
+def pose_to_json(pose: np.ndarray) -> dict:
+    """``[7]`` -> ``{"position": {x, y, z}, "orientation": {x, y, z, w}}``."""
+    p = np.asarray(pose, dtype=np.float64)
+    return {"position": point_to_json(p[:3]),
+            "orientation": {"x": float(p[3]), "y": float(p[4]), "z": float(p[5]), "w": float(p[6])}}
+
+
+def path_points(response: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(coarse [P, 3], fine [M, 3])`` positions of a query response (world, m).
+
+    The coarse path is ``coarse_path.waypoints`` when given, else the poses of
+    ``coarse_path.nodes``; the fine path is the positions of ``fine_path.poses``.
+    """
+    coarse = response.get("coarse_path") or {}
+    wps = coarse.get("waypoints")
+    if wps:
+        c = np.stack([point_from_json(w, f"/coarse_path/waypoints/{i}") for i, w in enumerate(wps)])
+    else:
+        nodes = coarse.get("nodes") or []
+        c = (np.stack([pose_from_json(n.get("pose"), f"/coarse_path/nodes/{i}/pose")[:3]
+                       for i, n in enumerate(nodes)]) if nodes else np.zeros((0, 3)))
+    fine = (response.get("fine_path") or {}).get("poses") or []
+    f = (np.stack([pose_from_json(p, f"/fine_path/poses/{i}")[:3] for i, p in enumerate(fine)])
+         if fine else np.zeros((0, 3)))
+    return c, f
+
+
+def response_level(request: dict, response: dict) -> str | None:
+    """Level a query's answer lies on: ``goal.level_name``, else ``start.level_name``."""
+    goal = response.get("goal") or {}
+    if isinstance(goal, dict) and goal.get("level_name"):
+        return str(goal["level_name"])
+    start = (request or {}).get("start") or {}
+    return str(start["level_name"]) if isinstance(start, dict) and start.get("level_name") else None
+
+
+def response_site(request: dict, response: dict) -> str | None:
+    s = response.get("site_id") or (request or {}).get("site_id")
+    return str(s) if s else None
