@@ -97,7 +97,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
               device: str = "cpu") -> tuple[Path, dict[str, Any]]:
     """Build a bundle from ``capture``; returns ``(bundle_dir, report)``."""
     from .bundle import save_bundle
-    from .field import FIELD_PRESETS, FieldConfig
+    from .field import field_preset
     from .train import train_field
 
     t0 = time.perf_counter()
@@ -116,8 +116,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         raise CaptureError(f"embeddings have dimension {emb.shape[1]}, capture.json says {capture.embedding_dim}",
                            file="embeddings.npy")
     dim = int(emb.shape[1])
-    base = FIELD_PRESETS[cfg.field_preset]
-    fcfg = FieldConfig(**{**asdict(base), "dim": dim})
+    fcfg = field_preset(cfg.field_preset, dim)
     train_cfg = cfg.train if device == "cpu" else TrainConfig(**{**asdict(cfg.train), "device": device})
     if progress != train_cfg.progress:
         train_cfg = TrainConfig(**{**asdict(train_cfg), "progress": progress})

@@ -1,0 +1,261 @@
+"""RFC 9457 problem details for everything a client can cause.
+
+Every error response is ``application/problem+json``::
+
+    {"type": "/problems/unknown-site", "title": "Unknown site", "status": 404,
+     "detail": "no site 'x'; known: campus", "instance": "/v1/query", "code": "UNKNOWN_SITE",
+     "errors": [{"pointer": "/site_id", "detail": "..."}], "request_id": "..."}
+
+``code`` is stable (clients branch on it); ``type`` resolves to ``/problems/<slug>`` on the
+service, which describes the code. Domain errors of ``lamp_core`` (``LampError.code``) are
+mapped to HTTP in one handler (:func:`lamp_error_handler`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import JSONResponse
+
+from lamp_core.errors import LampError
+
+log = logging.getLogger("lamp.errors")
+
+PROBLEM_JSON = "application/problem+json"
+
+
+@dataclass(frozen=True)
+class ProblemType:
+    code: str
+    status: int
+    title: str
+    description: str
+
+    @property
+    def slug(self) -> str:
+        return self.code.lower().replace("_", "-")
+
+    @property
+    def type_uri(self) -> str:
+        return f"/problems/{self.slug}"
+
+
+_TYPES = [
+    ProblemType("BAD_REQUEST", 400, "Bad request",
+                "The body is not valid JSON or does not match the schema; `errors` lists each "
+                "offending member as a JSON pointer."),
+    ProblemType("UNAUTHORIZED", 401, "Authentication required",
+                "Admin endpoints need `Authorization: Bearer <key>` (RFC 6750)."),
+    ProblemType("FORBIDDEN", 403, "Forbidden", "The Bearer key is not one of the configured admin keys."),
+    ProblemType("NOT_FOUND", 404, "Not found", "No such resource."),
+    ProblemType("UNKNOWN_SITE", 404, "Unknown site", "No site with this `site_id` is loaded."),
+    ProblemType("UNKNOWN_MAP", 404, "Unknown map", "No map is imported for this site and level."),
+    ProblemType("METHOD_NOT_ALLOWED", 405, "Method not allowed", "The resource does not support this method."),
+    ProblemType("MAP_EXISTS", 409, "Map exists",
+                "A map for this site and level is already imported; replace it with PUT."),
+    ProblemType("PAYLOAD_TOO_LARGE", 413, "Payload too large",
+                "The request body exceeds `LAMP_MAX_BODY_BYTES` (or `LAMP_MAX_UPLOAD_BYTES` for uploads)."),
+    ProblemType("UNSUPPORTED_MEDIA_TYPE", 415, "Unsupported media type",
+                "Send `application/json`, `multipart/form-data` or a `.tar.gz` / `.zip` archive."),
+    ProblemType("UNKNOWN_LEVEL", 422, "Unknown level", "The site has no level of this `level_name`."),
+    ProblemType("BAD_POSE", 422, "Bad pose",
+                "A pose is malformed, has non-finite numbers or a zero quaternion, or is not in the "
+                "`map` frame."),
+    ProblemType("BAD_GOAL", 422, "Bad goal",
+                "The goal needs exactly one of `text`, `embedding` or `image`, with finite values."),
+    ProblemType("EMPTY_TEXT", 422, "Empty goal text", "`goal.text` is empty or only whitespace."),
+    ProblemType("TEXT_TOO_LONG", 422, "Goal text too long", "`goal.text` exceeds `LAMP_MAX_TEXT_LENGTH`."),
+    ProblemType("WRONG_DIMENSION", 422, "Wrong embedding dimension",
+                "`goal.embedding` must have the dimension of the map's encoder."),
+    ProblemType("GOAL_NOT_SUPPORTED", 422, "Goal kind not supported",
+                "This map's encoder cannot embed this kind of goal (e.g. images on a text-only encoder)."),
+    ProblemType("BAD_OPTIONS", 422, "Bad options", "A query option is out of range."),
+    ProblemType("NO_VALID_ROUTE", 422, "No valid route",
+                "The graph has no traversable route from the start to the goal."),
+    ProblemType("TOO_MANY_CELLS", 422, "Heatmap too large",
+                "The heatmap would exceed `LAMP_MAX_HEATMAP_CELLS` even after coarsening."),
+    ProblemType("BAD_BUNDLE", 422, "Bad map bundle",
+                "The bundle is malformed, fails its sha256 check, or does not match the target map."),
+    ProblemType("BAD_ARCHIVE", 422, "Bad archive",
+                "The upload is not a safe tar.gz/zip archive holding one bundle (no links, no paths "
+                "outside the archive)."),
+    ProblemType("PATH_NOT_ALLOWED", 422, "Path not allowed",
+                "Server-side imports must name a directory inside `LAMP_DATA_DIR`."),
+    ProblemType("RANDOM_WEIGHTS_REFUSED", 422, "Random weights refused",
+                "The bundle was built with test-only random encoder weights; set "
+                "`LAMP_ALLOW_RANDOM_WEIGHTS=1` to accept it (never in production)."),
+    ProblemType("ENCODER_UNAVAILABLE", 503, "Encoder unavailable",
+                "The map's encoder cannot be loaded on this server (weights missing)."),
+    ProblemType("NOT_READY", 503, "Not ready", "Maps are still loading; retry after `Retry-After` seconds."),
+    ProblemType("INTERNAL", 500, "Internal error",
+                "An unexpected error; the response carries the request id to find it in the logs."),
+]
+PROBLEM_TYPES: dict[str, ProblemType] = {t.code: t for t in _TYPES}
+_BY_SLUG = {t.slug: t for t in _TYPES}
+
+# lamp_core domain codes that are not listed above map to these statuses.
+_LAMP_STATUS = {"BAD_CONFIG": 422, "BAD_CAPTURE": 422, "BAD_QUERY": 422, "LAMP_ERROR": 422,
+                "BAD_ALIGNMENT": 422}
+
+
+def problem_type(code: str) -> ProblemType | None:
+    return PROBLEM_TYPES.get(code)
+
+
+def problem_by_slug(slug: str) -> ProblemType | None:
+    return _BY_SLUG.get(slug)
+
+
+class ApiError(StarletteHTTPException):
+    """An error a client caused, rendered as problem+json with a stable ``code``.
+
+    Subclasses Starlette's HTTPException so that framework code which re-raises HTTP
+    exceptions (e.g. body parsing) passes it through unchanged.
+    """
+
+    def __init__(self, code: str, detail: str, *, status: int | None = None,
+                 errors: list[dict[str, str]] | None = None, headers: dict[str, str] | None = None,
+                 title: str | None = None):
+        pt = PROBLEM_TYPES.get(code)
+        status = status or (pt.status if pt else 400)
+        super().__init__(status_code=status, detail=detail, headers=headers)
+        self.code = code
+        self.title = title or (pt.title if pt else code.replace("_", " ").capitalize())
+        self.errors = errors or []
+
+
+def api_error_from_lamp(e: LampError) -> ApiError:
+    """Translate a ``lamp_core`` domain error (its ``code`` and ``pointer``) into an ApiError."""
+    code = getattr(e, "code", "LAMP_ERROR") or "LAMP_ERROR"
+    pt = PROBLEM_TYPES.get(code)
+    status = pt.status if pt else _LAMP_STATUS.get(code, 422)
+    pointer = getattr(e, "pointer", None)
+    errors = []
+    if pointer:
+        errors.append({"pointer": pointer if pointer.startswith("/") else "/" + pointer.replace(".", "/"),
+                       "detail": str(e)})
+    headers = {"Retry-After": "30"} if status == 503 else None
+    return ApiError(code, str(e), status=status, errors=errors, headers=headers)
+
+
+def _finite(o: Any) -> Any:
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
+def problem_body(request: Request | None, *, code: str, status: int, detail: str, title: str | None = None,
+                 errors: list[dict[str, str]] | None = None) -> dict[str, Any]:
+    pt = PROBLEM_TYPES.get(code)
+    body: dict[str, Any] = {
+        "type": pt.type_uri if pt else "about:blank",
+        "title": title or (pt.title if pt else "Error"),
+        "status": status,
+        "detail": detail,
+        "instance": request.url.path if request is not None else None,
+        "code": code,
+    }
+    if errors:
+        body["errors"] = errors
+    rid = getattr(request.state, "request_id", None) if request is not None else None
+    if rid:
+        body["request_id"] = rid
+    return _finite(body)
+
+
+def problem_response(request: Request | None, *, code: str, status: int, detail: str,
+                     title: str | None = None, errors: list[dict[str, str]] | None = None,
+                     headers: dict[str, str] | None = None) -> JSONResponse:
+    body = problem_body(request, code=code, status=status, detail=detail, title=title, errors=errors)
+    return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_JSON)
+
+
+# ---------------------------------------------------------------------- handlers
+async def api_error_handler(request: Request, exc: ApiError) -> JSONResponse:
+    return problem_response(request, code=exc.code, status=exc.status_code, detail=str(exc.detail),
+                            title=exc.title, errors=exc.errors, headers=exc.headers)
+
+
+async def lamp_error_handler(request: Request, exc: LampError) -> JSONResponse:
+    """The one place where ``lamp_core`` domain errors become HTTP responses."""
+    return await api_error_handler(request, api_error_from_lamp(exc))
+
+
+async def http_exception_handler(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    code = {400: "BAD_REQUEST", 401: "UNAUTHORIZED", 403: "FORBIDDEN", 404: "NOT_FOUND",
+            405: "METHOD_NOT_ALLOWED", 413: "PAYLOAD_TOO_LARGE", 415: "UNSUPPORTED_MEDIA_TYPE",
+            503: "NOT_READY"}.get(exc.status_code, "BAD_REQUEST" if exc.status_code < 500 else "INTERNAL")
+    detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
+    return problem_response(request, code=code, status=exc.status_code, detail=detail,
+                            headers=getattr(exc, "headers", None))
+
+
+def pointer_from_loc(loc: tuple | list) -> str:
+    """Pydantic error location -> JSON pointer (``("body", "start", "pose")`` -> ``/start/pose``)."""
+    parts = list(loc)
+    if parts and parts[0] in ("body", "query", "path", "header", "cookie"):
+        kind = parts.pop(0)
+        if kind != "body":
+            parts = [kind] + parts  # e.g. /query/top_k for query parameters
+    out = []
+    for p in parts:
+        s = str(p).replace("~", "~0").replace("/", "~1")
+        out.append(s)
+    return "/" + "/".join(out) if out else ""
+
+
+def validation_errors(exc_errors: list[dict[str, Any]]) -> list[dict[str, str]]:
+    out = []
+    for err in exc_errors:
+        loc = err.get("loc", ())
+        # Union/tagged members add the model name to the location: drop class-like parts.
+        loc = [p for p in loc if not (isinstance(p, str) and p[:1].isupper() and p not in ("L1",))]
+        out.append({"pointer": pointer_from_loc(loc), "detail": err.get("msg", "invalid")})
+    return out
+
+
+async def validation_error_handler(request: Request, exc: RequestValidationError) -> JSONResponse:
+    raw = list(exc.errors())
+    if any(e.get("type") == "json_invalid" for e in raw):
+        err = next(e for e in raw if e.get("type") == "json_invalid")
+        ctx = err.get("ctx") or {}
+        return problem_response(request, code="BAD_REQUEST", status=400,
+                                detail=f"malformed JSON body: {ctx.get('error', err.get('msg'))}",
+                                errors=[{"pointer": "", "detail": "not valid JSON"}])
+    errors = validation_errors(raw)
+    if errors and all(e["pointer"].startswith("/start") for e in errors):
+        # A start pose of the wrong shape is a BAD_POSE, whatever pydantic calls it.
+        return problem_response(request, code="BAD_POSE", status=422,
+                                detail="malformed start pose: " + "; ".join(
+                                    f"{e['pointer']}: {e['detail']}" for e in errors), errors=errors)
+    detail = "; ".join(f"{e['pointer'] or '/'}: {e['detail']}" for e in errors[:5])
+    if len(errors) > 5:
+        detail += f"; and {len(errors) - 5} more"
+    return problem_response(request, code="BAD_REQUEST", status=400, detail=f"invalid request: {detail}",
+                            errors=errors)
+
+
+async def unhandled_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    rid = getattr(request.state, "request_id", None)
+    log.error("unhandled error on %s %s (request %s)", request.method, request.url.path, rid, exc_info=exc)
+    return problem_response(request, code="INTERNAL", status=500,
+                            detail=f"unexpected server error; quote request id {rid} when reporting it")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(ApiError, api_error_handler)
+    app.add_exception_handler(LampError, lamp_error_handler)
+    app.add_exception_handler(RequestValidationError, validation_error_handler)
+    app.add_exception_handler(StarletteHTTPException, http_exception_handler)
+    app.add_exception_handler(Exception, unhandled_error_handler)
