@@ -219,8 +219,6 @@ def validation_errors(exc_errors: list[dict[str, Any]]) -> list[dict[str, str]]:
     out = []
     for err in exc_errors:
         loc = err.get("loc", ())
-        # Union/tagged members add the model name to the location: drop class-like parts.
-        loc = [p for p in loc if not (isinstance(p, str) and p[:1].isupper() and p not in ("L1",))]
         out.append({"pointer": pointer_from_loc(loc), "detail": err.get("msg", "invalid")})
     return out
 

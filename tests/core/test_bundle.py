@@ -1,0 +1,73 @@
+import json
+
+import numpy as np
+import pytest
+
+from lamp_core.bundle import load_bundle, save_bundle, verify_bundle
+from lamp_core.errors import BundleError
+
+META = {"site": "toy", "level": "L1", "elevation": 0.0, "encoder": "test:enc", "embedding_dim": 32}
+
+
+def test_roundtrip_same_answers(tmp_path, toy_field, toy_graph):
+    explicit = np.eye(32, dtype=np.float32)[np.arange(toy_graph.num_nodes) % 32]
+    out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph, explicit=explicit)
+    m = load_bundle(out)
+    assert (m.site, m.level, m.dim, m.encoder_id) == ("toy", "L1", 32, "test:enc")
+    np.testing.assert_allclose(m.graph.poses, toy_graph.poses)
+    mu0, k0 = toy_field.predict(toy_graph.poses)
+    mu1, k1 = m.node_embeddings()
+    np.testing.assert_allclose(mu1, mu0, atol=1e-6)
+    np.testing.assert_allclose(k1, k0, rtol=1e-5)
+    np.testing.assert_array_equal(m.explicit, explicit)
+    meta = json.loads((out / "bundle.json").read_text())
+    assert meta["format"] == "lamp-bundle/1" and set(meta["files"]) == {"field.safetensors", "graph.npz",
+                                                                          "explicit.npy"}
+
+
+def test_node_cache_matches_fresh_field_evaluation(tmp_path, toy_field, toy_graph):
+    m = load_bundle(save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph))
+    z = np.random.default_rng(0).normal(size=32).astype(np.float32)
+    z /= np.linalg.norm(z)
+    fresh, _ = m.field.predict(m.graph.poses)
+    np.testing.assert_allclose(m.node_similarities(z), fresh @ z, atol=1e-5)
+
+
+def test_hash_mismatch_refused(tmp_path, toy_field, toy_graph):
+    out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph)
+    data = bytearray((out / "graph.npz").read_bytes())
+    data[-10] ^= 0xFF
+    (out / "graph.npz").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="sha256 mismatch for 'graph.npz'"):
+        load_bundle(out)
+
+
+def test_missing_and_foreign_files(tmp_path, toy_field, toy_graph):
+    out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph)
+    (out / "field.safetensors").unlink()
+    with pytest.raises(BundleError, match="missing file 'field.safetensors'"):
+        verify_bundle(out)
+    with pytest.raises(BundleError, match="not a map bundle"):
+        load_bundle(tmp_path)
+    with pytest.raises(BundleError, match="lacks 'encoder'"):
+        save_bundle(tmp_path / "c", meta={"site": "x", "level": "L1", "embedding_dim": 32},
+                    field=toy_field, graph=toy_graph)
+
+
+def test_save_is_atomic_replace(tmp_path, toy_field, toy_graph):
+    out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph)
+    first = json.loads((out / "bundle.json").read_text())["map_id"]
+    out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph)
+    second = json.loads((out / "bundle.json").read_text())["map_id"]
+    assert first != second
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]  # no temp dirs left behind
+
+
+def test_heatmap_shape_and_values(tmp_path, toy_field, toy_graph):
+    m = load_bundle(save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph))
+    z = np.ones(32, np.float32)
+    h = m.similarity_grid(z, resolution=1.0)
+    assert h.sims.shape == (len(h.ys), len(h.xs))
+    assert np.all(np.abs(h.sims) <= 1 + 1e-5)
+    small = m.similarity_grid(z, resolution=0.1, max_cells=100)
+    assert small.sims.size <= 100 and small.resolution > 0.1

@@ -1,0 +1,121 @@
+import networkx as nx
+import numpy as np
+import pytest
+import torch
+
+from lamp_core.errors import QueryError
+from lamp_core.geometry import camera_quat_from_yaw
+from lamp_core.graph import TopoGraph
+from lamp_core.planner import Planner, PlannerConfig
+
+
+def make_planner(field, graph, **cfg):
+    mu, kappa = field.predict(graph.poses)
+    return Planner(field, graph, mu, kappa, PlannerConfig(**cfg))
+
+
+def start_pose(x, y):
+    return np.concatenate([[x, y, 1.2], camera_quat_from_yaw(0.0)])
+
+
+def test_coarse_best_node_matches_brute_force(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        z = rng.normal(size=32).astype(np.float32)
+        z /= np.linalg.norm(z)
+        best, best_s = -1, -np.inf
+        for i in range(toy_graph.num_nodes):  # one field evaluation per node, no batching, no cache
+            with torch.no_grad():
+                mu, _ = toy_field(torch.as_tensor(toy_graph.poses[i:i + 1], dtype=torch.float32))
+            s = float(mu[0].numpy() @ z)
+            if s > best_s:
+                best, best_s = i, s
+        res = p.query(z, start_pose(0, 0))
+        assert res.goal_node == best
+        assert res.node_scores[best] == pytest.approx(best_s, abs=1e-5)
+
+
+def test_astar_route_is_shortest(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph)
+    G = toy_graph.to_networkx()
+    for s, g in [(0, 35), (5, 30), (7, 7), (12, 23)]:
+        route = p.route(s, g)
+        assert route[0] == s and route[-1] == g
+        length = sum(G.edges[a, b]["length"] for a, b in zip(route[:-1], route[1:]))
+        assert length == pytest.approx(nx.dijkstra_path_length(G, s, g, weight="length"))
+
+
+def test_query_paths_follow_edges_and_fine_improves(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph)
+    z = np.random.default_rng(3).normal(size=32).astype(np.float32)
+    res = p.query(z, start_pose(0.3, 0.1))
+    assert res.start_node == 0
+    # Waypoints: the start, then the traversed polylines of the route's edges.
+    np.testing.assert_allclose(res.coarse_waypoints[0], [0.3, 0.1, 1.2])
+    np.testing.assert_allclose(res.coarse_waypoints[-1], toy_graph.poses[res.goal_node, :3])
+    assert res.coarse_length_m >= np.linalg.norm(toy_graph.poses[res.goal_node, :2] - [0.3, 0.1]) - 1e-9
+    # The fine stage never ends worse than the best node itself and stays near visited positions.
+    assert res.goal_score >= res.node_scores[res.goal_node] - 1e-5
+    d = np.min(np.linalg.norm(p.visited - res.goal_pose[:3], axis=1))
+    assert d <= PlannerConfig().max_offset_from_visited_m + 1e-6
+    np.testing.assert_allclose(res.fine_poses[-1], res.goal_pose)
+    np.testing.assert_allclose(res.fine_poses[0, :3], toy_graph.poses[res.goal_node, :3])
+    assert np.linalg.norm(res.goal_pose[3:]) == pytest.approx(1.0)
+    # Candidates are distinct places, best first.
+    assert res.candidates[0].node == res.goal_node
+    scores = [c.score for c in res.candidates]
+    assert scores == sorted(scores, reverse=True)
+
+
+def test_query_is_deterministic_and_no_fine(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph)
+    z = np.ones(32, np.float32)
+    a = p.query(z, start_pose(1, 1))
+    b = p.query(z, start_pose(1, 1))
+    np.testing.assert_allclose(a.goal_pose, b.goal_pose)
+    c = p.query(z, start_pose(1, 1), PlannerConfig(fine=False))
+    np.testing.assert_allclose(c.goal_pose, toy_graph.poses[c.goal_node])
+
+
+def test_refine_does_not_touch_field_parameters(toy_field, toy_graph):
+    before = [q.detach().clone() for q in toy_field.parameters()]
+    p = make_planner(toy_field, toy_graph)
+    p.query(np.ones(32, np.float32), start_pose(0, 0))
+    for a, b in zip(before, toy_field.parameters()):
+        assert torch.equal(a, b)
+        assert b.grad is None
+
+
+def test_bad_goal_and_pose(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph)
+    with pytest.raises(QueryError) as e:
+        p.query(np.ones(31, np.float32), start_pose(0, 0))
+    assert e.value.code == "WRONG_DIMENSION"
+    with pytest.raises(QueryError) as e:
+        p.query(np.zeros(32, np.float32), start_pose(0, 0))
+    assert e.value.code == "BAD_GOAL"
+    with pytest.raises(QueryError) as e:
+        p.query(np.ones(32, np.float32), np.array([np.nan] * 7))
+    assert e.value.code == "BAD_POSE"
+
+
+def test_no_route_between_components(toy_field):
+    pos = np.array([[0, 0, 1.2], [1, 0, 1.2], [10, 0, 1.2], [11, 0, 1.2]], float)
+    poses = np.concatenate([pos, camera_quat_from_yaw(np.zeros(4))], 1)
+    polys = [pos[[0, 1]], pos[[2, 3]]]
+    g = TopoGraph(poses=poses, source_index=np.arange(4), edges=np.array([[0, 1], [2, 3]]),
+                  lengths=np.array([1.0, 1.0]), polylines=polys)
+    p = make_planner(toy_field, g)
+    with pytest.raises(QueryError) as e:
+        p.route(0, 3)
+    assert e.value.code == "NO_VALID_ROUTE"
+
+
+def test_planner_config_validation():
+    with pytest.raises(ValueError, match="n_candidates"):
+        PlannerConfig(n_candidates=0)
+    with pytest.raises(ValueError, match="lambda_dist"):
+        PlannerConfig(lambda_dist=-1.0)
+    with pytest.raises(QueryError, match="unknown planner option"):
+        PlannerConfig().replace(bogus=1)
