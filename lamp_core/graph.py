@@ -154,7 +154,7 @@ class TopoGraph:
         if np.any(np.abs(qn - 1.0) > QUAT_NORM_TOL):
             bad = int(np.flatnonzero(np.abs(qn - 1.0) > QUAT_NORM_TOL)[0])
             raise GraphError(f"node {bad} quaternion has norm {qn[bad]:.6g}, expected 1")
-        self.poses[:, 3:] = canonicalize_quat(self.poses[:, 3:])
+        self.poses[:, 3:] = _canonical_stable(self.poses[:, 3:], qn)
 
         self.source_index = _int_array(self.source_index, "source_index")
         if self.source_index.shape != (n,):
@@ -396,6 +396,17 @@ class TopoGraph:
                        scores=scores, step=data.get("step"))
         except GraphError as e:
             raise BundleError(f"{path}: {e}") from e
+
+
+def _canonical_stable(q: np.ndarray, norm: np.ndarray) -> np.ndarray:
+    """Canonical quaternions ``[N, 4]`` that leave already-canonical unit rows bit-identical
+    (renormalise only rows off unit norm, flip signs exactly), so validation is idempotent."""
+    q = q.copy()
+    off = np.abs(norm - 1.0) > 1e-12
+    q[off] /= norm[off, None]
+    flip = np.sum(canonicalize_quat(q) * q, axis=1) < 0
+    q[flip] = -q[flip]
+    return q
 
 
 def _int_array(a: Any, name: str) -> np.ndarray:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from dataclasses import field as dc_field
 from typing import Any
 
 import numpy as np
@@ -144,10 +145,14 @@ class TrainReport:
     stop_reason: str
     """"patience", "max_seconds" or "epochs"."""
     prior_scaling: str
+    val_nll_curve: list[float] = dc_field(default_factory=list)
+    """Held-out NLL after each epoch (empty without a held-out split)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able copy (plain floats and ints)."""
-        return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in asdict(self).items()}
+        out = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in asdict(self).items()}
+        out["val_nll_curve"] = [float(x) for x in self.val_nll_curve]
+        return out
 
 
 def _check_inputs(poses: np.ndarray, embeddings: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -179,16 +184,15 @@ def _check_inputs(poses: np.ndarray, embeddings: np.ndarray, dim: int) -> tuple[
     return poses, embeddings / en[:, None]
 
 
-def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: TrainConfig
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(loss ÷ d scalar, per-sample NLL [B] detached)``."""
+def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """Scalar loss ``mean(NLL − log prior) / d`` of one batch (see the module docstring)."""
     mu, log_kappa = field(poses)  # [B, d], [B]
     nll = vmf.nll(mu, torch.exp(log_kappa), z, normalize=False)  # [B]
     obj = nll
     if cfg.prior_scaling != "none":
         obj = obj - vmf.gamma_log_prior(log_kappa, field.cfg.dim, cfg.prior_alpha, cfg.prior_beta,
                                         cfg.prior_scaling)
-    return obj.mean() / field.cfg.dim, nll.detach()
+    return obj.mean() / field.cfg.dim
 
 
 @torch.no_grad()
@@ -267,6 +271,7 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
 
     best_val, best_epoch, best_state = math.inf, 0, None
     since_best, epochs_run, stop_reason = 0, 0, "epochs"
+    curve: list[float] = []
     deadline = None if train_cfg.max_seconds is None else t0 + train_cfg.max_seconds
     for epoch in range(1, train_cfg.epochs + 1):
         field.train()
@@ -275,7 +280,7 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
         timed_out = False
         for s in range(steps_per_epoch):
             idx = order[s * train_cfg.batch_size:(s + 1) * train_cfg.batch_size]
-            loss, _ = _objective(field, P_tr[idx], Z_tr[idx], train_cfg)
+            loss = _objective(field, P_tr[idx], Z_tr[idx], train_cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if train_cfg.grad_clip is not None:
@@ -291,6 +296,7 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
             val_nll, val_cos, _ = _evaluate(field, P_val, Z_val)
             if not math.isfinite(val_nll):
                 raise FloatingPointError(f"held-out NLL became {val_nll} at epoch {epoch}; lower TrainConfig.lr")
+            curve.append(val_nll)
             if val_nll < best_val:
                 best_val, best_epoch, since_best = val_nll, epoch, 0
                 best_state = {k: v.detach().clone() for k, v in field.state_dict().items()}
@@ -322,5 +328,5 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
     report = TrainReport(epochs_run=epochs_run, seconds=time.perf_counter() - t0, n_train=n_tr, n_val=n_val,
                          train_nll=train_nll, val_nll=val_nll, val_mean_cos=val_cos, val_median_kappa=val_kappa,
                          best_epoch=best_epoch, stopped_early=stop_reason == "patience", stop_reason=stop_reason,
-                         prior_scaling=train_cfg.prior_scaling)
+                         prior_scaling=train_cfg.prior_scaling, val_nll_curve=curve)
     return field, report

@@ -70,31 +70,49 @@ def pose_to_json(pose: np.ndarray) -> dict:
             "orientation": {"x": float(p[3]), "y": float(p[4]), "z": float(p[5]), "w": float(p[6])}}
 
 
+def pose_of(item: Any, pointer: str = "") -> np.ndarray:
+    """``[7]`` of a pose given bare (``{position, orientation}``) or on a level
+    (``{level_name, pose: {position, orientation}, yaw}``, the service's ``PoseOnLevel``)."""
+    if isinstance(item, dict) and isinstance(item.get("pose"), dict):
+        return pose_from_json(item["pose"], f"{pointer}/pose")
+    return pose_from_json(item, pointer)
+
+
+def position_of(item: Any, pointer: str = "") -> np.ndarray:
+    """``[3]`` of a point ``{x, y, z}``, a pose, or a pose on a level."""
+    if isinstance(item, dict) and isinstance(item.get("pose"), dict):
+        return point_from_json(item["pose"].get("position"), f"{pointer}/pose/position")
+    if isinstance(item, dict) and "position" in item:
+        return point_from_json(item["position"], f"{pointer}/position")
+    return point_from_json(item, pointer)
+
+
 def path_points(response: dict) -> tuple[np.ndarray, np.ndarray]:
     """``(coarse [P, 3], fine [M, 3])`` positions of a query response (world, m).
 
-    The coarse path is ``coarse_path.waypoints`` when given, else the poses of
-    ``coarse_path.nodes``; the fine path is the positions of ``fine_path.poses``.
+    The coarse path is ``coarse_path.waypoints`` (points or poses) when given, else the
+    poses of ``coarse_path.nodes``; the fine path is the positions of ``fine_path.poses``.
     """
     coarse = response.get("coarse_path") or {}
-    wps = coarse.get("waypoints")
-    if wps:
-        c = np.stack([point_from_json(w, f"/coarse_path/waypoints/{i}") for i, w in enumerate(wps)])
-    else:
-        nodes = coarse.get("nodes") or []
-        c = (np.stack([pose_from_json(n.get("pose"), f"/coarse_path/nodes/{i}/pose")[:3]
-                       for i, n in enumerate(nodes)]) if nodes else np.zeros((0, 3)))
+    items, key = coarse.get("waypoints"), "waypoints"
+    if not items:
+        items, key = coarse.get("nodes") or [], "nodes"
+    c = (np.stack([position_of(w, f"/coarse_path/{key}/{i}") for i, w in enumerate(items)])
+         if items else np.zeros((0, 3)))
     fine = (response.get("fine_path") or {}).get("poses") or []
-    f = (np.stack([pose_from_json(p, f"/fine_path/poses/{i}")[:3] for i, p in enumerate(fine)])
+    f = (np.stack([position_of(p, f"/fine_path/poses/{i}") for i, p in enumerate(fine)])
          if fine else np.zeros((0, 3)))
     return c, f
 
 
 def response_level(request: dict, response: dict) -> str | None:
-    """Level a query's answer lies on: ``goal.level_name``, else ``start.level_name``."""
+    """Level a query's answer lies on: ``goal.level_name``, else the response's or the
+    request's ``level_name``."""
     goal = response.get("goal") or {}
     if isinstance(goal, dict) and goal.get("level_name"):
         return str(goal["level_name"])
+    if response.get("level_name"):
+        return str(response["level_name"])
     start = (request or {}).get("start") or {}
     return str(start["level_name"]) if isinstance(start, dict) and start.get("level_name") else None
 

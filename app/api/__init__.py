@@ -1,0 +1,1 @@
+"""HTTP layer: routers (one module per resource under ``routes/``) and dependencies."""

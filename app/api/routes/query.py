@@ -1,0 +1,94 @@
+"""``POST /v1/query`` (and the unversioned alias ``POST /query``)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Callable
+
+from fastapi import APIRouter, Body, Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.routing import APIRoute
+
+from ...schemas import QueryRequest, QueryResponse
+from ..deps import ServicesDep
+from .common import PROBLEM_RESPONSES
+
+EXAMPLE_TEXT = {
+    "site_id": "sim-small",
+    "goal": {"text": "a red fire hydrant"},
+    "start": {"level_name": "L1", "position": {"x": 0.0, "y": 0.0, "z": 1.2}, "yaw": 0.0},
+    "options": {"top_k": 3},
+}
+"""Placeholder example; replaced at run time by one that works on the served demo site."""
+
+
+def query_examples(example: dict[str, Any] | None) -> dict[str, Any]:
+    ex = example or EXAMPLE_TEXT
+    pose_start = dict(ex["start"])
+    pos = pose_start.pop("position", {"x": 0.0, "y": 0.0, "z": 0.0})
+    yaw = float(pose_start.pop("yaw", 0.0))
+    import math
+
+    pose_start["pose"] = {"position": pos, "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2),
+                                                           "w": math.cos(yaw / 2)}}
+    return {
+        "text_goal": {"summary": "Text goal, start as position + yaw", "value": ex},
+        "text_goal_pose": {"summary": "Text goal, start as a ROS Pose (base_link orientation)",
+                           "value": {**ex, "start": pose_start, "options": {"top_k": 5, "fine": True}}},
+        "coarse_only": {"summary": "Coarse stage only (no pose refinement)",
+                        "value": {**ex, "options": {"top_k": 3, "fine": False}}},
+    }
+
+
+class QueryRoute(APIRoute):
+    """Counts requests rejected by schema validation as query outcomes too."""
+
+    def get_route_handler(self) -> Callable:
+        handler = super().get_route_handler()
+
+        async def counted(request: Request) -> Response:
+            try:
+                return await handler(request)
+            except RequestValidationError:
+                services = getattr(request.app.state, "services", None)
+                if services is not None:
+                    services.metrics.outcome("BAD_REQUEST")
+                raise
+
+        return counted
+
+
+router = APIRouter(tags=["query"], route_class=QueryRoute)
+
+_DESCRIPTION = """
+Find the pose that best matches a natural-language goal and plan a route to it.
+
+**Coarse stage**: the language field is evaluated at every graph node (cached); the best
+node is the coarse goal and A* plans the route from the node nearest the start.
+**Fine stage**: candidate poses around that node are scored and refined by Adam
+(`options.lambda_dist` weighs the distance penalty).
+
+Poses are in the site's `map` frame (REP 103/105). `goal.pose` and candidate/node poses
+are camera poses (OpenCV optical axes); `goal.base_pose` and `coarse_path.waypoints`
+carry REP 103 base_link headings for Nav2. Every pose has `level_name` and `yaw`.
+
+The embedded demo site is **simulated**: its sensor is a simulated semantic camera, not
+real images.
+"""
+
+
+def _answer(request_model: QueryRequest, services) -> QueryResponse:
+    return services.engine.query(request_model, publish=True)
+
+
+@router.post("/v1/query", response_model=QueryResponse, summary="Answer a language goal",
+             description=_DESCRIPTION, responses=PROBLEM_RESPONSES, operation_id="query")
+def post_query(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
+               services: ServicesDep) -> QueryResponse:
+    return _answer(body, services)
+
+
+@router.post("/query", response_model=QueryResponse, summary="Alias of POST /v1/query",
+             responses=PROBLEM_RESPONSES, operation_id="query_alias", include_in_schema=True)
+def post_query_alias(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
+                     services: ServicesDep) -> QueryResponse:
+    return _answer(body, services)

@@ -1,0 +1,121 @@
+"""The in-memory map registry: one loaded :class:`lamp_core.lampmap.LampMap` per (site, level).
+
+Bundles are loaded (and their node embeddings computed) *outside* the lock; installing a
+new version swaps one dict entry under the lock. A query takes a reference to the
+:class:`LoadedMap` it looked up and finishes on that object even if a replacement is
+installed meanwhile, so replacements never disturb queries in flight.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from lamp_core.errors import LampError
+
+log = logging.getLogger("lamp.registry")
+
+
+class UnknownSite(LampError):
+    code = "UNKNOWN_SITE"
+
+
+class UnknownLevel(LampError):
+    code = "UNKNOWN_LEVEL"
+
+
+@dataclass(frozen=True)
+class LoadedMap:
+    """An immutable registry entry: the map and the database facts about it."""
+
+    site_id: str
+    level_name: str
+    version: int
+    sha256: str
+    bundle_path: Path
+    map: Any
+    """The :class:`lamp_core.lampmap.LampMap`."""
+    loaded_at: float = field(default_factory=time.time)
+
+
+def load_map(path: Path, device: str = "cpu"):
+    """Load a bundle and precompute its node embeddings (so the first query is fast)."""
+    from lamp_core.bundle import load_bundle
+
+    lamp_map = load_bundle(path, device=device)
+    lamp_map.node_embeddings()
+    return lamp_map
+
+
+class MapRegistry:
+    """Thread-safe ``(site_id, level_name) -> LoadedMap``."""
+
+    def __init__(self) -> None:
+        self._maps: dict[tuple[str, str], LoadedMap] = {}
+        self._lock = threading.Lock()
+        self._listeners: list[Callable[[str, str, LoadedMap | None], None]] = []
+
+    # ------------------------------------------------------------------ writes
+    def install(self, entry: LoadedMap) -> LoadedMap | None:
+        """Make ``entry`` the served map of its level; returns the entry it replaced."""
+        key = (entry.site_id, entry.level_name)
+        with self._lock:
+            old = self._maps.get(key)
+            self._maps[key] = entry
+        log.info("serving %s/%s version %d", entry.site_id, entry.level_name, entry.version)
+        self._notify(entry.site_id, entry.level_name, entry)
+        return old
+
+    def remove(self, site_id: str, level_name: str) -> LoadedMap | None:
+        with self._lock:
+            old = self._maps.pop((site_id, level_name), None)
+        if old is not None:
+            log.info("unloaded %s/%s", site_id, level_name)
+            self._notify(site_id, level_name, None)
+        return old
+
+    def on_change(self, callback: Callable[[str, str, LoadedMap | None], None]) -> Callable[[], None]:
+        """Call ``callback(site_id, level_name, entry_or_None)`` after every install/remove."""
+        self._listeners.append(callback)
+        return lambda: self._listeners.remove(callback) if callback in self._listeners else None
+
+    def _notify(self, site_id: str, level_name: str, entry: LoadedMap | None) -> None:
+        for cb in list(self._listeners):
+            try:
+                cb(site_id, level_name, entry)
+            except Exception:  # noqa: BLE001 - a listener must not break a swap
+                log.exception("registry listener failed")
+
+    # ------------------------------------------------------------------ reads
+    def get(self, site_id: str, level_name: str) -> LoadedMap:
+        with self._lock:
+            entry = self._maps.get((site_id, level_name))
+            if entry is not None:
+                return entry
+            levels = sorted(lv for (s, lv) in self._maps if s == site_id)
+            sites = sorted({s for (s, _) in self._maps})
+        if not levels:
+            raise UnknownSite(f"no site {site_id!r} is loaded; known sites: {', '.join(sites) or 'none'}",
+                              pointer="/site_id")
+        raise UnknownLevel(f"site {site_id!r} has no level {level_name!r}; levels: {', '.join(levels)}",
+                           pointer="/start/level_name")
+
+    def levels(self, site_id: str) -> dict[str, LoadedMap]:
+        with self._lock:
+            return {lv: e for (s, lv), e in self._maps.items() if s == site_id}
+
+    def has_site(self, site_id: str) -> bool:
+        with self._lock:
+            return any(s == site_id for (s, _) in self._maps)
+
+    def entries(self) -> list[LoadedMap]:
+        with self._lock:
+            return sorted(self._maps.values(), key=lambda e: (e.site_id, e.map.elevation, e.level_name))
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._maps)

@@ -1,0 +1,170 @@
+"""The service's long-lived objects, created once per app and reached by routes through
+``request.app.state.services``; plus the start-up sequence (load maps, build the demo,
+start the viewer) that runs in a background thread after the server has bound."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from .engine import LiveFeed, QueryEngine
+from .metrics import Metrics
+from .registry import MapRegistry
+from .settings import Settings
+from .store import MapStore
+from .viewer_backend import ServiceViewerBackend
+
+log = logging.getLogger("lamp.service")
+
+
+class Readiness:
+    """Start-up state: ``starting`` -> ``loading`` -> (``building_demo``) -> ``ready`` | ``failed``."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.state = "starting"
+        self.detail = "the service is starting"
+        self.since = time.time()
+        self.event = threading.Event()
+
+    def set(self, state: str, detail: str) -> None:
+        with self._lock:
+            self.state, self.detail, self.since = state, detail, time.time()
+        if state in ("ready", "failed"):
+            self.event.set()
+        log.info("readiness: %s (%s)", state, detail)
+
+    @property
+    def ready(self) -> bool:
+        return self.state == "ready"
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.event.wait(timeout)
+        return self.ready
+
+
+@dataclass
+class Services:
+    settings: Settings
+    db: Engine
+    sessions: sessionmaker[Session]
+    metrics: Metrics
+    registry: MapRegistry
+    store: MapStore
+    engine: QueryEngine
+    backend: ServiceViewerBackend
+    readiness: Readiness = field(default_factory=Readiness)
+    demo_example: dict[str, Any] | None = None
+    """A query that works on the served demo site (fills the /docs examples)."""
+    viewer: Any = None
+    viewer_error: str | None = None
+    load_failures: list[str] = field(default_factory=list)
+    _thread: threading.Thread | None = None
+
+    @classmethod
+    def create(cls, settings: Settings, db: Engine, sessions: sessionmaker[Session]) -> "Services":
+        metrics = Metrics()
+        registry = MapRegistry()
+        readiness = Readiness()
+        store = MapStore(settings, sessions, registry, metrics)
+        engine = QueryEngine(settings, registry, metrics, LiveFeed(), is_ready=lambda: readiness.ready)
+        return cls(settings=settings, db=db, sessions=sessions, metrics=metrics, registry=registry, store=store,
+                   engine=engine, backend=ServiceViewerBackend(registry, engine), readiness=readiness)
+
+    # ------------------------------------------------------------------ start-up
+    def start_background(self) -> None:
+        self._thread = threading.Thread(target=self._warm_up, name="lamp-startup", daemon=True)
+        self._thread.start()
+
+    def _warm_up(self) -> None:
+        rd = self.readiness
+        try:
+            rd.set("loading", "loading maps from the database")
+            ok, failed = self.store.load_all()
+            self.load_failures = failed
+            preset = self.settings.demo_preset
+            if ok == 0 and not failed and preset != "none" and not self.store.has_any_level():
+                rd.set("building_demo", f"building the simulated '{preset}' demo site (simulated sensor); "
+                                        f"this can take minutes on first start")
+                self._import_demo(preset)
+            elif preset != "none":
+                self._remember_demo_example(preset)
+            rd.set("ready", f"{len(self.registry)} map(s) loaded" +
+                   (f"; {len(failed)} failed to load" if failed else ""))
+            self.metrics.ready.set(1)
+        except Exception as e:  # noqa: BLE001 - reported through /readyz
+            log.exception("start-up failed")
+            rd.set("failed", f"start-up failed: {type(e).__name__}: {e}")
+            return
+        self._start_viewer()
+
+    def _import_demo(self, preset: str) -> None:
+        from .demo import build_demo
+
+        demo = build_demo(self.settings.resolved_data_dir, preset, self.settings.demo_seed,
+                          device=self.settings.device)
+        for b in demo.bundles:
+            self.store.import_bundle(b, mode="replace", site_id=_meta(b)["site"], level_name=_meta(b)["level"])
+        self.demo_example = demo.example or None
+
+    def _remember_demo_example(self, preset: str) -> None:
+        from .demo import demo_cache_dir, load_cached
+
+        demo = load_cached(demo_cache_dir(self.settings.resolved_data_dir, preset, self.settings.demo_seed))
+        if demo is not None and demo.example and self.registry.has_site(demo.site_id):
+            self.demo_example = demo.example
+
+    def _start_viewer(self) -> None:
+        if not self.settings.viewer:
+            return
+        try:
+            from web.viewer import start_viewer  # the viewer is optional (web/ may be absent)
+        except Exception as e:  # noqa: BLE001
+            self.viewer_error = f"viewer unavailable: {type(e).__name__}: {e}"
+            log.warning("%s; serving the API only", self.viewer_error)
+            return
+        try:
+            self.viewer = start_viewer(self.backend, self.settings.host, self.settings.viewer_port)
+        except Exception as e:  # noqa: BLE001
+            self.viewer_error = f"viewer failed to start: {type(e).__name__}: {e}"
+            log.warning("%s; serving the API only", self.viewer_error)
+            return
+        log.info("viewer at %s", getattr(self.viewer, "url", f"port {self.settings.viewer_port}"))
+        refresh = getattr(self.viewer, "refresh_sites", None)
+        if callable(refresh):
+            self.registry.on_change(lambda *_: _safe(refresh))
+
+    def viewer_url(self, request_host: str | None = None) -> str | None:
+        if self.viewer is None:
+            return None
+        port = getattr(self.viewer, "port", self.settings.viewer_port)
+        host = request_host or "127.0.0.1"
+        return f"http://{host}:{port}/"
+
+    def shutdown(self) -> None:
+        if self.viewer is not None:
+            try:
+                self.viewer.stop()
+            except Exception:  # noqa: BLE001
+                log.exception("viewer did not stop cleanly")
+        self.engine.feed.stop()
+        self.db.dispose()
+
+
+def _meta(bundle) -> dict:
+    from lamp_core.bundle import read_meta
+
+    return read_meta(bundle)
+
+
+def _safe(fn) -> None:
+    try:
+        fn()
+    except Exception:  # noqa: BLE001
+        log.exception("viewer refresh failed")

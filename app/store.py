@@ -1,0 +1,412 @@
+"""Map store: importing, replacing and deleting level maps (files + database + registry).
+
+Imported bundles are copied into managed storage ``<data_dir>/maps/<site>/<level>/v<version>``
+(only the files named in ``bundle.json``, never links), verified there (sha256 of every
+file), loaded, written to the database (level row, nodes, edges) and then swapped into the
+registry. The previous version's directory is kept until the next replacement, so a query
+in flight never loses its files.
+
+Uploads (tar / tar.gz / zip) are extracted by hand: only regular files and directories,
+no absolute paths, no ``..``, no links, bounded count and size.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import re
+import shutil
+import stat
+import tarfile
+import tempfile
+import threading
+import zipfile
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path, PurePosixPath
+from typing import BinaryIO
+
+import numpy as np
+from sqlalchemy import delete, func, insert, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from lamp_core.errors import BundleError
+
+from .db import session_scope
+from .errors import ApiError
+from .models import Edge, Level, Node, Site
+from .registry import LoadedMap, MapRegistry, load_map
+from .settings import Settings
+
+log = logging.getLogger("lamp.store")
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+"""Site ids and level names (they become directory names)."""
+MAX_ARCHIVE_MEMBERS = 1000
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    level: Level
+    created: bool
+    """True when the (site, level) was new; False when an existing map was replaced."""
+
+
+def _now() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def check_name(value: str, what: str) -> str:
+    if not isinstance(value, str) or not NAME_RE.match(value):
+        raise ApiError("BAD_BUNDLE", f"{what} {value!r} is not allowed: use 1-128 characters "
+                                     f"A-Z a-z 0-9 . _ - starting with a letter or digit")
+    return value
+
+
+class MapStore:
+    def __init__(self, settings: Settings, sessions: sessionmaker[Session], registry: MapRegistry,
+                 metrics=None) -> None:
+        self.settings = settings
+        self.sessions = sessions
+        self.registry = registry
+        self.metrics = metrics
+        self._write_lock = threading.Lock()
+        self.data_dir = settings.resolved_data_dir
+        self.maps_dir = settings.maps_dir
+        self.tmp_dir = self.data_dir / "tmp"
+
+    # ------------------------------------------------------------------ start-up
+    def has_any_level(self) -> bool:
+        with self.sessions() as s:
+            return (s.scalar(select(func.count()).select_from(Level)) or 0) > 0
+
+    def load_all(self) -> tuple[int, list[str]]:
+        """Load every level of the database into the registry; returns (loaded, failures)."""
+        with self.sessions() as s:
+            rows = s.execute(select(Site.site_id, Level.level_name, Level.version, Level.sha256,
+                                    Level.bundle_path).join(Level.site)).all()
+        ok, failed = 0, []
+        for site_id, level_name, version, sha, path in rows:
+            try:
+                lamp_map = load_map(Path(path), self.settings.device)
+            except Exception as e:  # noqa: BLE001 - one broken bundle must not stop the others
+                log.error("cannot load %s/%s v%d from %s: %s", site_id, level_name, version, path, e)
+                failed.append(f"{site_id}/{level_name}: {e}")
+                continue
+            self.registry.install(LoadedMap(site_id, level_name, version, sha, Path(path), lamp_map))
+            ok += 1
+        self._update_gauge()
+        return ok, failed
+
+    def _update_gauge(self) -> None:
+        if self.metrics is not None:
+            self.metrics.maps_loaded.set(len(self.registry))
+
+    # ------------------------------------------------------------------ sources
+    def resolve_server_path(self, raw: str) -> Path:
+        """A bundle directory named by a client: must exist and lie inside the data dir."""
+        if "\x00" in raw:
+            raise ApiError("PATH_NOT_ALLOWED", "path contains a NUL byte", errors=[{"pointer": "/path",
+                                                                                   "detail": "NUL byte"}])
+        p = Path(raw).expanduser()
+        if not p.is_absolute():
+            p = self.data_dir / p
+        try:
+            real = p.resolve(strict=True)
+        except (FileNotFoundError, RuntimeError, OSError):
+            raise ApiError("PATH_NOT_ALLOWED", f"{raw!r} does not exist on the server",
+                           errors=[{"pointer": "/path", "detail": "no such directory"}]) from None
+        if not real.is_relative_to(self.data_dir):
+            raise ApiError("PATH_NOT_ALLOWED",
+                           f"{raw!r} is outside the data directory; server-side imports must lie inside "
+                           f"LAMP_DATA_DIR ({self.data_dir})",
+                           errors=[{"pointer": "/path", "detail": "outside LAMP_DATA_DIR"}])
+        if not real.is_dir():
+            raise ApiError("PATH_NOT_ALLOWED", f"{raw!r} is not a directory",
+                           errors=[{"pointer": "/path", "detail": "not a directory"}])
+        return real
+
+    def extract_archive(self, fileobj: BinaryIO, dest: Path) -> Path:
+        """Safely extract a tar/tar.gz/zip upload into ``dest``; returns the bundle directory in it."""
+        head = fileobj.read(512)
+        fileobj.seek(0)
+        limit = self.settings.max_upload_bytes
+        if head[:4] == b"PK\x03\x04":
+            _extract_zip(fileobj, dest, limit)
+        elif head[:2] == b"\x1f\x8b" or head[:3] == b"BZh" or head[:6] == b"\xfd7zXZ\x00" \
+                or head[257:262] == b"ustar":
+            _extract_tar(fileobj, dest, limit)
+        else:
+            raise ApiError("BAD_ARCHIVE", "upload is neither a tar (optionally gzip/bz2/xz) nor a zip archive")
+        roots = sorted({p.parent for p in dest.rglob("bundle.json")})
+        if len(roots) != 1:
+            raise ApiError("BAD_ARCHIVE", f"the archive must hold exactly one bundle (a directory with "
+                                          f"bundle.json); found {len(roots)}")
+        return roots[0]
+
+    def new_tmp_dir(self) -> Path:
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix="upload-", dir=self.tmp_dir))
+
+    # ------------------------------------------------------------------ writes
+    def import_bundle(self, src: Path, *, mode: str, site_id: str | None = None,
+                      level_name: str | None = None) -> ImportResult:
+        """Import the bundle at ``src``.
+
+        ``mode``: ``"create"`` (409 if the level exists), ``"replace"`` (create or replace; the
+        bundle's site and level must equal ``site_id`` / ``level_name``).
+        """
+        try:
+            return self._import(src, mode=mode, site_id=site_id, level_name=level_name)
+        except BaseException:
+            if self.metrics is not None:
+                self.metrics.imports_total.labels(outcome="error").inc()
+            raise
+
+    def _import(self, src: Path, *, mode: str, site_id: str | None, level_name: str | None) -> ImportResult:
+        from lamp_core.bundle import read_meta, verify_bundle
+
+        meta = read_meta(src)
+        b_site = check_name(str(meta["site"]), "site id")
+        b_level = check_name(str(meta["level"]), "level name")
+        if mode == "replace" and (b_site, b_level) != (site_id, level_name):
+            raise ApiError("BAD_BUNDLE", f"the bundle is for {b_site}/{b_level}, not {site_id}/{level_name}")
+        if meta.get("random_weights") and not self.settings.allow_random_weights:
+            raise ApiError("RANDOM_WEIGHTS_REFUSED",
+                           f"bundle {b_site}/{b_level} was built with random (test-only) encoder weights; "
+                           f"set LAMP_ALLOW_RANDOM_WEIGHTS=1 to import it anyway")
+        with self._write_lock:
+            with self.sessions() as s:
+                existing = s.scalar(select(Level).join(Level.site)
+                                    .where(Site.site_id == b_site, Level.level_name == b_level))
+                old_version = existing.version if existing is not None else 0
+            if existing is not None and mode == "create":
+                raise ApiError("MAP_EXISTS", f"{b_site}/{b_level} already has a map (version {old_version}); "
+                                             f"replace it with PUT /v1/admin/maps/{b_site}/{b_level}")
+            version = old_version + 1
+            dest = self.maps_dir / b_site / b_level / f"v{version}"
+            _copy_bundle(src, meta, dest)
+            try:
+                meta = verify_bundle(dest)
+                try:
+                    lamp_map = load_map(dest, self.settings.device)
+                except BundleError:
+                    raise
+                except Exception as e:  # noqa: BLE001 - a bundle that does not load is a bad bundle
+                    raise BundleError(f"{b_site}/{b_level}: the bundle does not load: {e}") from e
+                digest = _bundle_sha256(meta)
+                level = self._write_rows(b_site, b_level, version, dest, digest, meta, lamp_map)
+            except BaseException:
+                shutil.rmtree(dest, ignore_errors=True)
+                raise
+            self.registry.install(LoadedMap(b_site, b_level, version, digest, dest, lamp_map))
+            self._update_gauge()
+            self._prune_versions(dest.parent, keep={version, version - 1})
+        if self.metrics is not None:
+            self.metrics.imports_total.labels(outcome="created" if version == 1 else "replaced").inc()
+        log.info("imported %s/%s version %d (%d nodes) from %s", b_site, b_level, version,
+                 level.node_count, src)
+        return ImportResult(level=level, created=version == 1)
+
+    def _write_rows(self, site_id: str, level_name: str, version: int, path: Path, digest: str,
+                    meta: dict, lamp_map) -> Level:
+        from lamp_core.geometry import yaw_from_camera_quat
+
+        g = lamp_map.graph
+        poses = np.asarray(g.poses, dtype=np.float64)  # [K, 7]
+        yaws = yaw_from_camera_quat(poses[:, 3:]) if len(poses) else np.zeros(0)
+        scores = {k: np.asarray(v, dtype=np.float64) for k, v in (g.scores or {}).items()
+                  if np.ndim(v) == 1 and len(v) == len(poses)}
+        lo, hi = lamp_map.bounds()
+        edges = np.asarray(g.edges, dtype=np.int64).reshape(-1, 2)
+        lengths = np.asarray(g.lengths, dtype=np.float64).reshape(-1)
+        now = _now()
+        with session_scope(self.sessions) as s:
+            site = s.scalar(select(Site).where(Site.site_id == site_id))
+            if site is None:
+                site = Site(site_id=site_id, created_at=now)
+                s.add(site)
+                s.flush()
+            level = s.scalar(select(Level).where(Level.site_pk == site.id, Level.level_name == level_name))
+            if level is None:
+                level = Level(site_pk=site.id, level_name=level_name, created_at=now)
+                s.add(level)
+            level.elevation = float(lamp_map.elevation)
+            level.bundle_path = str(path)
+            level.sha256 = digest
+            level.encoder_id = str(lamp_map.encoder_id)
+            level.dimension = int(lamp_map.dim)
+            level.version = version
+            level.map_id = str(meta.get("map_id", ""))[:64]
+            level.updated_at = now
+            level.simulated = bool(lamp_map.simulated)
+            level.node_count = int(len(poses))
+            level.edge_count = int(len(edges))
+            level.bounds = {"min": [float(v) for v in lo], "max": [float(v) for v in hi]}
+            s.flush()
+            s.execute(delete(Node).where(Node.level_pk == level.id))
+            s.execute(delete(Edge).where(Edge.level_pk == level.id))
+            if len(poses):
+                s.execute(insert(Node), [
+                    {"level_pk": level.id, "node_index": i, "tx": p[0], "ty": p[1], "tz": p[2], "qx": p[3],
+                     "qy": p[4], "qz": p[5], "qw": p[6], "yaw": float(yaws[i]),
+                     "scores": {k: float(v[i]) for k, v in scores.items()}}
+                    for i, p in enumerate(poses.tolist())])
+            if len(edges):
+                s.execute(insert(Edge), [
+                    {"level_pk": level.id, "u": int(u), "v": int(v), "length_m": float(lengths[j]),
+                     "polyline": np.asarray(g.polylines[j], dtype=np.float64).round(4).tolist()}
+                    for j, (u, v) in enumerate(edges.tolist())])
+        return level
+
+    def delete(self, site_id: str, level_name: str) -> Level:
+        with self._write_lock:
+            with session_scope(self.sessions) as s:
+                level = s.scalar(select(Level).join(Level.site)
+                                 .where(Site.site_id == site_id, Level.level_name == level_name))
+                if level is None:
+                    raise ApiError("UNKNOWN_MAP", f"no map is imported for {site_id}/{level_name}")
+                site = level.site
+                self.registry.remove(site_id, level_name)
+                s.delete(level)
+                s.flush()
+                remaining = s.scalar(select(func.count()).select_from(Level).where(Level.site_pk == site.id))
+                if not remaining:
+                    s.delete(site)
+            self._update_gauge()
+            shutil.rmtree(self.maps_dir / site_id / level_name, ignore_errors=True)
+        log.info("deleted %s/%s", site_id, level_name)
+        return level
+
+    def _prune_versions(self, level_dir: Path, keep: set[int]) -> None:
+        for d in level_dir.glob("v*"):
+            try:
+                n = int(d.name[1:])
+            except ValueError:
+                continue
+            if n not in keep:
+                shutil.rmtree(d, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------- helpers
+def _bundle_sha256(meta: dict) -> str:
+    from lamp_core.bundle import bundle_digest
+
+    return bundle_digest(meta)
+
+
+def _copy_bundle(src: Path, meta: dict, dest: Path) -> None:
+    """Copy ``bundle.json`` and the files it lists (regular files only) into ``dest`` atomically."""
+    names = ["bundle.json"] + [str(f) for f in meta.get("files", {})]
+    for name in names:
+        if PurePosixPath(name).name != name or name in (".", ".."):
+            raise BundleError(f"bundle.json lists {name!r}: bundle files must be plain names")
+        st = os.lstat(src / name) if (src / name).exists() or os.path.islink(src / name) else None
+        if st is None:
+            raise BundleError(f"{src}: missing file {name!r}")
+        if not stat.S_ISREG(st.st_mode):
+            raise BundleError(f"{src}: {name!r} is not a regular file (links are refused)")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    try:
+        for name in names:
+            shutil.copyfile(src / name, tmp / name, follow_symlinks=False)
+        if dest.exists():
+            shutil.rmtree(dest)
+        os.replace(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _safe_member_path(dest: Path, name: str) -> Path:
+    if not name or "\x00" in name or "\\" in name:
+        raise ApiError("BAD_ARCHIVE", f"archive member {name!r} has an invalid name")
+    pp = PurePosixPath(name)
+    if pp.is_absolute() or any(part == ".." for part in pp.parts) or re.match(r"^[A-Za-z]:", name):
+        raise ApiError("BAD_ARCHIVE", f"archive member {name!r} points outside the archive")
+    out = (dest / pp).resolve()
+    if not out.is_relative_to(dest.resolve()):
+        raise ApiError("BAD_ARCHIVE", f"archive member {name!r} points outside the archive")
+    return out
+
+
+def _copy_capped(src: BinaryIO, out: Path, budget: list[int], name: str) -> None:
+    with open(out, "wb") as fh:
+        while True:
+            chunk = src.read(1 << 20)
+            if not chunk:
+                break
+            budget[0] -= len(chunk)
+            if budget[0] < 0:
+                raise ApiError("PAYLOAD_TOO_LARGE", f"archive expands beyond LAMP_MAX_UPLOAD_BYTES "
+                                                    f"(at member {name!r})")
+            fh.write(chunk)
+
+
+def _extract_tar(fileobj: BinaryIO, dest: Path, limit: int) -> None:
+    budget = [limit]
+    try:
+        with tarfile.open(fileobj=fileobj, mode="r:*") as tar:
+            for i, m in enumerate(tar):
+                if i >= MAX_ARCHIVE_MEMBERS:
+                    raise ApiError("BAD_ARCHIVE", f"archive has more than {MAX_ARCHIVE_MEMBERS} members")
+                out = _safe_member_path(dest, m.name)
+                if m.isdir():
+                    out.mkdir(parents=True, exist_ok=True)
+                elif m.isreg():
+                    out.parent.mkdir(parents=True, exist_ok=True)
+                    src = tar.extractfile(m)
+                    if src is None:
+                        raise ApiError("BAD_ARCHIVE", f"cannot read archive member {m.name!r}")
+                    _copy_capped(src, out, budget, m.name)
+                else:
+                    kind = "link" if (m.issym() or m.islnk()) else "special file"
+                    raise ApiError("BAD_ARCHIVE", f"archive member {m.name!r} is a {kind}; only regular "
+                                                  f"files and directories are accepted")
+    except (tarfile.TarError, EOFError, OSError) as e:
+        raise ApiError("BAD_ARCHIVE", f"cannot read the tar archive: {e}") from None
+
+
+def _extract_zip(fileobj: BinaryIO, dest: Path, limit: int) -> None:
+    budget = [limit]
+    try:
+        with zipfile.ZipFile(fileobj) as zf:
+            infos = zf.infolist()
+            if len(infos) > MAX_ARCHIVE_MEMBERS:
+                raise ApiError("BAD_ARCHIVE", f"archive has more than {MAX_ARCHIVE_MEMBERS} members")
+            for info in infos:
+                mode = (info.external_attr >> 16) & 0o170000
+                if mode == stat.S_IFLNK:
+                    raise ApiError("BAD_ARCHIVE", f"archive member {info.filename!r} is a link; only regular "
+                                                  f"files and directories are accepted")
+                if mode not in (0, stat.S_IFREG, stat.S_IFDIR):
+                    raise ApiError("BAD_ARCHIVE", f"archive member {info.filename!r} is a special file")
+                out = _safe_member_path(dest, info.filename)
+                if info.is_dir():
+                    out.mkdir(parents=True, exist_ok=True)
+                    continue
+                out.parent.mkdir(parents=True, exist_ok=True)
+                with zf.open(info) as src:
+                    _copy_capped(src, out, budget, info.filename)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, NotImplementedError) as e:
+        raise ApiError("BAD_ARCHIVE", f"cannot read the zip archive: {e}") from None
+
+
+def bundle_archive_bytes(bundle_dir: Path, fmt: str = "tar.gz") -> bytes:
+    """Pack a bundle directory as an upload (used by tests and the admin docs)."""
+    buf = io.BytesIO()
+    bundle_dir = Path(bundle_dir)
+    meta = json.loads((bundle_dir / "bundle.json").read_text())
+    names = ["bundle.json"] + list(meta.get("files", {}))
+    if fmt == "zip":
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            for n in names:
+                zf.write(bundle_dir / n, f"{bundle_dir.name}/{n}")
+    else:
+        with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+            for n in names:
+                tar.add(bundle_dir / n, arcname=f"{bundle_dir.name}/{n}")
+    return buf.getvalue()

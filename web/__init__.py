@@ -1,0 +1,22 @@
+"""The operators' 3D viewer (viser). The service hands it a ``ViewerBackend``.
+
+    from web import start_viewer
+    viewer = start_viewer(backend, host="127.0.0.1", port=8080)
+    print(viewer.url)
+"""
+
+from .backend import OPTIONAL_METHODS, QueryCallback, ViewerBackend, ViewerBackendExtras, check_backend
+from .config import ViewerConfig
+from .viewer import LampViewer, ViewerError, start_viewer
+
+__all__ = [
+    "LampViewer",
+    "OPTIONAL_METHODS",
+    "QueryCallback",
+    "ViewerBackend",
+    "ViewerBackendExtras",
+    "ViewerConfig",
+    "ViewerError",
+    "check_backend",
+    "start_viewer",
+]
