@@ -16,10 +16,18 @@ Which body frame a pose's orientation describes is part of its name:
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Literal
+from datetime import datetime, timezone
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+
+def _as_utc(v: datetime) -> datetime:
+    """SQLite drops the zone of stored times: they are UTC."""
+    return v.replace(tzinfo=timezone.utc) if v.tzinfo is None else v.astimezone(timezone.utc)
+
+
+UtcDateTime = Annotated[datetime, AfterValidator(_as_utc)]
 
 
 class _Strict(BaseModel):
@@ -209,7 +217,7 @@ class LevelPublic(BaseModel):
     map_id: str
     sha256: str
     loaded: bool = Field(description="The map is in memory and answers queries.")
-    updated_at: datetime
+    updated_at: UtcDateTime
 
 
 class SitePublic(BaseModel):
@@ -292,8 +300,8 @@ class MapPublic(BaseModel):
     edge_count: int
     simulated: bool
     loaded: bool
-    created_at: datetime
-    updated_at: datetime
+    created_at: UtcDateTime
+    updated_at: UtcDateTime
 
 
 class MapsPublic(BaseModel):

@@ -95,6 +95,8 @@ class Services:
                 self._import_demo(preset)
             elif preset != "none":
                 self._remember_demo_example(preset)
+            rd.set("loading", "loading the text encoders of the loaded maps")
+            self.warm_encoders()
             rd.set("ready", f"{len(self.registry)} map(s) loaded" +
                    (f"; {len(failed)} failed to load" if failed else ""))
             self.metrics.ready.set(1)
@@ -103,6 +105,14 @@ class Services:
             rd.set("failed", f"start-up failed: {type(e).__name__}: {e}")
             return
         self._start_viewer()
+
+    def warm_encoders(self) -> None:
+        """Load each map's text encoder now, so the first query does not pay for it."""
+        for enc_id in sorted({e.map.encoder_id for e in self.registry.entries()}):
+            try:
+                self.engine.embed_text(enc_id, "warm-up")
+            except Exception as e:  # noqa: BLE001 - queries on that map will report ENCODER_UNAVAILABLE
+                log.warning("encoder %s unavailable: %s", enc_id, e)
 
     def _import_demo(self, preset: str) -> None:
         from .demo import build_demo

@@ -49,6 +49,7 @@ MAX_ARCHIVE_MEMBERS = 1000
 
 @dataclass(frozen=True)
 class ImportResult:
+    site_id: str
     level: Level
     created: bool
     """True when the (site, level) was new; False when an existing map was replaced."""
@@ -208,7 +209,7 @@ class MapStore:
             self.metrics.imports_total.labels(outcome="created" if version == 1 else "replaced").inc()
         log.info("imported %s/%s version %d (%d nodes) from %s", b_site, b_level, version,
                  level.node_count, src)
-        return ImportResult(level=level, created=version == 1)
+        return ImportResult(site_id=b_site, level=level, created=version == 1)
 
     def _write_rows(self, site_id: str, level_name: str, version: int, path: Path, digest: str,
                     meta: dict, lamp_map) -> Level:

@@ -28,6 +28,7 @@ import logging
 import os
 import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -199,10 +200,18 @@ def ensure_embeddings(capture: Capture, encoder=None, *, device: str = "cpu", ba
             todo.append(k)
         else:
             out[s:e] = arr
-    # Drop stale chunks (other layouts, changed images) so the cache does not grow forever.
+    # Drop stale chunks (other layouts, changed images) and temporary files a killed run left
+    # behind (older than an hour, so a concurrent writer's file is not touched).
     keep = set(names)
+    now = time.time()
     for p in cdir.iterdir():
-        if _CHUNK_RE.match(p.name) and p.name not in keep:
+        stale_tmp = p.name.startswith(".") and p.suffix in (".tmp", ".npy")
+        if stale_tmp:
+            try:
+                stale_tmp = now - p.stat().st_mtime > 3600
+            except OSError:
+                stale_tmp = False
+        if stale_tmp or (_CHUNK_RE.match(p.name) and p.name not in keep):
             try:
                 p.unlink()
             except OSError:

@@ -57,11 +57,17 @@ class PlannerConfig:
     """Poses in the fine path from the coarse goal node to the refined goal."""
     seed: int = 0
     """Seed of candidate sampling (queries are deterministic)."""
+    coarse_headings: int = 8
+    """The coarse stage evaluates the field at every node turned to this many headings about
+    world z (the node's own first) and scores the node by the best: the field can look where
+    the node's camera did not. 1 uses the node poses as stored. Fixed when the map is loaded
+    (the node embeddings are cached)."""
 
     def __post_init__(self) -> None:
         require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m")
         require_positive(self, "candidate_radius_m", "refine_lr")
-        for f in ("n_candidates", "candidate_yaws", "refine_top", "top_k", "fine_path_points"):
+        for f in ("n_candidates", "candidate_yaws", "refine_top", "top_k", "fine_path_points",
+                  "coarse_headings"):
             v = getattr(self, f)
             require(isinstance(v, int) and v >= 1, "PlannerConfig", f, v, "must be an integer >= 1")
         require(isinstance(self.refine_steps, int) and self.refine_steps >= 0, "PlannerConfig",
@@ -141,9 +147,21 @@ class Planner:
         self.field = field_model
         self.graph = graph
         self.config = config or PlannerConfig()
-        self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d]
+        self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d] at the stored poses
         self.node_kappa = np.asarray(node_kappa, dtype=np.float32)  # [K]
         self.dim = int(self.node_mu.shape[1])
+        # Node poses turned to H headings about world z: [K, H, 7]; heading 0 is the stored pose.
+        h = self.config.coarse_headings
+        self.heading_poses = self._turned(graph.poses, h)
+        if h > 1:
+            mu_h, k_h = field_model.predict(self.heading_poses.reshape(-1, 7))
+            self.heading_mu = mu_h.reshape(len(graph.poses), h, self.dim)  # [K, H, d]
+            self.heading_kappa = k_h.reshape(len(graph.poses), h)  # [K, H]
+            self.heading_mu[:, 0] = self.node_mu
+            self.heading_kappa[:, 0] = self.node_kappa
+        else:
+            self.heading_mu = self.node_mu[:, None, :]
+            self.heading_kappa = self.node_kappa[:, None]
         self.node_pos = np.asarray(graph.poses[:, :3], dtype=np.float64)
         self._node_tree = cKDTree(self.node_pos)
         pts = [self.node_pos] + [np.asarray(p, dtype=np.float64) for p in graph.polylines if len(p)]
@@ -157,9 +175,23 @@ class Planner:
         self.device = next(field_model.parameters()).device
 
     # ---------------------------------------------------------------- coarse
+    @staticmethod
+    def _turned(poses: np.ndarray, h: int) -> np.ndarray:
+        """``[K, 7]`` poses -> ``[K, h, 7]`` turned by ``2πj/h`` about world z."""
+        dyaw = np.arange(h) * 2 * np.pi / h
+        q = _np_qmul(np.repeat(_np_yaw_quat(dyaw)[None], len(poses), 0), np.repeat(poses[:, None, 3:], h, 1))
+        out = np.repeat(poses[:, None, :], h, 1).copy()
+        out[..., 3:] = canonicalize_quat(q)
+        return out
+
+    def heading_similarities(self, z: np.ndarray) -> np.ndarray:
+        """Cosine of every node at every heading to unit ``z``: ``[K, H]``."""
+        return self.heading_mu @ z
+
     def node_similarities(self, goal: np.ndarray) -> np.ndarray:
+        """Best cosine over the coarse headings at every node ``[K]``."""
         z = self._check_goal(goal)
-        return self.node_mu @ z  # [K]
+        return self.heading_similarities(z).max(1)
 
     def _check_goal(self, goal: np.ndarray) -> np.ndarray:
         z = np.asarray(goal, dtype=np.float32).reshape(-1)
@@ -208,9 +240,10 @@ class Planner:
         return chosen
 
     # ---------------------------------------------------------------- fine
-    def _fine(self, z: np.ndarray, node: int, cfg: PlannerConfig) -> tuple[np.ndarray, float, float]:
+    def _fine(self, z: np.ndarray, node: int, base: np.ndarray, cfg: PlannerConfig
+              ) -> tuple[np.ndarray, float, float]:
+        """Refine around ``base`` (the best-heading pose of coarse goal ``node``)."""
         rng = np.random.default_rng(cfg.seed + node)
-        base = self.graph.poses[node]
         # Candidate positions: uniform in a disc at the node's height, kept near visited positions.
         n = cfg.n_candidates
         r = cfg.candidate_radius_m * np.sqrt(rng.random(n))
@@ -287,20 +320,23 @@ class Planner:
         if start.shape[0] != 7 or not np.all(np.isfinite(start)):
             raise QueryError("start pose must be 7 finite numbers [tx,ty,tz,qx,qy,qz,qw]",
                              code="BAD_POSE", pointer="/start/pose")
-        sims = self.node_mu @ z
+        hs = self.heading_similarities(z)  # [K, H]
+        best_h = hs.argmax(1)
+        sims = hs[np.arange(len(hs)), best_h]
         goal_node = int(np.argmax(sims))
         start_node = self.nearest_node(start[:3])
         nodes = self.route(start_node, goal_node)
         waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
         coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
-        cands = [Candidate(i, self.graph.poses[i].copy(), float(sims[i]), float(self.node_kappa[i]))
-                 for i in self.top_candidates(sims, cfg.top_k)]
+        cands = [Candidate(i, self.heading_poses[i, best_h[i]].copy(), float(sims[i]),
+                           float(self.heading_kappa[i, best_h[i]])) for i in self.top_candidates(sims, cfg.top_k)]
         t1 = time.perf_counter()
-        node_pose = self.graph.poses[goal_node]
+        node_pose = self.heading_poses[goal_node, best_h[goal_node]]
         if cfg.fine:
-            gpose, gscore, gkappa = self._fine(z, goal_node, cfg)
+            gpose, gscore, gkappa = self._fine(z, goal_node, node_pose, cfg)
         else:
-            gpose, gscore, gkappa = node_pose.copy(), float(sims[goal_node]), float(self.node_kappa[goal_node])
+            gpose, gscore = node_pose.copy(), float(sims[goal_node])
+            gkappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
         m = cfg.fine_path_points
         w = np.linspace(0.0, 1.0, m)[:, None]
         yaw0 = float(yaw_from_camera_quat(node_pose[3:]))

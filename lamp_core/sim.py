@@ -61,9 +61,8 @@ up to ``max_object_offset_m`` = 6 m in every preset (road half-width 3 m + 0.5 m
 + the object's half-depth + up to 1.5 m more). Success needs ``R`` above that (a goal on the
 road beside the object must count) and well below the spacing of objects along the roads
 (tens of metres), so ``success_radius_m = 8`` m in all three presets: the road cross-section
-sets the scale here, not the site's extent (the paper's 20 m at 1.6 km × 1.8 km is a
-city-street cross-section too). Validation requires ``success_radius_m ≥
-max_object_offset_m``.
+sets the scale here, not the site's extent (the paper used 20 m on a 1.6 km × 1.8 km city
+map). Validation requires ``success_radius_m ≥ max_object_offset_m``.
 
 Ground truth (``truth.json``, format ``lamp-sim-truth/1``) lists bounds, obstacles, objects
 (centre, size, size class, sensor description, queries), the road centrelines and ≥ 5 start
@@ -81,7 +80,6 @@ import json
 import math
 import shutil
 import tempfile
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -195,7 +193,8 @@ CATALOGUE: tuple[Category, ...] = (
        "emergency medical vehicle", "paramedic van"),
     _c("fire_truck", "large", (9.0, 2.5, 3.2), "a red fire engine with a folded ladder on its roof",
        "fire brigade vehicle", "fire appliance"),
-    _c("recycling_station", "large", (4.0, 1.2, 1.6), "a row of colourful recycling containers for glass and paper",
+    _c("recycling_station", "large", (4.0, 1.2, 1.6),
+       "a row of colourful recycling containers for glass and paper",
        "where do I recycle bottles", "recycling point"),
     _c("motorboat_trailer", "large", (6.0, 2.2, 2.5), "a small motorboat sitting on a road trailer",
        "a boat", "vessel parked on land"),
@@ -427,11 +426,11 @@ class SimConfig:
 
 
 SIM_PRESETS: dict[str, SimConfig] = {
-    # ~60 m x 60 m, 3 buildings, 8 objects, ~1.6k poses: seconds.
+    # 60 m x 60 m, 3 buildings, 8 objects, ~1.4k poses: about a second.
     "tiny": SimConfig(preset="tiny", site="sim-tiny", size_m=60.0, blocks_per_side=2, open_blocks=1,
                       n_buildings=3, setback_m=(3.0, 4.5), building_height_m=(6.0, 20.0),
                       n_large=4, n_small=4, step_m=1.0, max_range_m=30.0),
-    # 130 m x 130 m, 16 buildings, 20 objects, ~11k poses.
+    # 130 m x 130 m, 16 buildings, 20 objects, ~11k poses: a few seconds.
     "small": SimConfig(preset="small", site="sim-small", size_m=130.0, blocks_per_side=4, open_blocks=3,
                        n_buildings=16, setback_m=(3.0, 5.0), building_height_m=(6.0, 25.0),
                        n_large=10, n_small=10, step_m=0.5, max_range_m=40.0),
@@ -545,8 +544,8 @@ def build_world(cfg: SimConfig, rng: np.random.Generator | None = None,
                 obj_rng: np.random.Generator | None = None) -> World:
     """Lay out roads, buildings and ground regions, then place the objects."""
     streams = _rng_streams(cfg.seed)
-    rng = rng or streams["layout"]
-    obj_rng = obj_rng or streams["objects"]
+    rng = streams["layout"] if rng is None else rng
+    obj_rng = streams["objects"] if obj_rng is None else obj_rng
     p = cfg.road_lines  # [k+1]
     rh = cfg.road_width_m / 2
     k = cfg.blocks_per_side
@@ -701,7 +700,7 @@ def route_waypoints(cfg: SimConfig) -> np.ndarray:
 
 def build_trajectory(cfg: SimConfig, rng: np.random.Generator | None = None) -> Trajectory:
     """Resample the route every ``step_m`` and add lateral wander and heading jitter."""
-    rng = rng or _rng_streams(cfg.seed)["trajectory"]
+    rng = _rng_streams(cfg.seed)["trajectory"] if rng is None else rng
     wps = route_waypoints(cfg)  # [W, 2]
     seg = np.diff(wps, axis=0)  # [W-1, 2]
     seg_len = np.linalg.norm(seg, axis=1)
@@ -751,7 +750,8 @@ def plan_counts(cfg: SimConfig) -> dict[str, Any]:
 # Geometry helpers (slab tests)
 
 
-def _slab(P: np.ndarray, D: np.ndarray, boxes: np.ndarray, tmax: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _slab(P: np.ndarray, D: np.ndarray, boxes: np.ndarray,
+          tmax: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Parametric overlap of rays ``P + t·D`` (``P, D`` ``[M, 2]``, ``t ∈ [0, tmax]``) with the
     open interiors of ``boxes`` ``[B, 4]``: returns ``(t_enter, t_exit)`` ``[M, B]``."""
     lo = boxes[None, :, :2]  # [1, B, 2]
@@ -783,7 +783,9 @@ def segments_hit_boxes(P: np.ndarray, Q: np.ndarray, boxes: np.ndarray, tol: flo
     for a in range(0, len(P), step):
         p, d = P[a:a + step], Q[a:a + step] - P[a:a + step]
         te, tx = _slab(p, d, boxes, 1.0)
-        out[a:a + step] = ((tx - te) * np.linalg.norm(d, axis=1)[:, None] > tol).any(axis=1)
+        overlap = tx - te  # [m, B]; -inf when a degenerate segment misses
+        overlap = np.where(overlap > 0, overlap, 0.0) * np.linalg.norm(d, axis=1)[:, None]
+        out[a:a + step] = (overlap > tol).any(axis=1)
     return out
 
 
@@ -817,10 +819,14 @@ class SemanticCamera:
         self.facade_bg = np.array([bg_index[f] for f in world.facades], dtype=np.int64)  # [B]
         self.default_bg = bg_index[world.default_ground]
         descs = [o.description for o in world.objects]
-        emb = encoder.embed_text(descs + self.bg_texts) if descs or self.bg_texts else None
+        emb = np.asarray(encoder.embed_text(descs + self.bg_texts), dtype=np.float64)  # [O + T, d]
         self.dim = int(encoder.dim)
-        self.obj_emb = np.asarray(emb[: len(descs)], dtype=np.float64).reshape(len(descs), self.dim)  # [O, d]
-        self.bg_emb = np.asarray(emb[len(descs):], dtype=np.float64)  # [T, d]
+        if emb.shape != (len(descs) + len(self.bg_texts), self.dim):
+            raise LampError(f"encoder {getattr(encoder, 'id', encoder)!r} returned shape {emb.shape} for "
+                            f"{len(descs) + len(self.bg_texts)} texts, expected dim {self.dim}",
+                            code="WRONG_DIMENSION")
+        self.obj_emb = emb[: len(descs)]  # [O, d]
+        self.bg_emb = emb[len(descs):]  # [T, d]
         objs = world.objects
         self.centers = np.array([o.center for o in objs], dtype=np.float64).reshape(-1, 3)  # [O, 3]
         self.sizes = np.array([o.size for o in objs], dtype=np.float64).reshape(-1, 3)  # [O, 3]
@@ -918,11 +924,12 @@ class SemanticCamera:
         bg[has] += f[has, None] * self.bg_emb[facade[has]]
         return mix + self.cfg.background_weight * bg
 
-    def render(self, positions: np.ndarray, yaws: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+    def render(self, positions: np.ndarray, yaws: np.ndarray,
+               rng: np.random.Generator | None = None) -> np.ndarray:
         """``[N, d]`` float32 unit embeddings (noise from ``rng``; none when ``cfg.noise == 0``)."""
-        out = np.zeros((len(np.asarray(positions).reshape(-1, 3)), self.dim), dtype=np.float32)
         positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         yaws = np.asarray(yaws, dtype=np.float64).reshape(-1)
+        out = np.zeros((len(positions), self.dim), dtype=np.float32)  # [N, d]
         rng = rng or np.random.default_rng(self.cfg.seed)
         for a in range(0, len(positions), CHUNK):
             u = self.clean_mixture(positions[a:a + CHUNK], yaws[a:a + CHUNK])  # [C, d]
@@ -941,7 +948,8 @@ class SemanticCamera:
 # Simulation and ground truth
 
 
-def truth_dict(cfg: SimConfig, world: World, traj: Trajectory, starts: np.ndarray, encoder_id: str) -> dict[str, Any]:
+def truth_dict(cfg: SimConfig, world: World, traj: Trajectory, starts: np.ndarray,
+               encoder_id: str) -> dict[str, Any]:
     """The ``lamp-sim-truth/1`` document."""
     return {
         "format": TRUTH_FORMAT, "site": cfg.site, "level": cfg.level, "preset": cfg.preset, "seed": cfg.seed,
@@ -976,7 +984,6 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None) -> tuple[
         from .encoders import MINILM_ID, get_encoder
 
         encoder = get_encoder(MINILM_ID)
-    t0 = time.perf_counter()
     streams = _rng_streams(cfg.seed)
     world = build_world(cfg, streams["layout"], streams["objects"])
     traj = build_trajectory(cfg, streams["trajectory"])
@@ -990,7 +997,7 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None) -> tuple[
     truth = truth_dict(cfg, world, traj, starts, encoder.id)
     stamp = steps.astype(np.float64) * cfg.step_m / cfg.speed_mps
     meta = {"simulated": True, "sensor": SENSOR_NOTE, "preset": cfg.preset, "seed": cfg.seed,
-            "sim_config": cfg.to_dict(), "sim_seconds": round(time.perf_counter() - t0, 3)}
+            "sim_config": cfg.to_dict()}
     cap = Capture(site=cfg.site, level=cfg.level, encoder=encoder.id, poses=poses,
                   ids=[f"p{i:06d}" for i in range(len(poses))], embeddings=emb, trajectory_step=steps,
                   stamp=stamp, embedding_dim=int(encoder.dim), meta=meta)
@@ -1057,8 +1064,9 @@ def _corner_graph(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if hit is not None:
         return hit
     e = _CORNER_EPS
-    c = np.concatenate([np.stack([boxes[:, 0] - e, boxes[:, 1] - e], 1), np.stack([boxes[:, 2] + e, boxes[:, 1] - e], 1),
-                        np.stack([boxes[:, 2] + e, boxes[:, 3] + e], 1), np.stack([boxes[:, 0] - e, boxes[:, 3] + e], 1)])
+    x0, y0, x1, y1 = boxes[:, 0] - e, boxes[:, 1] - e, boxes[:, 2] + e, boxes[:, 3] + e
+    c = np.concatenate([np.stack([x0, y0], 1), np.stack([x1, y0], 1), np.stack([x1, y1], 1),
+                        np.stack([x0, y1], 1)])  # [4B, 2]
     c = c[~points_in_boxes(c, boxes)]
     K = len(c)
     ii, jj = np.triu_indices(K, 1)
@@ -1125,7 +1133,8 @@ def free_space_distance(truth: dict, start_xy, target_xy, radius: float, cell: f
     return float(total.min()) if total.size else math.inf
 
 
-def _grid_distance(truth: dict, boxes: np.ndarray, s: np.ndarray, t: np.ndarray, radius: float, cell: float) -> float:
+def _grid_distance(truth: dict, boxes: np.ndarray, s: np.ndarray, t: np.ndarray, radius: float,
+                   cell: float) -> float:
     require(math.isfinite(cell) and cell > 0, "free_space_distance", "cell", cell, "must be a finite number > 0")
     b = truth.get("bounds") or {}
     try:

@@ -14,8 +14,10 @@ and ``p = v/s``::
 There is no threshold and no piecewise branch, so the derivative in κ is continuous
 (a branch pins the learned κ at the threshold). The expansion is accurate only for a
 large order: every function here rejects ``d < 32`` (``v < 15``) with ``ConfigError``.
-Accuracy against mpmath: relative error ≤ 4e-14 (float64) and ≤ 3.3e-7 (float32) for
-v = 191 and 255 over κ ∈ [1e-6, 1e7].
+Accuracy against mpmath for v = 191 and 255 over κ ∈ [1e-6, 1e7]: relative error
+≤ 4e-14 in float64; in float32 the error is ≤ ~4e-7 of ``max(|value|, v + κ)`` (the size
+of the terms that cancel — so relative error is larger where ``log I_v`` crosses 0).
+At d = 32 (v = 15) the float64 absolute error of ``log I_v`` is below 3e-8.
 
 Work in float32 or float64 (fp16 cannot hold κ > 65504). All functions run on
 whatever device their inputs are on.
@@ -23,6 +25,7 @@ whatever device their inputs are on.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -48,16 +51,17 @@ _U = (
 )
 
 
-def _series_coeffs(v: float) -> list[float]:
+@functools.lru_cache(maxsize=64)
+def _series_coeffs(v: float) -> tuple[float, ...]:
     """Coefficients c_n (n = 0..12) of ``S(p) − 1 = Σ_n c_n p^n`` for order ``v``."""
     c = [0.0] * 13
     for k, poly in enumerate(_U, start=1):
         for n, a in poly.items():
             c[n] += a / v ** k
-    return c
+    return tuple(c)
 
 
-def _horner(coeffs: list[float], p: torch.Tensor) -> torch.Tensor:
+def _horner(coeffs: tuple[float, ...], p: torch.Tensor) -> torch.Tensor:
     """``Σ_n coeffs[n]·p^n`` by Horner's rule (``coeffs`` are Python floats)."""
     out = torch.full_like(p, coeffs[-1])
     for a in reversed(coeffs[:-1]):
@@ -162,7 +166,7 @@ def mean_cosine(kappa: torch.Tensor | float, d: int) -> torch.Tensor:
     kappa = _as_float_tensor(kappa)
     c = _series_coeffs(v)
     s, p, eps = _s_p_eps(v, kappa)
-    dc = [n * c[n] for n in range(1, len(c))]  # coefficients of S'(p)
+    dc = tuple(n * c[n] for n in range(1, len(c)))  # coefficients of S'(p)
     ds = _horner(dc, p)
     return kappa / (v + s) - kappa / (2.0 * s * s) - (v * kappa / s ** 3) * ds / (1.0 + eps)
 

@@ -31,7 +31,7 @@ class ViewerConfig:
     max_edge_segments: int = 300_000
     """Above this many polyline segments, edges are drawn straight (one segment each)."""
     point_size: float | None = None
-    """Sampled-node point size (m); None: level extent / 250, clipped to [0.05, 3]."""
+    """Sampled-node point size (m); None: level extent / 150, clipped to [0.05, 5]."""
     frustum_scale: float | None = None
     """Start/goal frustum size (m); None: level extent / 40, clipped to [0.3, 8]."""
     start_yaw_deg: float = 0.0

@@ -101,6 +101,8 @@ class LampViewer:
         self._stopped = False
 
         server.gui.configure_theme(show_share_button=False, control_width="medium")
+        # No share tunnels to an outside host, even if a client asks without the button.
+        server.request_share_url = lambda *a, **k: None  # type: ignore[method-assign]
         server.scene.set_up_direction("+z")
         self._build_gui()
         self.server.scene.on_click()(self._on_scene_click)
@@ -273,10 +275,14 @@ class LampViewer:
         """(Re)compute the heatmap of the last query at ``height`` (world z, m; default the
         slider) and ``resolution`` (m per cell; default the slider). Returns its handle or None."""
         with self._lock:
-            if height is not None:
-                self.gui["heatmap_height"].value = float(height)  # no callback loop: guarded below
-            if resolution is not None:
-                self.gui["heatmap_resolution"].value = float(resolution)
+            self._syncing = True  # setting the sliders must not start a second computation
+            try:
+                if height is not None:
+                    self.gui["heatmap_height"].value = float(height)
+                if resolution is not None:
+                    self.gui["heatmap_resolution"].value = float(resolution)
+            finally:
+                self._syncing = False
             if self.last_text is None:
                 return None
             with self.server.atomic():
@@ -492,7 +498,7 @@ class LampViewer:
         self.extent = level_extent(lo, hi)
         self.start_plane_z = float(np.median(poses[:, 2])) if len(poses) else elevation
         point_size = (self.config.point_size if self.config.point_size is not None
-                      else float(np.clip(self.extent / 250.0, 0.05, 3.0)))
+                      else float(np.clip(self.extent / 150.0, 0.05, 5.0)))
         sc = self.scene
 
         pts = self.to_scene(poses[:, :3]).astype(np.float32)  # [K, 3]
@@ -667,12 +673,17 @@ class LampViewer:
             f"{sims.shape[1]}×{sims.shape[0]} cells of {self.heatmap['resolution']:.2f} m at z = "
             f"{height:.2f} m (best cosine over headings).")
 
+    def _heatmap_drop(self) -> float:
+        """How far (m) below its evaluation height the heatmap plane is drawn, so nodes and
+        paths at that height are not hidden in it (depth fighting)."""
+        return float(max(0.05, self.extent / 400.0))
+
     def _draw_heatmap(self, lo: float, hi: float) -> None:
         hm = self.heatmap
         up = upsample_factor(hm["sims"].shape, self.config.heatmap_max_image_side,
                              self.config.heatmap_max_upsample)
         img = C.heatmap_image(hm["sims"], lo, hi, up)  # [H*u, W*u, 4]
-        centre, w, h = heatmap_layout(hm["xs"], hm["ys"], hm["height"])
+        centre, w, h = heatmap_layout(hm["xs"], hm["ys"], hm["height"] - self._heatmap_drop())
         self._add("heatmap", self.scene.add_image, img, w, h, format="png",
                   position=self.to_scene(centre), cast_shadow=False, receive_shadow=False,
                   visible=bool(self.gui["heatmap_show"].value))

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from lamp_core.bundle import load_bundle, save_bundle, verify_bundle
 from lamp_core.errors import BundleError
@@ -29,8 +30,14 @@ def test_node_cache_matches_fresh_field_evaluation(tmp_path, toy_field, toy_grap
     m = load_bundle(save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph))
     z = np.random.default_rng(0).normal(size=32).astype(np.float32)
     z /= np.linalg.norm(z)
-    fresh, _ = m.field.predict(m.graph.poses)
-    np.testing.assert_allclose(m.node_similarities(z), fresh @ z, atol=1e-5)
+    sims = []
+    for h in range(m.planner_config.coarse_headings):
+        turned = m.graph.poses.copy()
+        R = Rotation.from_euler("z", 2 * np.pi * h / m.planner_config.coarse_headings)
+        turned[:, 3:] = (R * Rotation.from_quat(turned[:, 3:])).as_quat()
+        fresh, _ = m.field.predict(turned)
+        sims.append(fresh @ z)
+    np.testing.assert_allclose(m.node_similarities(z), np.max(sims, axis=0), atol=1e-5)
 
 
 def test_hash_mismatch_refused(tmp_path, toy_field, toy_graph):

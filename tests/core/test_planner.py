@@ -2,6 +2,7 @@ import networkx as nx
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from lamp_core.errors import QueryError
 from lamp_core.geometry import camera_quat_from_yaw
@@ -25,12 +26,15 @@ def test_coarse_best_node_matches_brute_force(toy_field, toy_graph):
         z = rng.normal(size=32).astype(np.float32)
         z /= np.linalg.norm(z)
         best, best_s = -1, -np.inf
-        for i in range(toy_graph.num_nodes):  # one field evaluation per node, no batching, no cache
-            with torch.no_grad():
-                mu, _ = toy_field(torch.as_tensor(toy_graph.poses[i:i + 1], dtype=torch.float32))
-            s = float(mu[0].numpy() @ z)
-            if s > best_s:
-                best, best_s = i, s
+        for i in range(toy_graph.num_nodes):  # one field evaluation per node and heading, no cache
+            for h in range(8):
+                R = Rotation.from_euler("z", 2 * np.pi * h / 8) * Rotation.from_quat(toy_graph.poses[i, 3:])
+                pose = np.concatenate([toy_graph.poses[i, :3], R.as_quat()])[None]
+                with torch.no_grad():
+                    mu, _ = toy_field(torch.as_tensor(pose, dtype=torch.float32))
+                s = float(mu[0].numpy() @ z)
+                if s > best_s:
+                    best, best_s = i, s
         res = p.query(z, start_pose(0, 0))
         assert res.goal_node == best
         assert res.node_scores[best] == pytest.approx(best_s, abs=1e-5)
@@ -75,7 +79,18 @@ def test_query_is_deterministic_and_no_fine(toy_field, toy_graph):
     b = p.query(z, start_pose(1, 1))
     np.testing.assert_allclose(a.goal_pose, b.goal_pose)
     c = p.query(z, start_pose(1, 1), PlannerConfig(fine=False))
-    np.testing.assert_allclose(c.goal_pose, toy_graph.poses[c.goal_node])
+    np.testing.assert_allclose(c.goal_pose[:3], toy_graph.poses[c.goal_node, :3])
+    assert c.goal_score == pytest.approx(c.node_scores[c.goal_node])
+
+
+def test_single_heading_uses_stored_poses(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph, coarse_headings=1)
+    z = np.random.default_rng(5).normal(size=32).astype(np.float32)
+    z /= np.linalg.norm(z)
+    mu, _ = toy_field.predict(toy_graph.poses)
+    res = p.query(z, start_pose(0, 0), PlannerConfig(coarse_headings=1, fine=False))
+    assert res.goal_node == int(np.argmax(mu @ z))
+    np.testing.assert_allclose(res.goal_pose, toy_graph.poses[res.goal_node])
 
 
 def test_refine_does_not_touch_field_parameters(toy_field, toy_graph):

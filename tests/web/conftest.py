@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import networkx as nx
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from lamp_core.geometry import base_quat_from_yaw, camera_quat_from_yaw, yaw_from_camera_quat
 from web.convert import pose_from_json
@@ -102,7 +103,10 @@ def loop_map(site="campus", level="L1", n=60, radius=20.0, elevation=0.0, cam_h=
 class FakeBackend:
     """Implements ``ViewerBackend`` (+ the optional methods unless disabled)."""
 
-    def __init__(self, maps: list[FakeMap], *, node_scores_in_response: bool = True):
+    def __init__(self, maps: list[FakeMap], *, node_scores_in_response: bool = True,
+                 goal_offset=(0.5, 0.3, 0.0)):
+        self.goal_offset = np.asarray(goal_offset, dtype=np.float64)
+        """Refined goal minus the goal node's position (m): the fine path's extent."""
         self.maps = {(m.site, m.level): m for m in maps}
         self.requests: list[dict] = []
         self.heatmap_calls: list[tuple] = []
@@ -160,15 +164,15 @@ class FakeBackend:
         ys = lo[1] + (np.arange(ny_) + 0.5) * resolution
         X, Y = np.meshgrid(xs, ys)  # [H, W]
         node_sims = self.node_similarities(site_id, level_name, text)
-        d = np.linalg.norm(np.stack([X.ravel(), Y.ravel()], 1)[:, None] - m.graph.poses[None, :, :2], axis=2)
-        sims = node_sims[d.argmin(1)].reshape(X.shape).astype(np.float32)
+        _, nearest = cKDTree(m.graph.poses[:, :2]).query(np.stack([X.ravel(), Y.ravel()], 1))
+        sims = node_sims[nearest].reshape(X.shape).astype(np.float32)
         return FakeHeatmap(xs, ys, sims, float(height), float(resolution))
 
     def traversal_points(self, site_id, level_name):
         return self.maps[(site_id, level_name)].traversal
 
     # -- the answer, in the service's JSON shape
-    def answer(self, request: dict, *, goal_offset=(0.5, 0.3, 0.0)) -> dict:
+    def answer(self, request: dict) -> dict:
         m = self.maps[(request["site_id"], request["start"]["level_name"])]
         lv = m.level
         text = request["goal"]["text"]
@@ -188,7 +192,7 @@ class FakeBackend:
             pl = pl if a < b else pl[::-1]
             wps.extend(pl[1:] if len(wps) > 1 else pl)
         wps = np.array(wps)
-        goal_pos = P[g_node, :3] + np.asarray(goal_offset)
+        goal_pos = P[g_node, :3] + self.goal_offset
         goal_yaw = float(yaw_from_camera_quat(P[g_node, 3:])) + 0.4
         goal_q = camera_quat_from_yaw(goal_yaw)
         fine = np.linspace(P[g_node, :3], goal_pos, 4)

@@ -166,8 +166,11 @@ def test_heatmap_size_position_and_colours(viewer, backend):
     assert up >= 2 and img.shape == (H * up, W * up, 4)
     assert img.shape[0] <= viewer.config.heatmap_max_image_side
     assert h.render_width == pytest.approx(W * res) and h.render_height == pytest.approx(H * res)
-    np.testing.assert_allclose(world_pos(viewer, h),
-                               [(hm.xs[0] + hm.xs[-1]) / 2, (hm.ys[0] + hm.ys[-1]) / 2, height], atol=TOL)
+    # Centred on the grid; drawn a little below its height so nodes and paths stay visible.
+    drop = height - world_pos(viewer, h)[2]
+    assert 0 < drop <= max(0.05, viewer.extent / 400) + TOL
+    np.testing.assert_allclose(world_pos(viewer, h)[:2],
+                               [(hm.xs[0] + hm.xs[-1]) / 2, (hm.ys[0] + hm.ys[-1]) / 2], atol=TOL)
     # Row i of the image is ys[i] (image rows run along +y); colours follow the sims.
     lo, hi = viewer.color_range
     np.testing.assert_array_equal(img[::up, ::up, :3], C.viridis(hm.sims, lo, hi))
@@ -177,9 +180,10 @@ def test_heatmap_size_position_and_colours(viewer, backend):
     assert len(backend.heatmap_calls) == n + 1 and backend.heatmap_calls[-1][4] == pytest.approx(2.0)
     h2 = viewer.handle("heatmap")
     assert np.asarray(h2.image).shape[0] < img.shape[0] * 2.0 / 0.4 and h2.render_width > 0
+    n = len(backend.heatmap_calls)
     viewer.update_heatmap(height=2.0)
-    assert backend.heatmap_calls[-1][3] == pytest.approx(2.0)
-    assert world_pos(viewer, viewer.handle("heatmap"))[2] == pytest.approx(2.0, abs=TOL)
+    assert len(backend.heatmap_calls) == n + 1 and backend.heatmap_calls[-1][3] == pytest.approx(2.0)
+    assert world_pos(viewer, viewer.handle("heatmap"))[2] == pytest.approx(2.0 - drop, abs=TOL)
 
 
 def test_heatmap_capped_to_max_cells(backend):

@@ -1,0 +1,161 @@
+"""Admin: import, replace, delete and list level maps (``Authorization: Bearer <key>``).
+
+A bundle arrives either as a server-side directory (JSON ``{"path": ...}``, which must lie
+inside ``LAMP_DATA_DIR``) or as an upload: a ``.tar.gz`` / ``.tar`` / ``.zip`` archive sent
+as the raw body (``Content-Type: application/gzip``, ``application/x-tar``,
+``application/zip`` or ``application/octet-stream``) or as the ``file`` field of
+``multipart/form-data``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+from fastapi import APIRouter, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from pydantic import ValidationError
+from sqlalchemy import select
+from sqlalchemy.orm import selectinload
+
+from ...errors import ApiError, validation_errors
+from ...models import Level, Site
+from ...schemas import MapImportPath, MapPublic, MapsPublic
+from ..deps import AdminDep, ServicesDep, SessionDep
+from .common import problems
+
+router = APIRouter(prefix="/v1/admin", tags=["admin"], responses=problems(401, 403))
+
+ARCHIVE_TYPES = ("application/gzip", "application/x-gzip", "application/x-tar", "application/zip",
+                 "application/x-zip-compressed", "application/octet-stream", "application/x-gtar")
+
+_BODY_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/MapImportPath"},
+                                 "example": {"path": "bundles/campus-L1"}},
+            "multipart/form-data": {"schema": {"type": "object", "properties": {
+                "file": {"type": "string", "format": "binary", "description": "bundle .tar.gz or .zip"}},
+                "required": ["file"]}},
+            "application/gzip": {"schema": {"type": "string", "format": "binary"}},
+            "application/zip": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
+
+
+def map_public(level: Level, site_id: str, services) -> MapPublic:
+    try:
+        loaded = services.registry.get(site_id, level.level_name).version == level.version
+    except Exception:  # noqa: BLE001
+        loaded = False
+    return MapPublic(site_id=site_id, level_name=level.level_name, version=level.version, sha256=level.sha256,
+                     map_id=level.map_id, bundle_path=level.bundle_path, encoder=level.encoder_id,
+                     embedding_dim=level.dimension, elevation_m=level.elevation, node_count=level.node_count,
+                     edge_count=level.edge_count, simulated=level.simulated, loaded=loaded,
+                     created_at=level.created_at, updated_at=level.updated_at)
+
+
+async def _receive_bundle(request: Request, services) -> tuple[Path, Path | None]:
+    """Return ``(bundle_dir, tmp_dir_to_remove)`` from a JSON path, a multipart upload or a raw archive."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    store = services.store
+    if ctype == "application/json" or ctype.endswith("+json"):
+        raw = await request.body()
+        try:
+            body = MapImportPath.model_validate(json.loads(raw or b"null"))
+        except json.JSONDecodeError as e:
+            raise ApiError("BAD_REQUEST", f"malformed JSON body: {e}", status=400) from None
+        except ValidationError as e:
+            errs = validation_errors([{**x, "loc": ("body", *x.get("loc", ()))} for x in e.errors()])
+            raise ApiError("BAD_REQUEST", "invalid request: " + "; ".join(f"{x['pointer'] or '/'}: {x['detail']}"
+                                                                         for x in errs), status=400,
+                           errors=errs) from None
+        return store.resolve_server_path(body.path), None
+    tmp = store.new_tmp_dir()
+    try:
+        spool = tempfile.SpooledTemporaryFile(max_size=8 << 20, dir=tmp)
+        if ctype == "multipart/form-data":
+            form = await request.form(max_files=1, max_fields=10)
+            upload = form.get("file")
+            if upload is None or isinstance(upload, str):
+                raise ApiError("BAD_REQUEST", "multipart upload needs a 'file' field holding the archive",
+                               status=400, errors=[{"pointer": "/file", "detail": "missing"}])
+            while chunk := await upload.read(1 << 20):
+                spool.write(chunk)
+            await form.close()
+        elif ctype in ARCHIVE_TYPES:
+            async for chunk in request.stream():
+                spool.write(chunk)
+        else:
+            raise ApiError("UNSUPPORTED_MEDIA_TYPE", f"Content-Type {ctype or '(none)'!r} is not accepted; send "
+                                                     f"application/json {{\"path\": ...}}, multipart/form-data "
+                                                     f"or an archive (application/gzip, application/zip)")
+        spool.seek(0)
+        bundle = await run_in_threadpool(store.extract_archive, spool, tmp / "x")
+        spool.close()
+        return bundle, tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+async def _import(request: Request, services, mode: str, site_id: str | None = None,
+                  level_name: str | None = None):
+    bundle, tmp = await _receive_bundle(request, services)
+    try:
+        result = await run_in_threadpool(services.store.import_bundle, bundle, mode=mode, site_id=site_id,
+                                         level_name=level_name)
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return result
+
+
+@router.post("/maps", response_model=MapPublic, status_code=201, summary="Import a level map",
+             openapi_extra=_BODY_DOC, responses=problems(400, 409, 413, 415, 422))
+async def import_map(request: Request, response: Response, services: ServicesDep, _key: AdminDep) -> MapPublic:
+    result = await _import(request, services, "create")
+    lv = result.level
+    response.headers["Location"] = f"/v1/admin/maps/{result.site_id}/{lv.level_name}"
+    return map_public(lv, result.site_id, services)
+
+
+@router.put("/maps/{site_id}/{level_name}", response_model=MapPublic, summary="Create or replace a level map",
+            description="Queries in flight finish on the old version; new queries see the new one "
+                        "(`map_version` increments).",
+            openapi_extra=_BODY_DOC, responses={**problems(400, 413, 415, 422), 201: {"model": MapPublic}})
+async def replace_map(site_id: str, level_name: str, request: Request, response: Response,
+                      services: ServicesDep, _key: AdminDep) -> MapPublic:
+    result = await _import(request, services, "replace", site_id, level_name)
+    if result.created:
+        response.status_code = 201
+    return map_public(result.level, site_id, services)
+
+
+@router.delete("/maps/{site_id}/{level_name}", status_code=204, summary="Delete a level map",
+               responses=problems(404))
+def delete_map(site_id: str, level_name: str, services: ServicesDep, _key: AdminDep) -> Response:
+    services.store.delete(site_id, level_name)
+    return Response(status_code=204)
+
+
+@router.get("/maps", response_model=MapsPublic, summary="List imported maps")
+def list_maps(session: SessionDep, services: ServicesDep, _key: AdminDep) -> MapsPublic:
+    sites = session.scalars(select(Site).options(selectinload(Site.levels)).order_by(Site.site_id)).all()
+    data = [map_public(lv, s.site_id, services) for s in sites for lv in s.levels]
+    return MapsPublic(data=data, count=len(data))
+
+
+@router.get("/maps/{site_id}/{level_name}", response_model=MapPublic, summary="One imported map",
+            responses=problems(404))
+def get_map(site_id: str, level_name: str, session: SessionDep, services: ServicesDep, _key: AdminDep) -> MapPublic:
+    level = session.scalar(select(Level).join(Level.site).where(Site.site_id == site_id,
+                                                                 Level.level_name == level_name))
+    if level is None:
+        raise ApiError("UNKNOWN_MAP", f"no map is imported for {site_id}/{level_name}")
+    return map_public(level, site_id, services)
+

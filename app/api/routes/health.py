@@ -1,0 +1,39 @@
+"""Health and metrics, outside ``/v1`` and unauthenticated."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+
+from ...errors import ApiError
+from ..deps import ServicesDep
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/livez", summary="Liveness: the process serves HTTP")
+def livez() -> dict:
+    return {"status": "alive"}
+
+
+@router.get("/healthz", summary="Health: liveness plus the start-up state (always 200 while serving)")
+def healthz(services: ServicesDep) -> dict:
+    rd = services.readiness
+    return {"status": "ok", "ready": rd.ready, "state": rd.state, "detail": rd.detail,
+            "maps_loaded": len(services.registry), "viewer": services.viewer is not None}
+
+
+@router.get("/readyz", summary="Readiness: maps loaded (503 with Retry-After until then)",
+            responses={503: {"description": "Not ready (problem+json, code NOT_READY)"}})
+def readyz(services: ServicesDep) -> dict:
+    rd = services.readiness
+    if not rd.ready:
+        raise ApiError("NOT_READY", f"{rd.state}: {rd.detail}", headers={"Retry-After": "5"})
+    return {"status": "ready", "maps_loaded": len(services.registry),
+            "load_failures": services.load_failures}
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
+            responses={200: {"content": {"text/plain": {}}}})
+def metrics(services: ServicesDep, request: Request) -> Response:
+    body, ctype = services.metrics.render()
+    return Response(body, media_type=ctype)

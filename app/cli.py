@@ -1,0 +1,65 @@
+"""``lamp serve``: run the HTTP service (one uvicorn worker) with the embedded viewer.
+
+The core CLI (``lamp_core.cli``) loads this through the entry-point group ``lamp.commands``
+(``serve = "app.cli:add_serve_subparser"``); ``python -m app serve`` works without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from .settings import SettingsError, load_settings
+
+
+def add_serve_subparser(subparsers) -> argparse.ArgumentParser:
+    """Register ``serve`` on an ``argparse`` sub-parsers object; returns the new parser."""
+    p = subparsers.add_parser(
+        "serve", help="run the HTTP API (and the 3D viewer); settings also from LAMP_* variables",
+        description="Run the LAMP HTTP service. Every option overrides the LAMP_* environment variable "
+                    "of the same name. With an empty data dir the simulated demo site "
+                    "(LAMP_DEMO_PRESET) is built in the background; /readyz is 503 until it is served.")
+    p.add_argument("--host", help="bind address (LAMP_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="HTTP port (LAMP_PORT, default 8000)")
+    p.add_argument("--data-dir", help="data directory (LAMP_DATA_DIR, default ./data)")
+    p.add_argument("--database-url", help="SQLAlchemy URL (LAMP_DATABASE_URL; default SQLite in the data dir)")
+    p.add_argument("--demo-preset", help="tiny | small | campus | none (LAMP_DEMO_PRESET, default small)")
+    p.add_argument("--device", help="cpu | cuda | cuda:N | mps (LAMP_DEVICE)")
+    p.add_argument("--viewer-port", type=int, help="viser viewer port (LAMP_VIEWER_PORT, default 8080)")
+    p.add_argument("--no-viewer", action="store_true", help="do not start the 3D viewer (LAMP_VIEWER=0)")
+    p.add_argument("--log-level", help="debug | info | warning | error (LAMP_LOG_LEVEL)")
+    p.set_defaults(func=run_serve)
+    return p
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """Run the server until interrupted; returns the exit status (2 on bad settings)."""
+    try:
+        settings = load_settings(host=args.host, port=args.port, data_dir=args.data_dir,
+                                 database_url=args.database_url, demo_preset=args.demo_preset,
+                                 device=args.device, viewer_port=args.viewer_port,
+                                 viewer=False if args.no_viewer else None, log_level=args.log_level)
+    except SettingsError as e:
+        print(f"lamp serve: {e}", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    from .main import RequestIdFilter, create_app
+
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s")
+    for h in logging.getLogger().handlers:
+        h.addFilter(RequestIdFilter())
+    app = create_app(settings)
+    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level=settings.log_level,
+                timeout_graceful_shutdown=10, access_log=settings.log_level == "debug")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m app", description="LAMP service")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_serve_subparser(sub)
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)

@@ -1,0 +1,236 @@
+"""The FastAPI application: ``create_app(settings) -> FastAPI``.
+
+Start-up (lifespan): create the data dir, apply the Alembic migrations, then — in a
+background thread, after the server is bound — load every imported map, build the
+simulated demo site when there is none (``LAMP_DEMO_PRESET``), mark the service ready and
+start the viser viewer when enabled. ``/readyz`` answers 503 until then.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import logging
+import re
+import uuid
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from .db import make_engine, make_session_factory, run_migrations
+from .errors import ApiError, install_error_handlers, problem_body
+from .services import Services
+from .settings import Settings, load_settings
+
+log = logging.getLogger("lamp.app")
+
+request_id_var: contextvars.ContextVar[str] = contextvars.ContextVar("lamp_request_id", default="-")
+_RID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+_TRACEPARENT_RE = re.compile(r"^[0-9a-f]{2}-([0-9a-f]{32})-[0-9a-f]{16}-[0-9a-f]{2}$")
+
+API_DESCRIPTION = """
+LAMP answers natural-language navigation goals on **implicit language maps**: per level, a
+neural field F(pose) → CLIP-like embedding (a von Mises–Fisher distribution) plus a sparse
+topological graph of poses. `POST /v1/query` returns the goal pose, top-k candidates, the
+coarse route over the graph and the fine (refined) path, in ROS message shapes.
+
+* Frames: the site's `map` frame, right-handed, z up, metres (REP 103/105); quaternions are
+  objects `{x, y, z, w}`; every pose has `level_name` and `yaw`.
+* Errors: RFC 9457 `application/problem+json` with a stable `code` (see `/problems`).
+* Admin endpoints need `Authorization: Bearer <key>` (keys from `LAMP_ADMIN_KEYS`).
+* Health: `/livez`, `/readyz` (503 until maps are loaded), `/healthz`; metrics: `/metrics`.
+
+**The embedded demo site is simulated**: it is built on first start from a simulated
+semantic camera (text embeddings of visible objects, occlusion and noise), not from real
+images. Real sites are built from real images with open_clip. The examples below work on
+the demo site once `/readyz` says ready.
+"""
+
+
+class RequestIdFilter(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.request_id = request_id_var.get()
+        return True
+
+
+class RequestIdMiddleware:
+    """Accept ``X-Request-ID`` (or the trace id of ``traceparent``), else make one; echo it in
+    the response and in log records."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        rid = headers.get("x-request-id", "").strip()
+        if not _RID_RE.match(rid):
+            m = _TRACEPARENT_RE.match(headers.get("traceparent", "").strip())
+            rid = m.group(1) if m else uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        token = request_id_var.set(rid)
+
+        async def send_with_id(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                hdrs = [(k, v) for k, v in message.get("headers", []) if k.lower() != b"x-request-id"]
+                hdrs.append((b"x-request-id", rid.encode("latin-1")))
+                message = {**message, "headers": hdrs}
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            request_id_var.reset(token)
+
+
+class BodyLimitMiddleware:
+    """413 problem+json for bodies above the limit (``Content-Length`` checked up front,
+    streamed bodies counted). Admin map uploads get ``max_upload_bytes``."""
+
+    def __init__(self, app: ASGIApp, max_body: int, max_upload: int) -> None:
+        self.app = app
+        self.max_body = max_body
+        self.max_upload = max_upload
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = self.max_upload if scope.get("path", "").startswith("/v1/admin/maps") else self.max_body
+        for k, v in scope.get("headers", []):
+            if k.lower() == b"content-length":
+                try:
+                    n = int(v)
+                except ValueError:
+                    n = -1
+                if n > limit:
+                    await _send_problem(scope, send, 413, "PAYLOAD_TOO_LARGE",
+                                        f"request body of {n} bytes exceeds the limit of {limit} bytes")
+                    return
+        seen = 0
+
+        async def limited_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:
+                    raise ApiError("PAYLOAD_TOO_LARGE", f"request body exceeds the limit of {limit} bytes")
+            return message
+
+        await self.app(scope, limited_receive, send)
+
+
+async def _send_problem(scope: Scope, send: Send, status: int, code: str, detail: str) -> None:
+    import json
+
+    body = problem_body(None, code=code, status=status, detail=detail)
+    body["instance"] = scope.get("path")
+    rid = (scope.get("state") or {}).get("request_id")
+    if rid:
+        body["request_id"] = rid
+    data = json.dumps(body).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/problem+json"),
+                            (b"content-length", str(len(data)).encode()), (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": data})
+
+
+def _configure_logging(level: str) -> None:
+    lg = logging.getLogger("lamp")
+    lg.setLevel(level.upper())
+    for name in ("lamp", "lamp_core"):
+        logging.getLogger(name).setLevel(level.upper())
+    if not any(isinstance(f, RequestIdFilter) for f in lg.filters):
+        lg.addFilter(RequestIdFilter())
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the service app. Nothing touches the disk until the app's lifespan starts."""
+    settings = settings or load_settings()
+    _configure_logging(settings.log_level)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        data_dir = settings.resolved_data_dir
+        data_dir.mkdir(parents=True, exist_ok=True)
+        db = make_engine(settings.sqlalchemy_url)
+        run_migrations(db)
+        services = Services.create(settings, db, make_session_factory(db))
+        app.state.services = services
+        services.start_background()
+        log.info("LAMP service up on http://%s:%d (data dir %s)", settings.host, settings.port, data_dir)
+        try:
+            yield
+        finally:
+            services.shutdown()
+
+    app = FastAPI(
+        title="LAMP — implicit language map service",
+        version=_version(),
+        description=API_DESCRIPTION,
+        lifespan=lifespan,
+        openapi_tags=[
+            {"name": "query", "description": "Language goals → goal pose, coarse route, fine path."},
+            {"name": "sites", "description": "Sites, levels, graph nodes/edges, heatmaps."},
+            {"name": "admin", "description": "Import / replace / delete maps (Bearer key)."},
+            {"name": "health", "description": "Liveness, readiness, metrics."},
+        ],
+    )
+    app.state.settings = settings
+    install_error_handlers(app)
+
+    from .api.routes import admin, health, pages, query, sites
+
+    app.include_router(query.router)
+    app.include_router(sites.router)
+    app.include_router(admin.router)
+    app.include_router(health.router)
+    app.include_router(pages.router)
+
+    app.add_middleware(BodyLimitMiddleware, max_body=settings.max_body_bytes, max_upload=settings.max_upload_bytes)
+    app.add_middleware(RequestIdMiddleware)
+
+    _install_openapi(app)
+    return app
+
+
+def _install_openapi(app: FastAPI) -> None:
+    """OpenAPI whose query examples name the served demo site (regenerated when it changes)."""
+    from .api.routes.query import query_examples
+
+    cache: dict[str, Any] = {}
+
+    def openapi() -> dict[str, Any]:
+        services = getattr(app.state, "services", None)
+        example = services.demo_example if services is not None else None
+        key = repr(example)
+        if cache.get("key") == key:
+            return cache["schema"]
+        schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                             routes=app.routes, tags=app.openapi_tags)
+        examples = query_examples(example)
+        for path in ("/v1/query", "/query"):
+            op = schema.get("paths", {}).get(path, {}).get("post")
+            if op and "requestBody" in op:
+                op["requestBody"]["content"]["application/json"]["examples"] = examples
+        cache.update(key=key, schema=schema)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("lamp")
+    except Exception:  # noqa: BLE001 - not installed (source checkout)
+        import lamp_core
+
+        return getattr(lamp_core, "__version__", "0")

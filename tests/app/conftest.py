@@ -1,0 +1,188 @@
+"""Fixtures of the service tests.
+
+The ``tiny`` simulated site is simulated and built ONCE per test session (map builds cost
+CPU time) into a session temp dir, in the demo cache layout (``<dir>/demo/tiny-seed0``);
+apps under test get a fresh data dir seeded with a copy of that cache, so their start-up
+exercises the real demo path (import from cache) without rebuilding.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+ADMIN_KEY = "test-admin-key-0123456789"
+
+
+def _env_clean(monkeypatch) -> None:
+    import os
+
+    for k in list(os.environ):
+        if k.startswith("LAMP_"):
+            monkeypatch.delenv(k, raising=False)
+
+
+@pytest.fixture(autouse=True)
+def _no_lamp_env(monkeypatch):
+    """Tests never see the developer's LAMP_* variables."""
+    _env_clean(monkeypatch)
+
+
+@pytest.fixture
+def make_settings(tmp_path):
+    from app.settings import load_settings
+
+    def make(**kw):
+        kw.setdefault("data_dir", tmp_path / "data")
+        kw.setdefault("demo_preset", "none")
+        kw.setdefault("viewer", False)
+        kw.setdefault("admin_keys", ADMIN_KEY)
+        return load_settings(**kw)
+
+    return make
+
+
+@pytest.fixture
+def empty_client(make_settings):
+    """A running app with no maps (demo disabled)."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    app = create_app(make_settings())
+    with TestClient(app, raise_server_exceptions=False) as client:
+        assert app.state.services.readiness.wait(30)
+        yield client
+
+
+@pytest.fixture(scope="session")
+def tiny_cache(tmp_path_factory):
+    """``<dir>`` holding ``demo/tiny-seed0`` (the built tiny site); built once per session."""
+    pytest.importorskip("lamp_core.sim", reason="lamp_core.sim not available yet")
+    from app.demo import build_demo
+
+    root = tmp_path_factory.mktemp("tiny-site")
+    demo = build_demo(root, "tiny", 0)
+    assert demo.bundles, "the tiny demo produced no bundle"
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_demo(tiny_cache):
+    from app.demo import demo_cache_dir, load_cached
+
+    return load_cached(demo_cache_dir(tiny_cache, "tiny", 0))
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tiny_demo) -> Path:
+    """Path of the tiny site's (first) level bundle (read-only: copy before modifying)."""
+    return tiny_demo.bundles[0]
+
+
+def seed_data_dir(tiny_cache: Path, data_dir: Path) -> Path:
+    dst = data_dir / "demo"
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(tiny_cache / "demo" / "tiny-seed0", dst / "tiny-seed0")
+    return data_dir
+
+
+def start_client(settings):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    app = create_app(settings)
+    client = TestClient(app, raise_server_exceptions=False)
+    client.__enter__()
+    assert app.state.services.readiness.wait(120), app.state.services.readiness.detail
+    return client
+
+
+@pytest.fixture(scope="session")
+def tiny_client(tiny_cache, tmp_path_factory):
+    """One shared app serving the tiny demo site (read-only tests only)."""
+    from app.settings import load_settings
+
+    data = seed_data_dir(tiny_cache, tmp_path_factory.mktemp("served"))
+    settings = load_settings(data_dir=data, demo_preset="tiny", viewer=False, admin_keys=ADMIN_KEY)
+    client = start_client(settings)
+    yield client
+    client.__exit__(None, None, None)
+
+
+@pytest.fixture
+def fresh_tiny_client(tiny_cache, tmp_path):
+    """A private app serving the tiny demo (for tests that change maps)."""
+    from app.settings import load_settings
+
+    data = seed_data_dir(tiny_cache, tmp_path / "data")
+    settings = load_settings(data_dir=data, demo_preset="tiny", viewer=False, admin_keys=ADMIN_KEY)
+    client = start_client(settings)
+    yield client
+    client.__exit__(None, None, None)
+
+
+@pytest.fixture(scope="session")
+def tiny_query(tiny_client, tiny_demo) -> dict:
+    """A valid query body on the tiny site."""
+    import copy
+
+    return copy.deepcopy(tiny_demo.example)
+
+
+@pytest.fixture(scope="session")
+def admin_key() -> str:
+    return ADMIN_KEY
+
+
+@pytest.fixture(scope="session")
+def auth() -> dict[str, str]:
+    """Admin request headers."""
+    return {"Authorization": f"Bearer {ADMIN_KEY}"}
+
+
+@pytest.fixture(scope="session")
+def problem():
+    """``problem(resp, status, code) -> body``: assert an RFC 9457 problem response."""
+    return assert_problem
+
+
+def assert_problem(resp, status: int, code: str) -> dict:
+    assert resp.status_code == status, (resp.status_code, resp.text)
+    assert resp.headers["content-type"].startswith("application/problem+json"), resp.headers
+    body = resp.json()
+    assert body["status"] == status and body["code"] == code, body
+    for k in ("type", "title", "detail", "instance"):
+        assert k in body, body
+    assert "Traceback" not in resp.text
+    return body
+
+
+def clone_bundle(src: Path, dst: Path, meta: dict | None = None, graph_fn=None) -> Path:
+    """Copy a bundle, updating ``bundle.json`` keys and optionally rewriting its graph
+    (``graph_fn(TopoGraph) -> TopoGraph``; the file hash is updated)."""
+    import json
+
+    from lamp_core.bundle import sha256_file
+
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "bundle.json").read_text())
+    m.update(meta or {})
+    if graph_fn is not None:
+        from lamp_core.graph import TopoGraph
+
+        g = graph_fn(TopoGraph.load(dst / "graph.npz"))
+        (dst / "graph.npz").unlink()
+        g.save(dst / "graph.npz")
+        m["files"]["graph.npz"] = sha256_file(dst / "graph.npz")
+    (dst / "bundle.json").write_text(json.dumps(m, indent=1))
+    return dst
+
+
+@pytest.fixture(scope="session")
+def clone():
+    """``clone(src, dst, meta=None, graph_fn=None) -> dst``: a modified copy of a bundle."""
+    return clone_bundle
