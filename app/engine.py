@@ -194,6 +194,8 @@ class QueryEngine:
         self.is_ready = is_ready or (lambda: True)
         self._text_cache: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
         self._text_cache_size = text_cache_size
+        self._heatmap_cache: OrderedDict[tuple, Any] = OrderedDict()
+        """Recent heatmaps (keyed by map version, so a replaced map is never served stale)."""
         self._cache_lock = threading.Lock()
 
     # ------------------------------------------------------------------ lookup
@@ -400,10 +402,22 @@ class QueryEngine:
             raise ApiError("NOT_READY", "maps are still loading; retry shortly", headers={"Retry-After": "5"})
         entry = self.registry.get(site_id, level_name)
         cells = min(max_cells or self.settings.max_heatmap_cells, self.settings.max_heatmap_cells)
-        z = self.embed_text(entry.map.encoder_id, self.check_text(text, pointer="/query/text"))
+        text = self.check_text(text, pointer="/query/text")
+        key = (entry.site_id, entry.level_name, entry.version, text, height, float(resolution), cells)
+        with self._cache_lock:
+            hit = self._heatmap_cache.get(key)
+            if hit is not None:
+                self._heatmap_cache.move_to_end(key)
+                return entry, hit
+        z = self.embed_text(entry.map.encoder_id, text)
+        hm = entry.map.similarity_grid(z, height=height, resolution=resolution, max_cells=cells)
         if self.metrics is not None:
             self.metrics.heatmaps_total.inc()
-        return entry, entry.map.similarity_grid(z, height=height, resolution=resolution, max_cells=cells)
+        with self._cache_lock:
+            self._heatmap_cache[key] = hm
+            while len(self._heatmap_cache) > 16:
+                self._heatmap_cache.popitem(last=False)
+        return entry, hm
 
 
 def request_dict(req: QueryRequest) -> dict[str, Any]:

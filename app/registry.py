@@ -15,16 +15,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from lamp_core.errors import LampError
+from lamp_core.errors import QueryError
 
 log = logging.getLogger("lamp.registry")
 
 
-class UnknownSite(LampError):
+class UnknownSite(QueryError):
     code = "UNKNOWN_SITE"
 
 
-class UnknownLevel(LampError):
+class UnknownLevel(QueryError):
     code = "UNKNOWN_LEVEL"
 
 

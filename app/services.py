@@ -107,12 +107,20 @@ class Services:
         self._start_viewer()
 
     def warm_encoders(self) -> None:
-        """Load each map's text encoder now, so the first query does not pay for it."""
-        for enc_id in sorted({e.map.encoder_id for e in self.registry.entries()}):
+        """Load each map's text encoder and run one query per map now, so the first client
+        query does not pay for model loading and first-call set-up."""
+        for entry in self.registry.entries():
+            m = entry.map
             try:
-                self.engine.embed_text(enc_id, "warm-up")
+                z = self.engine.embed_text(m.encoder_id, "warm-up")
             except Exception as e:  # noqa: BLE001 - queries on that map will report ENCODER_UNAVAILABLE
-                log.warning("encoder %s unavailable: %s", enc_id, e)
+                log.warning("encoder %s of %s/%s unavailable: %s", m.encoder_id, entry.site_id,
+                            entry.level_name, e)
+                continue
+            try:
+                m.query(z, m.graph.poses[0], top_k=1)
+            except Exception as e:  # noqa: BLE001 - e.g. NO_VALID_ROUTE is irrelevant here
+                log.debug("warm-up query on %s/%s: %s", entry.site_id, entry.level_name, e)
 
     def _import_demo(self, preset: str) -> None:
         from .demo import build_demo

@@ -46,8 +46,8 @@ class Settings(BaseSettings):
     """HTTP port."""
     viewer: bool = True
     """Start the viser 3D viewer beside the API (when the ``web`` package is present)."""
-    viewer_port: int = Field(8080, ge=1, le=65535)
-    """Port of the viser viewer."""
+    viewer_port: int = Field(8080, ge=0, le=65535)
+    """Port of the viser viewer (0: any free port)."""
     device: str = "cpu"
     """Torch device for fields and encoders: ``cpu``, ``cuda``, ``cuda:N`` or ``mps``."""
     demo_preset: str = "small"
@@ -63,14 +63,13 @@ class Settings(BaseSettings):
     """Largest accepted admin upload (bundle archive, bytes); also caps the extracted size."""
     max_top_k: int = Field(50, ge=1, le=10_000)
     """Largest ``options.top_k`` a query may ask for."""
-    max_heatmap_cells: int = Field(250_000, ge=16, le=25_000_000)
-    """Most cells a heatmap may have (the grid is coarsened to fit)."""
+    max_heatmap_cells: int = Field(40_000, ge=16, le=4_000_000)
+    """Most cells a heatmap may have (the grid is coarsened to fit; each cell costs 8 field
+    evaluations)."""
     allow_random_weights: bool = False
     """Accept bundles marked ``random_weights`` (test-only open_clip weights). Never in production."""
     log_level: str = "info"
     """Python logging level of the service: debug, info, warning, error."""
-    startup_timeout_s: float = Field(3600.0, gt=0)
-    """How long a blocking wait for readiness (``lamp serve --wait``) may take."""
 
     # ------------------------------------------------------------------ validators
     @field_validator("device")
@@ -124,7 +123,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _ports_differ(self) -> "Settings":
-        if self.viewer and self.viewer_port == self.port:
+        if self.viewer and self.viewer_port and self.viewer_port == self.port:
             raise ValueError(f"LAMP_VIEWER_PORT ({self.viewer_port}) must differ from LAMP_PORT ({self.port})")
         return self
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,12 +60,13 @@ class BuildConfig:
 
 def _presets() -> dict[str, BuildConfig]:
     return {
-        "tiny": BuildConfig(field_preset="tiny", train=TRAIN_PRESETS["tiny"],
-                            sampling=SamplingConfig(n_nodes=120)),
-        "small": BuildConfig(field_preset="small", train=TRAIN_PRESETS["small"],
-                             sampling=SamplingConfig(n_nodes=600)),
-        "campus": BuildConfig(field_preset="default", train=TRAIN_PRESETS["default"],
-                              sampling=SamplingConfig(n_nodes=2000)),
+        # Epoch counts, not time caps, bound training: a time cap makes the map depend on the load.
+        "tiny": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=120),
+                            train=replace(TRAIN_PRESETS["small"], epochs=80, patience=None)),
+        "small": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=600),
+                             train=replace(TRAIN_PRESETS["small"], epochs=60, patience=15)),
+        "campus": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=2000),
+                              train=replace(TRAIN_PRESETS["default"], epochs=40, batch_size=2048, patience=10)),
         "default": BuildConfig(),
     }
 

@@ -21,8 +21,8 @@ Otherwise construction fails at once with :class:`~lamp_core.errors.EncoderError
 what was looked for and how to provide it. Without ``LAMP_CLIP_ALLOW_DOWNLOAD=1``,
 ``HF_HUB_OFFLINE=1`` is set (unless the user set it) so no library waits on the network.
 
-Device: ``"cpu"`` (fp32), ``"cuda"``/``"cuda:N"`` (fp16 weights, fp32 outputs) or
-``"auto"`` (CUDA when available, else CPU).
+Device: ``"cpu"`` (fp32), ``"cuda"``/``"cuda:N"`` (fp16 weights, fp32 outputs), ``"mps"``
+(fp32) or ``"auto"`` (CUDA when available, else CPU).
 
 The model ``lamp-tiny`` (``open_clip:lamp-tiny:random``) is a 32-d, two-layer
 architecture registered with open_clip on first use, for fast tests and smoke runs; it
@@ -60,10 +60,12 @@ DEFAULT_CLIP_ID = "open_clip:ViT-B-32:laion2b_s34b_b79k"
 TINY_MODEL = "lamp-tiny"
 TINY_MODEL_CFG: dict[str, Any] = {
     "embed_dim": 32,
-    "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "patch_size": 16},
+    "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "patch_size": 8, "pool_type": "avg"},
     "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 2},
 }
-"""open_clip config of ``lamp-tiny``: 32-d output, two layers per tower, 64-px images."""
+"""open_clip config of ``lamp-tiny``: 32-d output, two layers per tower, 64-px images in
+8-px patches. Average pooling of the patch tokens keeps random-weight embeddings of
+different images far apart (a random class token makes them all nearly parallel)."""
 
 _CHECKPOINT_NAMES = ("open_clip_model.safetensors", "open_clip_pytorch_model.safetensors",
                      "model.safetensors", "open_clip_pytorch_model.bin", "pytorch_model.bin",
@@ -113,8 +115,12 @@ def resolve_device(device: str) -> str:
             raise EncoderError(f"device {device!r} requested but CUDA is not available on this "
                                f"machine; use --device cpu (or auto)")
         return dev
+    if dev == "mps":
+        if not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+            raise EncoderError(f"device {device!r} requested but Apple MPS is not available; use --device cpu")
+        return dev
     if dev != "cpu":
-        raise EncoderError(f"unknown device {device!r}; use 'cpu', 'cuda', 'cuda:N' or 'auto'")
+        raise EncoderError(f"unknown device {device!r}; use 'cpu', 'cuda', 'cuda:N', 'mps' or 'auto'")
     return dev
 
 

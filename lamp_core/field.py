@@ -14,6 +14,9 @@ Inputs:
   inputs and outputs (one rotation, one answer). They get their own, lower-frequency
   encoding (``rot_freqs``).
 
+The encoding is ``[p (3), r (9), sin(2^k π ·), cos(2^k π ·)]``, every octave of every
+input, built with one matrix product so the planner's many small-batch calls stay cheap.
+
 The MLP (ReLU, ``depth`` layers of width ``hidden``) concatenates the encoding back in
 at layer ``skip_at``. Heads: ``μ = normalize(W_μ h)``, ``ℓ = log κ = ℓmin + (ℓmax−ℓmin)·
 sigmoid(w·h + b)`` with ``b`` set so that κ ≈ ``init_kappa`` (default: ``dim``) at init.
@@ -149,30 +152,46 @@ def bounds_normalisation(positions: np.ndarray, margin: float = 0.1,
     return offset, scale
 
 
+def _quat_products_to_matrix() -> torch.Tensor:
+    """``[16, 9]``: rotation-matrix entries (row-major) as a linear map of the outer product
+    ``q qᵀ`` (flattened, order x, y, z, w) of a unit quaternion."""
+    m = torch.zeros(4, 4, 9, dtype=torch.float64)
+    x, y, z, w = range(4)
+    for entry, signs in ((0, (1, 1, -1, -1)), (4, (1, -1, 1, -1)), (8, (1, -1, -1, 1))):  # diagonal
+        for axis, sign in zip((w, x, y, z), signs):
+            m[axis, axis, entry] = sign
+    for a, b, entry, sign in ((x, y, 1, 1), (w, z, 1, -1), (x, z, 2, 1), (w, y, 2, 1),
+                              (x, y, 3, 1), (w, z, 3, 1), (y, z, 5, 1), (w, x, 5, -1),
+                              (x, z, 6, 1), (w, y, 6, -1), (y, z, 7, 1), (w, x, 7, 1)):
+        m[a, b, entry] += sign  # 2·q_a·q_b = q_a·q_b + q_b·q_a
+        m[b, a, entry] += sign
+    return m.reshape(16, 9)
+
+
+_QQ_TO_R = _quat_products_to_matrix()
+
+
 def quat_to_matrix_entries(q: torch.Tensor) -> torch.Tensor:
     """``[N, 4]`` xyzw (any norm > 0) -> ``[N, 9]`` row-major rotation matrix entries.
 
-    Every entry is a product of two normalised components, so ``q`` and ``−q`` give
-    bit-identical results. Differentiable (the planner back-propagates to ``q``).
+    Every entry is a linear combination of products ``q_i·q_j`` of the normalised
+    quaternion, so ``q`` and ``−q`` give bit-identical results. Differentiable (the
+    planner back-propagates to ``q``); a few large ops rather than many small ones,
+    because the planner calls this on small batches many times.
     """
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    x, y, z, w = q.unbind(-1)  # each [N]
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    return torch.stack([
-        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
-        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
-        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
-    ], dim=-1)
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # [N, 4]
+    qq = (q[:, :, None] * q[:, None, :]).flatten(1)  # [N, 16]
+    return qq @ _QQ_TO_R.to(dtype=q.dtype, device=q.device)  # [N, 9]
 
 
-def _fourier(x: torch.Tensor, bands: torch.Tensor) -> torch.Tensor:
-    """``x [N, c]``, ``bands [L]`` -> ``[N, c·(1 + 2L)]`` = ``[x, sin(x·b), cos(x·b)]``."""
-    if bands.numel() == 0:
-        return x
-    xb = (x[:, :, None] * bands).flatten(1)  # [N, c·L]
-    return torch.cat([x, torch.sin(xb), torch.cos(xb)], dim=-1)
+def _frequency_matrix(pos_freqs: int, rot_freqs: int) -> torch.Tensor:
+    """``[12, 3·Lp + 9·Lr]``: maps ``[p (3), r (9)]`` to every ``2^k·π·x`` of the encoding."""
+    cols = [(i, k) for i in range(3) for k in range(pos_freqs)] + \
+           [(3 + i, k) for i in range(9) for k in range(rot_freqs)]
+    b = torch.zeros(12, len(cols), dtype=torch.float32)
+    for j, (i, k) in enumerate(cols):
+        b[i, j] = math.pi * 2.0 ** k
+    return b
 
 
 class LanguageField(nn.Module):
@@ -198,10 +217,8 @@ class LanguageField(nn.Module):
         self.cfg = cfg
         self.register_buffer("pos_offset", off)  # [3]
         self.register_buffer("pos_scale", sc)  # [3]
-        self.register_buffer("pos_bands", math.pi * 2.0 ** torch.arange(cfg.pos_freqs, dtype=torch.float32),
-                             persistent=False)  # [Lp]
-        self.register_buffer("rot_bands", math.pi * 2.0 ** torch.arange(cfg.rot_freqs, dtype=torch.float32),
-                             persistent=False)  # [Lr]
+        self.register_buffer("freqs", _frequency_matrix(cfg.pos_freqs, cfg.rot_freqs),
+                             persistent=False)  # [12, 3·Lp + 9·Lr]
         enc = cfg.encoding_dim
         layers = []
         for i in range(cfg.depth):
@@ -225,7 +242,9 @@ class LanguageField(nn.Module):
         """``poses [N, 7]`` -> input encoding ``[N, cfg.encoding_dim]`` (sign-invariant in q)."""
         p = (poses[:, :3] - self.pos_offset) / self.pos_scale  # [N, 3]
         r = quat_to_matrix_entries(poses[:, 3:7])  # [N, 9]
-        return torch.cat([_fourier(p, self.pos_bands), _fourier(r, self.rot_bands)], dim=-1)
+        x = torch.cat([p, r], dim=-1)  # [N, 12]
+        xb = x @ self.freqs  # [N, F], every 2^k·π·x_i
+        return torch.cat([x, torch.sin(xb), torch.cos(xb)], dim=-1)  # [N, 12 + 2F]
 
     def forward(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``poses [N, 7]`` (xyz + quaternion xyzw, any dtype) -> ``(μ [N, d] unit, log κ [N])``.

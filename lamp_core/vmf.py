@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 
 import torch
 import torch.nn.functional as F
@@ -77,9 +78,9 @@ def _check_order(v: float, what: str) -> None:
 
 
 def _check_dim(d: int) -> float:
-    require(isinstance(d, int) and not isinstance(d, bool) and d >= MIN_DIM, "vmf", "d", d,
+    require(isinstance(d, numbers.Integral) and not isinstance(d, bool) and d >= MIN_DIM, "vmf", "d", d,
             f"must be an integer >= {MIN_DIM} (the Debye expansion is inaccurate below that)")
-    return d / 2.0 - 1.0
+    return int(d) / 2.0 - 1.0
 
 
 def _as_float_tensor(x: torch.Tensor | float) -> torch.Tensor:

@@ -27,11 +27,12 @@ class ViewerConfig:
     heatmap_max_upsample: int = 8
     """Largest ``np.repeat`` factor per heatmap cell."""
     heatmap_resolution_m: float | None = None
-    """Initial heatmap cell size (m); None: level extent / 100."""
+    """Initial heatmap cell size (m); None: level extent / 64 (a 64-cell-wide grid)."""
     max_edge_segments: int = 300_000
     """Above this many polyline segments, edges are drawn straight (one segment each)."""
     point_size: float | None = None
-    """Sampled-node point size (m); None: level extent / 150, clipped to [0.05, 5]."""
+    """Sampled-node point size (m); None: half the mean node spacing, clipped to
+    [extent / 500, extent / 80]."""
     frustum_scale: float | None = None
     """Start/goal frustum size (m); None: level extent / 40, clipped to [0.3, 8]."""
     start_yaw_deg: float = 0.0

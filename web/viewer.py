@@ -161,10 +161,12 @@ class LampViewer:
             keep = self.site_id in ids and self.level in self._levels(self.site_id)
             site = self.site_id if keep else ids[0]
             level = self.level if keep else (self._levels(site) or [None])[0]
-        if level is not None and not keep:
-            self.select(site, level)
-        else:
-            self._sync_dropdowns()
+            # A replaced map (new version of the shown level) is redrawn too.
+            replaced = keep and self.backend.get_map(site, level) is not self.lamp_map
+            if level is not None and (not keep or replaced):
+                self.select(site, level)
+            else:
+                self._sync_dropdowns()
         return sites
 
     def select(self, site_id: str, level: str) -> None:
@@ -242,15 +244,17 @@ class LampViewer:
                 "start": {"level_name": self.level, "pose": pose_to_json(pose)},
                 "options": {"top_k": k, "return_node_scores": True}}
 
-    def run_query(self, text: str, *, top_k: int | None = None) -> dict:
+    def run_query(self, text: str, *, top_k: int | None = None, heatmap: bool | None = None) -> dict:
         """What the search button does: query the backend, draw the answer, return it
-        (the response dict exactly as the backend returned it)."""
+        (the response dict exactly as the backend returned it). ``heatmap`` (default
+        ``config.heatmap_on_query``) also computes and draws the similarity heatmap
+        before returning; the button draws the answer first and the heatmap after it."""
         request = self.build_request(text, top_k=top_k)
         me = threading.get_ident()
         with self._own_lock:
             self._own_query_threads.add(me)
         try:
-            response = self.backend.query(request)  # not under self._lock: may take a while
+            response = self.backend.query(request)  # never under self._lock: it may take a while
         finally:
             with self._own_lock:
                 self._own_query_threads.discard(me)
@@ -263,17 +267,21 @@ class LampViewer:
             sims = self._node_similarities(request, response)
             self.last_request, self.last_response, self.last_text = request, response, request["goal"]["text"]
             self.node_similarities = sims
+            self.heatmap = None
             with self.server.atomic():
+                self._remove("heatmap")
                 self._draw_query(response)
-                if self.config.heatmap_on_query:
-                    self._compute_heatmap()
                 self._apply_colors()
             self._update_result(response)
+        if self.config.heatmap_on_query if heatmap is None else heatmap:
+            self.update_heatmap()
         return response
 
     def update_heatmap(self, height: float | None = None, resolution: float | None = None) -> Any:
         """(Re)compute the heatmap of the last query at ``height`` (world z, m; default the
-        slider) and ``resolution`` (m per cell; default the slider). Returns its handle or None."""
+        slider) and ``resolution`` (m per cell; default the slider). Returns its handle, or
+        None when there is no query yet, the backend has no heatmap, or the selection
+        changed while it was computed (then it is dropped)."""
         with self._lock:
             self._syncing = True  # setting the sliders must not start a second computation
             try:
@@ -283,10 +291,29 @@ class LampViewer:
                     self.gui["heatmap_resolution"].value = float(resolution)
             finally:
                 self._syncing = False
+            fn = optional_method(self.backend, "heatmap")
+            if fn is None:
+                self.gui["heatmap_info"].content = "*The backend provides no heatmap.*"
+                return None
             if self.last_text is None:
                 return None
+            key = (self.site_id, self.level, self.last_text, id(self.last_response))
+            res = float(self.gui["heatmap_resolution"].value)
+            lo, hi = (np.asarray(b, dtype=np.float64) for b in self.lamp_map.bounds())
+            span = np.maximum(hi[:2] - lo[:2], 1e-6)
+            res = max(res, float(math.sqrt(span[0] * span[1] / self.config.heatmap_max_cells)))
+            z = float(self.gui["heatmap_height"].value)
+            self.gui["heatmap_info"].content = "*Computing…*"
+        hm = fn(key[0], key[1], key[2], z, res)  # many field evaluations: outside the lock
+        grid = self._heatmap_grid(hm, res)
+        with self._lock:
+            if key != (self.site_id, self.level, self.last_text, id(self.last_response)):
+                return None  # another level or query is shown now
+            self.heatmap = grid
+            self.gui["heatmap_info"].content = (
+                f"{grid['sims'].shape[1]}×{grid['sims'].shape[0]} cells of {grid['resolution']:.2f} m "
+                f"at z = {grid['height']:.2f} m.")
             with self.server.atomic():
-                self._compute_heatmap()
                 self._apply_colors()
             return self.drawn.get("heatmap")
 
@@ -364,10 +391,10 @@ class LampViewer:
         self.gui["heatmap_resolution"].on_update(self._on_heatmap_param)
         self.gui["live"].on_update(self._on_live_toggled)
 
-    def _guarded(self, event: Any, fn: Callable, *args) -> Any:
+    def _guarded(self, event: Any, fn: Callable, *args, **kwargs) -> Any:
         """Run a GUI action; show errors in the status line (and as a notification)."""
         try:
-            return fn(*args)
+            return fn(*args, **kwargs)
         except LampError as e:
             self._report_error(event, f"{getattr(e, 'code', 'ERROR')}: {e}")
         except Exception as e:  # noqa: BLE001 - the GUI must survive a failing backend
@@ -390,10 +417,20 @@ class LampViewer:
         try:
             self._set_status("Searching…")
             t0 = time.perf_counter()
-            out = self._guarded(event, self.run_query, self.gui["text"].value)
-            if out is not None:
-                self._set_status(f"Answered in {1e3 * (time.perf_counter() - t0):.0f} ms "
-                                 f"(query + drawing).")
+            out = self._guarded(event, self.run_query, self.gui["text"].value, heatmap=False)
+            if out is None:
+                return
+            t_query = 1e3 * (time.perf_counter() - t0)
+            if self.config.heatmap_on_query and optional_method(self.backend, "heatmap") is not None:
+                # The answer is on screen already; the heatmap (many field evaluations) follows.
+                self._set_status(f"Answered in {t_query:.0f} ms; computing the heatmap…")
+                t1 = time.perf_counter()
+                if self._guarded(event, self.update_heatmap) is None and "heatmap" not in self.drawn:
+                    return
+                self._set_status(f"Answered in {t_query:.0f} ms (query + drawing); heatmap in "
+                                 f"{1e3 * (time.perf_counter() - t1):.0f} ms.")
+            else:
+                self._set_status(f"Answered in {t_query:.0f} ms (query + drawing).")
         finally:
             btn.disabled = False
 
@@ -497,8 +534,11 @@ class LampViewer:
         self.scene_origin = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, elevation])
         self.extent = level_extent(lo, hi)
         self.start_plane_z = float(np.median(poses[:, 2])) if len(poses) else elevation
-        point_size = (self.config.point_size if self.config.point_size is not None
-                      else float(np.clip(self.extent / 150.0, 0.05, 5.0)))
+        if self.config.point_size is not None:
+            point_size = float(self.config.point_size)
+        else:  # about half the mean node spacing, within [extent/500, extent/80]
+            spacing = math.sqrt(max(float(np.prod(np.maximum(hi[:2] - lo[:2], 1.0))), 1.0) / max(len(poses), 1))
+            point_size = float(np.clip(0.5 * spacing, self.extent / 500.0, self.extent / 80.0))
         sc = self.scene
 
         pts = self.to_scene(poses[:, :3]).astype(np.float32)  # [K, 3]
@@ -541,7 +581,7 @@ class LampViewer:
 
         # Camera: oblique view of the whole level.
         e = self.extent
-        cam_pos = (-0.15 * e, -0.85 * e, 0.75 * e)
+        cam_pos = (-0.1 * e, -1.05 * e, 0.9 * e)
         self.server.initial_camera.position = cam_pos
         self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
@@ -552,7 +592,7 @@ class LampViewer:
                     client.camera.look_at = (0.0, 0.0, 0.0)
                     client.camera.up_direction = (0.0, 0.0, 1.0)
             except Exception:  # noqa: BLE001 - a client may be disconnecting
-                pass
+                log.debug("could not move the camera of client %s", client.client_id, exc_info=True)
 
     @property
     def scene(self):
@@ -582,7 +622,7 @@ class LampViewer:
 
     def _configure_heatmap_gui(self, lo: np.ndarray, hi: np.ndarray) -> None:
         e = self.extent
-        res0 = self.config.heatmap_resolution_m or e / 100.0
+        res0 = self.config.heatmap_resolution_m or e / 64.0
         step = float(10 ** math.floor(math.log10(max(e / 1000.0, 1e-3))))
         self._syncing = True
         try:
@@ -649,29 +689,17 @@ class LampViewer:
             raise ViewerError(f"got {len(sims)} node similarities for {k} sampled nodes")
         return sims
 
-    def _compute_heatmap(self) -> None:
-        fn = optional_method(self.backend, "heatmap")
-        if fn is None or self.last_text is None:
-            self.gui["heatmap_info"].content = ("*The backend provides no heatmap.*" if fn is None else "")
-            return
-        res = float(self.gui["heatmap_resolution"].value)
-        lo, hi = (np.asarray(b, dtype=np.float64) for b in self.lamp_map.bounds())
-        span = np.maximum(hi[:2] - lo[:2], 1e-6)
-        res = max(res, float(math.sqrt(span[0] * span[1] / self.config.heatmap_max_cells)))
-        hm = fn(self.site_id, self.level, self.last_text, float(self.gui["heatmap_height"].value), res)
+    def _heatmap_grid(self, hm: Any, res: float) -> dict:
+        """A backend Heatmap (object or dict) -> validated, downsampled grid dict."""
         xs = np.asarray(_field(hm, "xs"), dtype=np.float64)  # [W]
         ys = np.asarray(_field(hm, "ys"), dtype=np.float64)  # [H]
         sims = np.asarray(_field(hm, "sims"), dtype=np.float32)  # [H, W]
-        if sims.shape != (len(ys), len(xs)):
+        if sims.shape != (len(ys), len(xs)) or not len(xs) or not len(ys):
             raise ViewerError(f"heatmap sims have shape {sims.shape}, expected (len(ys), len(xs)) = "
-                              f"{(len(ys), len(xs))}")
+                              f"{(len(ys), len(xs))} with at least one cell")
         xs, ys, sims = downsample_grid(xs, ys, sims, self.config.heatmap_max_cells)
-        height = float(_field(hm, "height"))
-        self.heatmap = {"xs": xs, "ys": ys, "sims": sims, "height": height,
-                        "resolution": float(xs[1] - xs[0]) if len(xs) > 1 else res}
-        self.gui["heatmap_info"].content = (
-            f"{sims.shape[1]}×{sims.shape[0]} cells of {self.heatmap['resolution']:.2f} m at z = "
-            f"{height:.2f} m (best cosine over headings).")
+        return {"xs": xs, "ys": ys, "sims": sims, "height": float(_field(hm, "height")),
+                "resolution": float(xs[1] - xs[0]) if len(xs) > 1 else res}
 
     def _heatmap_drop(self) -> float:
         """How far (m) below its evaluation height the heatmap plane is drawn, so nodes and

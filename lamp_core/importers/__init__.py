@@ -30,7 +30,8 @@ from .rosbag import import_rosbag
 FORMATS = ("nerfstudio", "colmap", "tum", "rosbag")
 
 __all__ = [
-    "DEFAULT_ENCODER", "FORMATS", "Q_BODY_OPTICAL", "body_to_optical", "interpolate_poses", "AlignmentResult", "align_poses",
-    "read_alignment_points", "import_nerfstudio", "import_colmap", "read_colmap_model",
+    "DEFAULT_ENCODER", "FORMATS", "Q_BODY_OPTICAL", "body_to_optical", "interpolate_poses",
+    "AlignmentResult", "align_poses", "read_alignment_points", "import_nerfstudio", "import_colmap",
+    "read_colmap_model",
     "import_tum", "read_tum_trajectory", "import_rosbag",
 ]

@@ -465,7 +465,8 @@ def _import_open(reader, paths, bag, out, topics_req, *, site, level, map_frame,
                                    column="header.frame_id", **where)
             if cam not in chains:
                 chains[cam] = tree.path(map_frame, cam)
-                if camera_axes == "optical" and cam != VIRTUAL_CAMERA and "optical" not in cam and cam not in warned_axes:
+                looks_rep103 = cam != VIRTUAL_CAMERA and "optical" not in cam
+                if camera_axes == "optical" and looks_rep103 and cam not in warned_axes:
                     warned_axes.add(cam)
                     notes.append(f"camera frame {cam!r} has no 'optical' in its name; its axes were taken as "
                                  f"optical (z forward). If they are REP 103 (x forward), pass --camera-axes rep103")

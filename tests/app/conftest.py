@@ -85,7 +85,8 @@ def tiny_bundle(tiny_demo) -> Path:
 def seed_data_dir(tiny_cache: Path, data_dir: Path) -> Path:
     dst = data_dir / "demo"
     dst.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(tiny_cache / "demo" / "tiny-seed0", dst / "tiny-seed0")
+    if not (dst / "tiny-seed0").exists():
+        shutil.copytree(tiny_cache / "demo" / "tiny-seed0", dst / "tiny-seed0")
     return data_dir
 
 
@@ -99,6 +100,23 @@ def start_client(settings):
     client.__enter__()
     assert app.state.services.readiness.wait(120), app.state.services.readiness.detail
     return client
+
+
+@pytest.fixture(scope="session")
+def served_app():
+    """``served_app(settings_kwargs, data_dir) -> TestClient`` (entered; the caller exits it),
+    with ``data_dir`` seeded with the built tiny demo."""
+
+    def make(tiny_cache: Path, data_dir: Path, **kw):
+        from app.settings import load_settings
+
+        seed_data_dir(tiny_cache, data_dir)
+        kw.setdefault("demo_preset", "tiny")
+        kw.setdefault("viewer", False)
+        kw.setdefault("admin_keys", ADMIN_KEY)
+        return start_client(load_settings(data_dir=data_dir, **kw))
+
+    return make
 
 
 @pytest.fixture(scope="session")

@@ -81,10 +81,18 @@ def test_query_agrees_with_core(tiny_client, tiny_query):
 def test_fine_off_returns_node_pose(tiny_client, tiny_query):
     body = {**tiny_query, "options": {"top_k": 2, "fine": False}}
     d = tiny_client.post("/v1/query", json=body).json()
-    node = _map(tiny_client).graph.poses[d["goal"]["node_id"]]
+    m = _map(tiny_client)
+    node = m.graph.poses[d["goal"]["node_id"]]
     gp = d["goal"]["pose"]
+    # The goal is the coarse node itself (possibly turned about z to its best heading).
     assert [gp["position"][k] for k in "xyz"] == pytest.approx(node[:3].tolist())
-    assert [gp["orientation"][k] for k in "xyzw"] == pytest.approx(node[3:].tolist())
+    from lamp_core.encoders import get_encoder
+    from lamp_core.planner import camera_pitch
+
+    q = np.array([gp["orientation"][k] for k in "xyzw"])
+    assert float(camera_pitch(q)) == pytest.approx(float(camera_pitch(node[3:])), abs=1e-6)
+    z = get_encoder(m.encoder_id).embed_text([body["goal"]["text"]])[0]
+    assert d["goal"]["score"] == pytest.approx(float(m.node_similarities(z)[d["goal"]["node_id"]]), abs=1e-5)
     assert d["fine_path"]["length_m"] == pytest.approx(0.0, abs=1e-9)
     assert len(d["candidates"]) == 2
 

@@ -199,3 +199,40 @@ def test_landing_and_docs(empty_client):
     ex = spec["paths"]["/v1/query"]["post"]["requestBody"]["content"]["application/json"]["examples"]
     assert "text_goal" in ex
     assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+
+
+def test_startup_failure_reported_by_readyz(make_settings, problem, monkeypatch):
+    """A demo build that fails leaves the process alive and /readyz explaining why."""
+    from fastapi.testclient import TestClient
+
+    import app.demo
+    from app.main import create_app
+
+    def broken(*a, **k):
+        raise RuntimeError("simulator exploded")
+
+    monkeypatch.setattr(app.demo, "build_demo", broken)
+    application = create_app(make_settings(demo_preset="tiny"))
+    with TestClient(application, raise_server_exceptions=False) as c:
+        assert application.state.services.readiness.wait(30) is False
+        body = problem(c.get("/readyz"), 503, "NOT_READY")
+        assert "failed" in body["detail"] and "simulator exploded" in body["detail"]
+        assert c.get("/livez").status_code == 200
+
+
+def test_postgres_ddl_compiles():
+    """The migration renders for PostgreSQL too (offline mode: no server needed)."""
+    import contextlib
+    import io
+
+    from alembic import command
+
+    from app.db import alembic_config
+
+    cfg = alembic_config("postgresql+psycopg://lamp:secret@localhost/lamp")
+    buf = io.StringIO()
+    cfg.output_buffer = buf
+    with contextlib.redirect_stdout(buf):
+        command.upgrade(cfg, "head", sql=True)
+    sql = buf.getvalue()
+    assert "CREATE TABLE levels" in sql and "TIMESTAMP WITH TIME ZONE" in sql and "ON DELETE CASCADE" in sql

@@ -122,3 +122,20 @@ def test_viridis_lut_without_matplotlib():
     # Perceptually ordered: luminance increases monotonically along viridis.
     lum = lut @ np.array([0.2126, 0.7152, 0.0722])
     assert np.all(np.diff(lum) > -1.0)
+
+
+def test_openapi_examples_work_on_demo(tiny_client):
+    spec = tiny_client.get("/openapi.json").json()
+    examples = spec["paths"]["/v1/query"]["post"]["requestBody"]["content"]["application/json"]["examples"]
+    assert set(examples) == {"text_goal", "text_goal_pose", "coarse_only"}
+    for name, ex in examples.items():
+        assert ex["value"]["site_id"] == "sim-tiny"
+        r = tiny_client.post("/v1/query", json=ex["value"])
+        assert r.status_code == 200, (name, r.text)
+    assert "simulated" in spec["info"]["description"].lower()
+
+
+def test_landing_page_lists_demo(tiny_client):
+    r = tiny_client.get("/")
+    assert r.status_code == 200
+    assert "sim-tiny" in r.text and "simulated" in r.text and 'href="/docs"' in r.text

@@ -120,3 +120,61 @@ def test_extras(tiny_client):
     with pytest.raises(QueryError) as ei:
         b.node_similarities("sim-tiny", "L1", "  ")
     assert ei.value.code == "EMPTY_TEXT"
+
+
+def test_viewer_starts_and_stops_with_the_service(tiny_cache, tmp_path, served_app):
+    """With LAMP_VIEWER on, the service starts web.viewer on its backend (port 0: any free
+    port), links it from the landing page and stops it on shutdown."""
+    import time
+
+    pytest.importorskip("web.viewer")
+    c = served_app(tiny_cache, tmp_path / "d", viewer=True, viewer_port=0)
+    try:
+        s = c.app.state.services
+        deadline = time.monotonic() + 60
+        while s.viewer is None and s.viewer_error is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert s.viewer is not None, s.viewer_error
+        port = s.viewer.port
+        assert port > 0
+        assert f":{port}/" in c.get("/").text
+        assert c.get("/healthz").json()["viewer"] is True
+    finally:
+        c.__exit__(None, None, None)
+    import socket
+
+    deadline = time.monotonic() + 10
+    while True:  # the viewer's port is free again after shutdown
+        with socket.socket() as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+        time.sleep(0.2)
+
+
+def test_missing_viewer_is_logged_not_fatal(tiny_cache, tmp_path, served_app, monkeypatch):
+    import builtins
+    import time
+
+    real_import = builtins.__import__
+
+    def no_web(name, *a, **k):
+        if name == "web.viewer" or name.startswith("web.viewer"):
+            raise ImportError("web.viewer is not installed")
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_web)
+    c = served_app(tiny_cache, tmp_path / "d", viewer=True, viewer_port=0)
+    try:
+        s = c.app.state.services
+        deadline = time.monotonic() + 30
+        while s.viewer_error is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert s.viewer is None and "unavailable" in s.viewer_error
+        assert c.get("/readyz").status_code == 200
+        assert "not running" in c.get("/").text
+    finally:
+        c.__exit__(None, None, None)

@@ -17,7 +17,7 @@ from lamp_core.errors import EncoderError
 open_clip = pytest.importorskip("open_clip")
 
 from lamp_core import clip  # noqa: E402
-from lamp_core.clip import OpenClipEncoder, parse_clip_id, resolve_weights  # noqa: E402
+from lamp_core.clip import OpenClipEncoder, parse_clip_id  # noqa: E402
 
 TINY = "open_clip:lamp-tiny:random"
 

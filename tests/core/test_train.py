@@ -185,3 +185,18 @@ def test_bad_train_config_rejected(kwargs, field_name):
 def test_presets_valid():
     assert set(TRAIN_PRESETS) == {"tiny", "small", "default"}
     assert all(isinstance(c, TrainConfig) for c in TRAIN_PRESETS.values())
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message for a missing CUDA device")
+def test_unavailable_device_is_a_config_error(data):
+    poses, z = data
+    with pytest.raises(ConfigError, match="device='cpu'"):
+        train_field(poses[:20], z[:20], field_preset("tiny", D), dataclasses.replace(BASE, device="cuda"))
+
+
+def test_progress_bar_runs(data, capsys):
+    poses, z = data
+    _, rep = train_field(poses[:100], z[:100], field_preset("tiny", D),
+                         dataclasses.replace(BASE, epochs=2, progress=True))
+    assert rep.epochs_run == 2
+    assert "train field" in capsys.readouterr().err

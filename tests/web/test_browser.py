@@ -1,7 +1,8 @@
 """The viewer in a real browser (Debian chromium driven by playwright, WebGL in software).
 
-Types a goal into the GUI's text box, presses Search, and checks the frame the browser
-renders: the viridis heatmap and the coarse (orange) and fine (magenta) paths are drawn.
+Clicks the scene (the start moves), types a goal into the GUI's text box, presses Search,
+and checks the frame the browser renders: the viridis heatmap and the coarse (orange) and
+fine (magenta) paths are drawn.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import FakeBackend, loop_map
+from web_fakes import FakeBackend, loop_map
 from web import colors as C
 from web import start_viewer
 
@@ -58,6 +59,15 @@ def test_search_in_browser_draws_heatmap_and_paths():
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
                 page.goto(viewer.url, timeout=30_000)
                 _wait(lambda: viewer.server.get_clients(), 30, "the browser to connect")
+                # A click on the canvas moves the start onto the level's camera plane.
+                before = viewer.start_pose.copy()
+                page.wait_for_timeout(500)
+                page.mouse.click(500, 420)
+                _wait(lambda: not np.allclose(viewer.start_pose, before), 20, "the click to move the start")
+                lo, hi = backend.get_map("campus", "L1").bounds()
+                assert viewer.start_pose[2] == pytest.approx(viewer.start_plane_z)
+                assert np.all(viewer.start_pose[:2] > lo[:2] - viewer.extent)
+                assert np.all(viewer.start_pose[:2] < hi[:2] + viewer.extent)
                 goal = page.get_by_text("Goal", exact=True).locator(
                     "xpath=ancestor::*[.//input[contains(@class,'TextInput-input')]][1]"
                     "//input[contains(@class,'TextInput-input')]")
@@ -67,6 +77,8 @@ def test_search_in_browser_draws_heatmap_and_paths():
                 _wait(lambda: backend.requests and "heatmap" in viewer.drawn
                       and "Answered" in viewer.gui["status"].content, 30, "the query to be drawn")
                 assert backend.requests[-1]["goal"]["text"] == "red fire extinguisher"
+                sent = backend.requests[-1]["start"]["pose"]["position"]
+                np.testing.assert_allclose([sent["x"], sent["y"], sent["z"]], viewer.start_pose[:3])
                 page.wait_for_timeout(500)
 
                 client = next(iter(viewer.server.get_clients().values()))

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from conftest import DIM, FakeBackend, FakeGraph, FakeMap
+from web_fakes import DIM, FakeBackend, FakeGraph, FakeMap
 from lamp_core.geometry import camera_quat_from_yaw
 from web import ViewerConfig, start_viewer
 

@@ -154,7 +154,7 @@ def test_config_validation():
 
 
 def test_backend_protocol(backend):
-    from conftest import MinimalBackend
+    from web_fakes import MinimalBackend
 
     assert isinstance(backend, ViewerBackend) and isinstance(backend, ViewerBackendExtras)
     minimal = MinimalBackend(backend)
@@ -165,3 +165,15 @@ def test_backend_protocol(backend):
         optional_method(backend, "query")
     with pytest.raises(TypeError, match=r"missing \['get_map', 'query', 'subscribe'\]"):
         check_backend(type("B", (), {"list_sites": lambda self: []})())
+
+
+def test_web_imports_neither_app_nor_torch():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys, web; bad = [m for m in sys.modules if m.split('.')[0] in "
+            "('app', 'torch', 'fastapi', 'sqlalchemy')]; print(bad); assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       cwd=Path(__file__).resolve().parents[2])
+    assert r.returncode == 0, r.stdout + r.stderr

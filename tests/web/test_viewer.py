@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import math
-import time
 import urllib.request
 from types import SimpleNamespace
 
@@ -12,7 +11,7 @@ import numpy as np
 import pytest
 import viser
 
-from conftest import FakeBackend, MinimalBackend, loop_map, text_embedding
+from web_fakes import FakeBackend, MinimalBackend, loop_map, text_embedding
 from lamp_core.geometry import quat_to_matrix, yaw_from_base_quat, yaw_from_camera_quat
 from web import LampViewer, ViewerConfig, ViewerError, start_viewer
 from web import colors as C
@@ -186,6 +185,20 @@ def test_heatmap_size_position_and_colours(viewer, backend):
     assert world_pos(viewer, viewer.handle("heatmap"))[2] == pytest.approx(2.0 - drop, abs=TOL)
 
 
+def test_stale_heatmap_dropped(viewer, backend):
+    viewer.run_query("a bench", heatmap=False)
+    assert "heatmap" not in viewer.drawn
+    orig = backend.heatmap
+
+    def slow_heatmap(*a):
+        viewer.select("campus", "L2")  # the operator switched level while it was computed
+        return orig(*a)
+
+    backend.heatmap = slow_heatmap
+    assert viewer.update_heatmap() is None
+    assert viewer.level == "L2" and "heatmap" not in viewer.drawn and viewer.heatmap is None
+
+
 def test_heatmap_capped_to_max_cells(backend):
     v = start_viewer(backend, port=0, config=ViewerConfig(heatmap_max_cells=400))
     try:
@@ -207,7 +220,8 @@ def test_gui_search_button(viewer, backend):
     assert backend.requests[-1]["options"]["top_k"] == 3
     assert "candidates/2" in viewer.drawn and "candidates/3" not in viewer.drawn
     assert viewer.gui["search"].disabled is False
-    assert "Answered" in viewer.gui["status"].content
+    assert "Answered" in viewer.gui["status"].content and "heatmap in" in viewer.gui["status"].content
+    assert "heatmap" in viewer.drawn and backend.heatmap_calls[-1][2] == "a green plant"
 
 
 def test_gui_errors_shown_not_raised(viewer, backend):
@@ -399,6 +413,18 @@ def test_map_replaced_is_redrawn(viewer, backend):
     viewer.run_query("a sign")
     assert len(viewer.handle("nodes").points) == 25
     assert len(viewer.handle("nodes").colors) == 25
+
+
+def test_refresh_sites_redraws_replaced_level(viewer, backend):
+    nodes = viewer.handle("nodes")
+    viewer.refresh_sites()  # nothing changed: nothing redrawn
+    assert viewer.handle("nodes") is nodes
+    backend.maps[("campus", "L1")] = loop_map("campus", "L1", n=33, seed=7)
+    viewer.refresh_sites()  # what the service calls when the registry changes
+    assert len(viewer.handle("nodes").points) == 33
+    del backend.maps[("campus", "L1")]
+    viewer.refresh_sites()  # the shown level is gone: the first remaining one is shown
+    assert (viewer.site_id, viewer.level) == ("campus", "L2")
 
 
 def test_no_sites(backend):

@@ -140,3 +140,19 @@ def test_cli_standalone(tmp_path, poses7, kit, capsys):
     rc = cli_main(["import", "nerfstudio", str(tmp_path / "missing"), "--out", str(tmp_path / "x")])
     assert rc == 2
     assert "transforms.json not found" in capsys.readouterr().err
+
+
+def test_cli_embed_and_lamp_entry_point(tmp_path, poses7, kit, capsys, monkeypatch):
+    pytest.importorskip("open_clip")
+    from lamp_core.cli import main as lamp_main
+
+    monkeypatch.setenv("LAMP_ALLOW_RANDOM_WEIGHTS", "1")
+    src = tmp_path / "ns"
+    write_ns(src, poses7, kit)
+    rc = lamp_main(["import", "nerfstudio", str(src), "--out", str(tmp_path / "cap"), "--encoder",
+                    "open_clip:lamp-tiny:random", "--embed", "--device", "cpu", "--batch-size", "3"])
+    assert rc == 0
+    assert json.loads(capsys.readouterr().out)["embedded"] is True
+    cap = read_capture(tmp_path / "cap")
+    assert cap.embeddings.shape == (len(poses7), 32) and cap.embedding_dim == 32
+    np.testing.assert_allclose(np.linalg.norm(cap.embeddings, axis=1), 1.0, atol=1e-5)
