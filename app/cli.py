@@ -51,6 +51,8 @@ def run_serve(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s")
     for h in logging.getLogger().handlers:
         h.addFilter(RequestIdFilter())
+    if settings.log_level != "debug":
+        logging.getLogger("alembic").setLevel(logging.WARNING)
     app = create_app(settings)
     uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level=settings.log_level,
                 timeout_graceful_shutdown=10, access_log=settings.log_level == "debug")

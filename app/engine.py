@@ -205,14 +205,13 @@ class QueryEngine:
         if not self.registry.has_site(site_id) and not self.is_ready():
             raise ApiError("NOT_READY", "maps are still loading; retry shortly", headers={"Retry-After": "5"})
         if level_name is None:
-            levels = self.registry.levels(site_id)
-            if len(levels) == 1:
-                return next(iter(levels.values()))
-            if levels:
+            names = self.registry.level_names(site_id)
+            if len(names) > 1:
                 raise ApiError("UNKNOWN_LEVEL", f"site {site_id!r} has several levels "
-                                                f"({', '.join(sorted(levels))}): give start.level_name",
+                                                f"({', '.join(names)}): give start.level_name",
                                errors=[{"pointer": "/start/level_name", "detail": "required on this site"}])
-        return self.registry.get(site_id, level_name or "")
+            level_name = names[0] if names else ""
+        return self.registry.get(site_id, level_name)
 
     # ------------------------------------------------------------------ goals
     def embed_text(self, encoder_id: str, text: str) -> np.ndarray:
@@ -306,6 +305,7 @@ class QueryEngine:
         except (ApiError, LampError) as e:
             if self.metrics is not None:
                 self.metrics.outcome(getattr(e, "code", "LAMP_ERROR"))
+            log.info("query on %s refused: %s", req.site_id, getattr(e, "code", "LAMP_ERROR"))
             raise
         except Exception:
             if self.metrics is not None:
@@ -314,6 +314,8 @@ class QueryEngine:
         if self.metrics is not None:
             self.metrics.outcome(None)
             self.metrics.observe_stages(resp.timing_ms.model_dump())
+        log.info("query %s on %s/%s v%d: goal node %d, score %.3f, %.1f ms", resp.query_id, resp.site_id,
+                 resp.level_name, resp.map_version, resp.goal.node_id, resp.goal.score, resp.timing_ms.total)
         if publish:
             self.feed.publish(req.model_dump(mode="json"), resp.model_dump(mode="json"))
         return resp
@@ -419,6 +421,3 @@ class QueryEngine:
                 self._heatmap_cache.popitem(last=False)
         return entry, hm
 
-
-def request_dict(req: QueryRequest) -> dict[str, Any]:
-    return req.model_dump(mode="json")

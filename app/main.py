@@ -9,6 +9,7 @@ start the viser viewer when enabled. ``/readyz`` answers 503 until then.
 from __future__ import annotations
 
 import contextvars
+import json
 import logging
 import re
 import uuid
@@ -126,8 +127,6 @@ class BodyLimitMiddleware:
 
 
 async def _send_problem(scope: Scope, send: Send, status: int, code: str, detail: str) -> None:
-    import json
-
     body = problem_body(None, code=code, status=status, detail=detail)
     body["instance"] = scope.get("path")
     rid = (scope.get("state") or {}).get("request_id")
@@ -141,12 +140,10 @@ async def _send_problem(scope: Scope, send: Send, status: int, code: str, detail
 
 
 def _configure_logging(level: str) -> None:
-    lg = logging.getLogger("lamp")
-    lg.setLevel(level.upper())
+    """Levels of the service's loggers; handlers (and RequestIdFilter) are the runner's business
+    (``lamp serve`` installs them)."""
     for name in ("lamp", "lamp_core"):
         logging.getLogger(name).setLevel(level.upper())
-    if not any(isinstance(f, RequestIdFilter) for f in lg.filters):
-        lg.addFilter(RequestIdFilter())
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -213,6 +210,7 @@ def _install_openapi(app: FastAPI) -> None:
             return cache["schema"]
         schema = get_openapi(title=app.title, version=app.version, description=app.description,
                              routes=app.routes, tags=app.openapi_tags)
+        _problem_responses_only(schema)
         examples = query_examples(example)
         for path in ("/v1/query", "/query"):
             op = schema.get("paths", {}).get(path, {}).get("post")
@@ -223,6 +221,28 @@ def _install_openapi(app: FastAPI) -> None:
         return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _problem_responses_only(schema: dict[str, Any]) -> None:
+    """Errors are RFC 9457 problems: drop FastAPI's default 422 ``HTTPValidationError`` (schema
+    violations are 400 problems here) and the plain-JSON twin of each problem response."""
+    from .api.routes.common import problems
+
+    bad_request = problems(400)[400]
+    for ops in schema.get("paths", {}).values():
+        for op in ops.values():
+            responses = op.get("responses", {})
+            for status, resp in list(responses.items()):
+                content = resp.get("content", {})
+                if "HTTPValidationError" in json.dumps(content):
+                    del responses[status]
+                    responses.setdefault("400", {"description": bad_request["description"],
+                                                 "content": bad_request["content"]})
+                elif "application/problem+json" in content:
+                    content.pop("application/json", None)
+    for name in ("HTTPValidationError", "ValidationError"):
+        if f"#/components/schemas/{name}" not in json.dumps(schema.get("paths", {})):
+            schema.get("components", {}).get("schemas", {}).pop(name, None)
 
 
 def _version() -> str:

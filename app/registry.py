@@ -28,6 +28,12 @@ class UnknownLevel(QueryError):
     code = "UNKNOWN_LEVEL"
 
 
+class MapUnavailable(QueryError):
+    """The level is imported but its bundle failed to load (re-import it)."""
+
+    code = "MAP_UNAVAILABLE"
+
+
 @dataclass(frozen=True)
 class LoadedMap:
     """An immutable registry entry: the map and the database facts about it."""
@@ -58,6 +64,7 @@ class MapRegistry:
         self._maps: dict[tuple[str, str], LoadedMap] = {}
         self._lock = threading.Lock()
         self._listeners: list[Callable[[str, str, LoadedMap | None], None]] = []
+        self._failed: dict[tuple[str, str], str] = {}
 
     # ------------------------------------------------------------------ writes
     def install(self, entry: LoadedMap) -> LoadedMap | None:
@@ -66,6 +73,7 @@ class MapRegistry:
         with self._lock:
             old = self._maps.get(key)
             self._maps[key] = entry
+            self._failed.pop(key, None)
         log.info("serving %s/%s version %d", entry.site_id, entry.level_name, entry.version)
         self._notify(entry.site_id, entry.level_name, entry)
         return old
@@ -73,10 +81,21 @@ class MapRegistry:
     def remove(self, site_id: str, level_name: str) -> LoadedMap | None:
         with self._lock:
             old = self._maps.pop((site_id, level_name), None)
+            self._failed.pop((site_id, level_name), None)
         if old is not None:
             log.info("unloaded %s/%s", site_id, level_name)
             self._notify(site_id, level_name, None)
         return old
+
+    def mark_failed(self, site_id: str, level_name: str, why: str) -> None:
+        """Record that an imported level could not be loaded (queries get MAP_UNAVAILABLE)."""
+        with self._lock:
+            if (site_id, level_name) not in self._maps:
+                self._failed[(site_id, level_name)] = why
+
+    def failures(self) -> dict[tuple[str, str], str]:
+        with self._lock:
+            return dict(self._failed)
 
     def on_change(self, callback: Callable[[str, str, LoadedMap | None], None]) -> Callable[[], None]:
         """Call ``callback(site_id, level_name, entry_or_None)`` after every install/remove."""
@@ -96,8 +115,12 @@ class MapRegistry:
             entry = self._maps.get((site_id, level_name))
             if entry is not None:
                 return entry
-            levels = sorted(lv for (s, lv) in self._maps if s == site_id)
+            why = self._failed.get((site_id, level_name))
+            levels = sorted({lv for (s, lv) in list(self._maps) + list(self._failed) if s == site_id})
             sites = sorted({s for (s, _) in self._maps})
+        if why is not None:
+            raise MapUnavailable(f"the map of {site_id}/{level_name} is imported but failed to load ({why}); "
+                                 f"re-import it with PUT /v1/admin/maps/{site_id}/{level_name}")
         if not levels:
             raise UnknownSite(f"no site {site_id!r} is loaded; known sites: {', '.join(sites) or 'none'}",
                               pointer="/site_id")
@@ -107,6 +130,11 @@ class MapRegistry:
     def levels(self, site_id: str) -> dict[str, LoadedMap]:
         with self._lock:
             return {lv: e for (s, lv), e in self._maps.items() if s == site_id}
+
+    def level_names(self, site_id: str) -> list[str]:
+        """Levels of a site, loaded or failed."""
+        with self._lock:
+            return sorted({lv for (s, lv) in list(self._maps) + list(self._failed) if s == site_id})
 
     def has_site(self, site_id: str) -> bool:
         with self._lock:

@@ -95,6 +95,7 @@ class MapStore:
             except Exception as e:  # noqa: BLE001 - one broken bundle must not stop the others
                 log.error("cannot load %s/%s v%d from %s: %s", site_id, level_name, version, path, e)
                 failed.append(f"{site_id}/{level_name}: {e}")
+                self.registry.mark_failed(site_id, level_name, f"{type(e).__name__}: {e}")
                 continue
             self.registry.install(LoadedMap(site_id, level_name, version, sha, Path(path), lamp_map))
             ok += 1

@@ -14,7 +14,7 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import ValidationError
 
-from lamp_core.errors import LampError, QueryError
+from lamp_core.errors import QueryError
 
 from .engine import QueryEngine
 from .errors import ApiError, validation_errors
@@ -95,5 +95,3 @@ class ServiceViewerBackend:
             return self.engine.embed_text(lamp_map.encoder_id, self.engine.check_text(text))
         except ApiError as e:
             raise QueryError(str(e.detail), code=e.code) from None
-        except LampError:
-            raise

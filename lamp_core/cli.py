@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -161,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lamp|random_node|random_degree|random_walk|forest_fire")
     b.add_argument("--device", default="cpu")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
+    b.add_argument("--clip-checkpoint", help="local open_clip weights (sets LAMP_CLIP_CHECKPOINT)")
     b.set_defaults(func=cmd_build)
 
     q = sub.add_parser("query", help="answer a language goal on a bundle; prints JSON")
@@ -173,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-fine", action="store_true", help="skip the fine stage")
     q.add_argument("--compact", action="store_true", help="one-line JSON")
     q.add_argument("--device", default="cpu")
+    q.add_argument("--clip-checkpoint", help="local open_clip weights (sets LAMP_CLIP_CHECKPOINT)")
     q.set_defaults(func=cmd_query)
 
     e = sub.add_parser("eval", help="success rate, SPL and GDist against simulator ground truth")
@@ -201,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "clip_checkpoint", None):
+        os.environ["LAMP_CLIP_CHECKPOINT"] = args.clip_checkpoint
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

@@ -7,8 +7,9 @@
   (start → coarse path → fine path).
 - GDist: mean goal-to-object distance over successes.
 Reported for easy (large) and hard (small) objects apart, for the implicit map (coarse +
-fine), the implicit map without the fine stage, and the explicit node baseline with the
-same sparse nodes; plus memory at rest and query time.
+fine), the implicit map without the fine stage, the paper's literal coarse stage (stored
+node poses only) with the fine stage, and the explicit node baseline with the same sparse
+nodes; plus memory at rest and query time.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ class EvalConfig:
     """How many of each object's query phrasings are asked."""
     starts: int = 3
     """How many of the truth file's start poses each query is asked from."""
+    ablations: bool = True
+    """Also evaluate the paper's literal coarse stage (stored node poses only: no extra
+    headings, no edge support points), with its fine stage."""
 
     def __post_init__(self) -> None:
         for f in ("queries_per_object", "starts"):
@@ -60,6 +64,16 @@ def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, 
     start_poses = [np.concatenate([s[:3], camera_quat_from_yaw(s[3] if len(s) > 3 else 0.0)]) for s in starts]
     rows: dict[str, list[dict]] = {"implicit": [], "implicit_coarse_only": [], "explicit": []}
     times: dict[str, list[float]] = {"implicit": [], "explicit": []}
+    paper = None
+    if cfg.ablations:
+        from .planner import Planner
+
+        base = lamp_map.planner
+        pcfg = base.config.replace(coarse_headings=1, edge_support_m=0.0)
+        paper = Planner(lamp_map.field, lamp_map.graph, base.node_mu, base.node_kappa, pcfg,
+                        visited=lamp_map.traversal)
+        rows["implicit_paper_coarse"] = []
+        times["implicit_paper_coarse"] = []
     lstar_cache: dict[tuple[int, str], float] = {}
     _ = lamp_map.planner  # build the node cache outside the timings
 
@@ -85,8 +99,15 @@ def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, 
                 res = lamp_map.query(z, sp)
                 times["implicit"].append(t_embed + (time.perf_counter() - t) * 1e3)
                 record("implicit", obj, si, res.goal_pose[:2], res.length_m)
-                node_xy = lamp_map.graph.poses[res.goal_node, :2]
-                record("implicit_coarse_only", obj, si, node_xy, res.coarse_length_m)
+                # The coarse goal (before refinement) is the first candidate.
+                coarse_xy = res.candidates[0].pose[:2]
+                record("implicit_coarse_only", obj, si, coarse_xy,
+                       res.coarse_length_m + float(np.linalg.norm(res.fine_poses[0, :2] - coarse_xy)))
+                if paper is not None:
+                    t = time.perf_counter()
+                    pr = paper.query(z, sp)
+                    times["implicit_paper_coarse"].append(t_embed + (time.perf_counter() - t) * 1e3)
+                    record("implicit_paper_coarse", obj, si, pr.goal_pose[:2], pr.length_m)
                 if explicit is not None:
                     t = time.perf_counter()
                     b = explicit.query(z, sp)

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
-from .geometry import canonicalize_quat, quat_to_matrix, yaw_from_camera_quat
+from .geometry import camera_quat_from_yaw, canonicalize_quat, quat_to_matrix, yaw_from_camera_quat
 
 if TYPE_CHECKING:  # pragma: no cover
     from .graph import TopoGraph
@@ -57,6 +57,10 @@ class PlannerConfig:
     """Poses in the fine path from the coarse goal node to the refined goal."""
     seed: int = 0
     """Seed of candidate sampling (queries are deterministic)."""
+    edge_support_m: float = 2.0
+    """The coarse stage also scores the field at points this far apart along every traversed
+    edge polyline (positions the robot drove between nodes, already in the bundle), so a goal
+    between sparse nodes is found; 0 scores the nodes only, as in the paper. Fixed at load."""
     coarse_headings: int = 8
     """The coarse stage evaluates the field at every node turned to this many headings about
     world z (the node's own first) and scores the node by the best: the field can look where
@@ -64,7 +68,8 @@ class PlannerConfig:
     (the node embeddings are cached)."""
 
     def __post_init__(self) -> None:
-        require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m")
+        require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
+                       "edge_support_m")
         require_positive(self, "candidate_radius_m", "refine_lr")
         for f in ("n_candidates", "candidate_yaws", "refine_top", "top_k", "fine_path_points",
                   "coarse_headings"):
@@ -163,6 +168,7 @@ class Planner:
             self.heading_mu = self.node_mu[:, None, :]
             self.heading_kappa = self.node_kappa[:, None]
         self.node_pos = np.asarray(graph.poses[:, :3], dtype=np.float64)
+        self._init_support(self.config.edge_support_m, h)
         self._node_tree = cKDTree(self.node_pos)
         pts = [self.node_pos] + [np.asarray(p, dtype=np.float64) for p in graph.polylines if len(p)]
         if visited is not None and len(visited):
@@ -173,6 +179,42 @@ class Planner:
         desc = field_model.describe()
         self.pos_scale = np.asarray(desc["pos_scale"], dtype=np.float64)
         self.device = next(field_model.parameters()).device
+
+    def _init_support(self, spacing: float, h: int) -> None:
+        """Points every ``spacing`` m along each edge polyline (ends excluded) and the field there.
+
+        ``sup_pos [S, 3]``, ``sup_edge [S]``, ``sup_arc [S]`` (distance from the edge's ``u``
+        along its polyline), ``sup_mu [S, H, d]``, ``sup_kappa [S, H]``, ``sup_poses [S, H, 7]``.
+        """
+        pos, edge, arc = [], [], []
+        if spacing > 0:
+            for e, pl in enumerate(self.graph.polylines):
+                seg = np.linalg.norm(np.diff(pl, axis=0), axis=1)
+                cum = np.concatenate([[0.0], np.cumsum(seg)])
+                L = cum[-1]
+                a = np.arange(spacing, L - spacing / 2, spacing)
+                if len(a) == 0:
+                    continue
+                pos.append(np.stack([np.interp(a, cum, pl[:, k]) for k in range(3)], 1))
+                edge.append(np.full(len(a), e))
+                arc.append(a)
+        if not pos:
+            self.sup_pos = np.zeros((0, 3))
+            self.sup_edge = np.zeros(0, dtype=np.int64)
+            self.sup_arc = np.zeros(0)
+            self.sup_mu = np.zeros((0, h, self.dim), np.float32)
+            self.sup_kappa = np.zeros((0, h), np.float32)
+            self.sup_poses = np.zeros((0, h, 7))
+            return
+        self.sup_pos = np.concatenate(pos)
+        self.sup_edge = np.concatenate(edge)
+        self.sup_arc = np.concatenate(arc)
+        pitch = float(np.median(camera_pitch(self.graph.poses[:, 3:])))
+        base = np.concatenate([self.sup_pos, np.repeat(camera_quat_from_yaw(0.0, pitch)[None], len(self.sup_pos), 0)], 1)
+        self.sup_poses = self._turned(base, h)
+        mu, k = self.field.predict(self.sup_poses.reshape(-1, 7))
+        self.sup_mu = mu.reshape(len(base), h, self.dim)
+        self.sup_kappa = k.reshape(len(base), h)
 
     # ---------------------------------------------------------------- coarse
     @staticmethod
@@ -238,6 +280,30 @@ class Planner:
             if len(chosen) >= k:
                 break
         return chosen
+
+    def _approach(self, start_node: int, j: int) -> tuple[int, np.ndarray]:
+        """For support point ``j``: the edge end reached more cheaply from ``start_node`` and the
+        traversed points from that end to the support point (ends excluded)."""
+        e = int(self.sup_edge[j])
+        u, v = (int(x) for x in self.graph.edges[e])
+        L = float(self.graph.lengths[e])
+        arc = float(self.sup_arc[j])
+        best = None
+        for end, along in ((u, arc), (v, L - arc)):
+            try:
+                d = nx.astar_path_length(self.nx, start_node, end, weight="length",
+                                         heuristic=lambda a, b: float(np.linalg.norm(self.node_pos[a] - self.node_pos[b])))
+            except (nx.NetworkXNoPath, nx.NodeNotFound):
+                continue
+            if best is None or d + along < best[0]:
+                best = (d + along, end, along)
+        if best is None:
+            raise QueryError(f"no traversable route from node {start_node} to edge {e}", code="NO_VALID_ROUTE")
+        _, end, along = best
+        pl = self.graph.polyline(e, end)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pl, axis=0), axis=1))])
+        inner = pl[(cum > 1e-9) & (cum < along - 1e-9)]
+        return end, inner
 
     # ---------------------------------------------------------------- fine
     def _fine(self, z: np.ndarray, node: int, base: np.ndarray, cfg: PlannerConfig
@@ -325,28 +391,51 @@ class Planner:
         sims = hs[np.arange(len(hs)), best_h]
         goal_node = int(np.argmax(sims))
         start_node = self.nearest_node(start[:3])
+        base_pose = self.heading_poses[goal_node, best_h[goal_node]]
+        base_score = float(sims[goal_node])
+        base_kappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
+        approach = np.zeros((0, 3))  # traversed points from the goal node to base_pose (ends excluded)
+        if len(self.sup_pos):
+            ss = self.sup_mu @ z  # [S, H]
+            j, jh = np.unravel_index(int(np.argmax(ss)), ss.shape)
+            if ss[j, jh] > base_score:
+                goal_node, approach = self._approach(start_node, int(j))
+                base_pose = self.sup_poses[j, jh]
+                base_score, base_kappa = float(ss[j, jh]), float(self.sup_kappa[j, jh])
         nodes = self.route(start_node, goal_node)
         waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
         coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
         cands = [Candidate(i, self.heading_poses[i, best_h[i]].copy(), float(sims[i]),
                            float(self.heading_kappa[i, best_h[i]])) for i in self.top_candidates(sims, cfg.top_k)]
+        if approach.size or cands[0].node != goal_node:
+            cands = [Candidate(goal_node, base_pose.copy(), base_score, base_kappa)] + cands[: cfg.top_k - 1]
         t1 = time.perf_counter()
-        node_pose = self.heading_poses[goal_node, best_h[goal_node]]
+        node_pose = self.graph.poses[goal_node]
         if cfg.fine:
-            gpose, gscore, gkappa = self._fine(z, goal_node, node_pose, cfg)
+            gpose, gscore, gkappa = self._fine(z, goal_node, base_pose, cfg)
         else:
-            gpose, gscore = node_pose.copy(), float(sims[goal_node])
-            gkappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
-        m = cfg.fine_path_points
-        w = np.linspace(0.0, 1.0, m)[:, None]
+            gpose, gscore, gkappa = base_pose.copy(), base_score, base_kappa
+        # Fine path: along the traversed polyline to the base pose, then to the refined goal.
+        pts = np.concatenate([node_pose[None, :3], approach, base_pose[None, :3], gpose[None, :3]], 0)
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
+        keep[-1] = True
+        pts = pts[keep]
+        if len(pts) < cfg.fine_path_points:  # densify short paths for smooth following
+            t_ = np.linspace(0, 1, cfg.fine_path_points)
+            cum = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            u = t_ * cum[-1] if cum[-1] > 0 else np.zeros_like(t_)
+            pts = np.stack([np.interp(u, cum, pts[:, k]) for k in range(3)], 1) if cum[-1] > 0 else \
+                np.repeat(pts[-1:], cfg.fine_path_points, 0)
+        cum = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        w = cum / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, len(pts))
         yaw0 = float(yaw_from_camera_quat(node_pose[3:]))
         yaw1 = float(yaw_from_camera_quat(gpose[3:]))
         dyaw = math.remainder(yaw1 - yaw0, 2 * math.pi)
-        fine = np.zeros((m, 7))
-        fine[:, :3] = node_pose[:3] + w * (gpose[:3] - node_pose[:3])
-        fine[:, 3:] = canonicalize_quat(_np_qmul(_np_yaw_quat(w[:, 0] * dyaw), np.repeat(node_pose[None, 3:], m, 0)))
+        fine = np.zeros((len(pts), 7))
+        fine[:, :3] = pts
+        fine[:, 3:] = canonicalize_quat(_np_qmul(_np_yaw_quat(w * dyaw), np.repeat(node_pose[None, 3:], len(pts), 0)))
         fine[-1] = gpose
-        fine_len = float(np.linalg.norm(gpose[:3] - node_pose[:3]))
+        fine_len = float(cum[-1])
         t2 = time.perf_counter()
         from .vmf import mean_cosine
 

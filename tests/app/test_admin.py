@@ -260,3 +260,34 @@ def test_restart_reloads_from_database(tiny_cache, tmp_path, tiny_bundle, clone,
         assert json.loads((data / "demo" / "tiny-seed0" / "demo.json").read_text())["site_id"] == "sim-tiny"
     finally:
         c2.__exit__(None, None, None)
+
+
+def test_broken_bundle_on_restart(tiny_cache, tmp_path, tiny_bundle, clone, auth, served_app, problem):
+    """A stored bundle that no longer loads is reported (readyz, sites, MAP_UNAVAILABLE) and can be
+    re-imported; the other maps keep serving."""
+    data = tmp_path / "d"
+    clone(tiny_bundle, data / "x", meta={"site": "fragile"})
+    c1 = served_app(tiny_cache, data)
+    try:
+        stored = c1.post("/v1/admin/maps", json={"path": "x"}, headers=auth).json()["bundle_path"]
+    finally:
+        c1.__exit__(None, None, None)
+    with open(f"{stored}/graph.npz", "r+b") as fh:
+        fh.seek(64)
+        fh.write(b"garbage!")
+    c2 = served_app(tiny_cache, data)
+    try:
+        ready = c2.get("/readyz").json()
+        assert len(ready["load_failures"]) == 1 and "fragile/L1" in ready["load_failures"][0]
+        lv = c2.get("/v1/sites/fragile").json()["levels"][0]
+        assert lv["loaded"] is False
+        p = problem(c2.post("/v1/query", json=_query("fragile")), 503, "MAP_UNAVAILABLE")
+        assert "re-import" in p["detail"]
+        q = _query("fragile")
+        q["start"].pop("level_name")
+        problem(c2.post("/v1/query", json=q), 503, "MAP_UNAVAILABLE")
+        assert c2.post("/v1/query", json=_query("sim-tiny")).status_code == 200
+        assert c2.put("/v1/admin/maps/fragile/L1", json={"path": "x"}, headers=auth).json()["version"] == 2
+        assert c2.post("/v1/query", json=_query("fragile")).status_code == 200
+    finally:
+        c2.__exit__(None, None, None)

@@ -20,7 +20,7 @@ def start_pose(x, y):
 
 
 def test_coarse_best_node_matches_brute_force(toy_field, toy_graph):
-    p = make_planner(toy_field, toy_graph)
+    p = make_planner(toy_field, toy_graph, edge_support_m=0.0)
     rng = np.random.default_rng(0)
     for _ in range(5):
         z = rng.normal(size=32).astype(np.float32)
@@ -134,3 +134,28 @@ def test_planner_config_validation():
         PlannerConfig(lambda_dist=-1.0)
     with pytest.raises(QueryError, match="unknown planner option"):
         PlannerConfig().replace(bogus=1)
+
+
+def test_edge_support_points_between_nodes(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph, edge_support_m=0.5)
+    assert len(p.sup_pos) == 3 * toy_graph.num_edges  # arcs 0.5, 1.0, 1.5 on each 2 m edge
+    rng = np.random.default_rng(7)
+    used_support = 0
+    for _ in range(10):
+        z = rng.normal(size=32).astype(np.float32)
+        z /= np.linalg.norm(z)
+        res = p.query(z, start_pose(0, 0), PlannerConfig(edge_support_m=0.5, fine=False))
+        best_support = float((p.sup_mu @ z).max())
+        best_node = float(res.node_scores.max())
+        # The coarse goal is the best of nodes and support points (brute force over both caches).
+        assert res.goal_score == pytest.approx(max(best_support, best_node), abs=1e-6)
+        if best_support > best_node:
+            used_support += 1
+            # The fine path starts at the route's last node and runs along that node's edge.
+            assert res.coarse_nodes[-1] == res.goal_node
+            np.testing.assert_allclose(res.fine_poses[0, :3], toy_graph.poses[res.goal_node, :3])
+            end = res.fine_poses[-1, :3]
+            d_edge = min(np.linalg.norm(np.cross(pl[-1] - pl[0], pl[0] - end)) / np.linalg.norm(pl[-1] - pl[0])
+                         for pl in toy_graph.polylines)
+            assert d_edge < 1e-6  # the support point lies on a traversed edge
+    assert used_support > 0

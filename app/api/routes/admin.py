@@ -35,7 +35,7 @@ _BODY_DOC = {
     "requestBody": {
         "required": True,
         "content": {
-            "application/json": {"schema": {"$ref": "#/components/schemas/MapImportPath"},
+            "application/json": {"schema": MapImportPath.model_json_schema(),
                                  "example": {"path": "bundles/campus-L1"}},
             "multipart/form-data": {"schema": {"type": "object", "properties": {
                 "file": {"type": "string", "format": "binary", "description": "bundle .tar.gz or .zip"}},

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Response
 
 from ...errors import ApiError
 from ..deps import ServicesDep
@@ -34,6 +34,6 @@ def readyz(services: ServicesDep) -> dict:
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response,
             responses={200: {"content": {"text/plain": {}}}})
-def metrics(services: ServicesDep, request: Request) -> Response:
+def metrics(services: ServicesDep) -> Response:
     body, ctype = services.metrics.render()
     return Response(body, media_type=ctype)
