@@ -34,6 +34,7 @@ from .settings import Settings
 log = logging.getLogger("lamp.engine")
 
 Subscriber = Callable[[dict, dict], None]
+_THREAD = threading.local()
 
 
 # ---------------------------------------------------------------------- pose helpers
@@ -298,8 +299,20 @@ class QueryEngine:
         return z / max(float(np.linalg.norm(z)), 1e-12)
 
     # ------------------------------------------------------------------ query
+    def _thread_setup(self) -> None:
+        """Apply ``LAMP_TORCH_THREADS`` to the calling worker thread (torch keeps the setting per
+        thread once a thread has used it)."""
+        n = self.settings.torch_threads
+        if n > 0 and not getattr(_THREAD, "torch_threads_set", False):
+            import torch
+
+            if torch.get_num_threads() != n:
+                torch.set_num_threads(n)
+            _THREAD.torch_threads_set = True
+
     def query(self, req: QueryRequest, *, publish: bool = False) -> QueryResponse:
         """Answer one query; records metrics; publishes to live subscribers when ``publish``."""
+        self._thread_setup()
         try:
             resp = self._query(req)
         except (ApiError, LampError) as e:
@@ -400,6 +413,7 @@ class QueryEngine:
     def heatmap(self, site_id: str, level_name: str, text: str, *, height: float | None, resolution: float,
                 max_cells: int | None = None):
         """``(entry, Heatmap)`` of the cosine to ``text`` over a grid of the level."""
+        self._thread_setup()
         if not self.registry.has_site(site_id) and not self.is_ready():
             raise ApiError("NOT_READY", "maps are still loading; retry shortly", headers={"Retry-After": "5"})
         entry = self.registry.get(site_id, level_name)

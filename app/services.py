@@ -66,6 +66,7 @@ class Services:
     viewer_error: str | None = None
     load_failures: list[str] = field(default_factory=list)
     _thread: threading.Thread | None = None
+    _torch_threads_before: int | None = None
 
     @classmethod
     def create(cls, settings: Settings, db: Engine, sessions: sessionmaker[Session]) -> "Services":
@@ -95,6 +96,7 @@ class Services:
                 self._import_demo(preset)
             elif preset != "none":
                 self._remember_demo_example(preset)
+            self._apply_torch_threads()
             rd.set("loading", "loading the text encoders of the loaded maps")
             self.warm_encoders()
             rd.set("ready", f"{len(self.registry)} map(s) loaded" +
@@ -105,6 +107,16 @@ class Services:
             rd.set("failed", f"start-up failed: {type(e).__name__}: {e}")
             return
         self._start_viewer()
+
+    def _apply_torch_threads(self) -> None:
+        n = self.settings.torch_threads
+        if n <= 0:
+            return
+        import torch
+
+        self._torch_threads_before = torch.get_num_threads()
+        torch.set_num_threads(n)
+        log.info("torch intra-op threads: %d (was %d)", n, self._torch_threads_before)
 
     def warm_encoders(self) -> None:
         """Load each map's text encoder and run one query per map now, so the first client
@@ -173,6 +185,10 @@ class Services:
                 log.exception("viewer did not stop cleanly")
         self.engine.feed.stop()
         self.db.dispose()
+        if self._torch_threads_before is not None:  # process-global: restore it
+            import torch
+
+            torch.set_num_threads(self._torch_threads_before)
 
 
 def _meta(bundle) -> dict:

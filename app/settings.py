@@ -50,6 +50,10 @@ class Settings(BaseSettings):
     """Port of the viser viewer (0: any free port)."""
     device: str = "cpu"
     """Torch device for fields and encoders: ``cpu``, ``cuda``, ``cuda:N`` or ``mps``."""
+    torch_threads: int = Field(1, ge=0, le=1024)
+    """Torch intra-op threads once the service is ready (0: torch's default, all cores). One
+    thread per query keeps latency stable under concurrent requests and on shared CPUs; the
+    demo build at start-up always uses torch's default."""
     demo_preset: str = "small"
     """Simulated site built and served when the data dir holds no map: ``tiny``, ``small``,
     ``campus`` or ``none``. The demo's sensor is simulated (see docs/api.md)."""

@@ -39,6 +39,7 @@ def make_settings(tmp_path):
         kw.setdefault("demo_preset", "none")
         kw.setdefault("viewer", False)
         kw.setdefault("admin_keys", ADMIN_KEY)
+        kw.setdefault("torch_threads", 0)  # leave torch's process-wide setting to other tests
         return load_settings(**kw)
 
     return make
@@ -114,6 +115,7 @@ def served_app():
         kw.setdefault("demo_preset", "tiny")
         kw.setdefault("viewer", False)
         kw.setdefault("admin_keys", ADMIN_KEY)
+        kw.setdefault("torch_threads", 0)
         return start_client(load_settings(data_dir=data_dir, **kw))
 
     return make
@@ -125,7 +127,8 @@ def tiny_client(tiny_cache, tmp_path_factory):
     from app.settings import load_settings
 
     data = seed_data_dir(tiny_cache, tmp_path_factory.mktemp("served"))
-    settings = load_settings(data_dir=data, demo_preset="tiny", viewer=False, admin_keys=ADMIN_KEY)
+    settings = load_settings(data_dir=data, demo_preset="tiny", viewer=False, admin_keys=ADMIN_KEY,
+                             torch_threads=0)
     client = start_client(settings)
     yield client
     client.__exit__(None, None, None)
@@ -137,7 +140,8 @@ def fresh_tiny_client(tiny_cache, tmp_path):
     from app.settings import load_settings
 
     data = seed_data_dir(tiny_cache, tmp_path / "data")
-    settings = load_settings(data_dir=data, demo_preset="tiny", viewer=False, admin_keys=ADMIN_KEY)
+    settings = load_settings(data_dir=data, demo_preset="tiny", viewer=False, admin_keys=ADMIN_KEY,
+                             torch_threads=0)
     client = start_client(settings)
     yield client
     client.__exit__(None, None, None)

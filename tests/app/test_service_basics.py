@@ -236,3 +236,28 @@ def test_postgres_ddl_compiles():
         command.upgrade(cfg, "head", sql=True)
     sql = buf.getvalue()
     assert "CREATE TABLE levels" in sql and "TIMESTAMP WITH TIME ZONE" in sql and "ON DELETE CASCADE" in sql
+
+
+def test_torch_threads_applied_and_restored(make_settings):
+    import torch
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    import threading
+
+    def threads_in_new_thread() -> int:
+        # torch applies its global setting to each thread at that thread's first use.
+        out = []
+        t = threading.Thread(target=lambda: out.append(torch.get_num_threads()))
+        t.start()
+        t.join()
+        return out[0]
+
+    before = threads_in_new_thread()
+    app = create_app(make_settings(torch_threads=1))
+    with TestClient(app) as c:
+        assert app.state.services.readiness.wait(30)
+        assert threads_in_new_thread() == 1
+        assert c.get("/readyz").status_code == 200
+    assert threads_in_new_thread() == before
