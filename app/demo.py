@@ -76,6 +76,19 @@ def load_cached(cache: Path) -> DemoSite | None:
         return None
 
 
+def write_marker(cache: Path, *, preset: str, seed: int, site_id: str, bundles: list[str], example: dict,
+                 build_seconds: float = 0.0) -> None:
+    """Write ``demo.json``: the marker of a complete demo cache (bundle paths relative to ``cache``)."""
+    info = {"preset": preset, "seed": seed, "site_id": site_id, "bundles": bundles, "example": example,
+            "simulated": True, "build_seconds": round(build_seconds, 1)}
+    (Path(cache) / MARKER).write_text(json.dumps(info, indent=2))
+
+
+def example_query(truth: dict | None, site: str, level: str) -> dict[str, Any]:
+    """A query that works on a simulated site: its first ground-truth phrasing and start."""
+    return _example_from(truth, site, level)
+
+
 def build_demo(data_dir: Path, preset: str, seed: int = 0, *, device: str = "cpu",
                progress: Callable[[str], None] | None = None) -> DemoSite:
     """Simulate and build the demo site once; reuse the cached build when present."""
@@ -111,9 +124,8 @@ def build_demo(data_dir: Path, preset: str, seed: int = 0, *, device: str = "cpu
                 truth_p = next((p for p in (cap_dir / "truth.json", sim_out / "truth.json") if p.is_file()), None)
                 truth = json.loads(truth_p.read_text()) if truth_p else None
                 example = _example_from(truth, cap.site, cap.level)
-        info = {"preset": preset, "seed": seed, "site_id": site_id, "bundles": bundles, "example": example,
-                "simulated": True, "build_seconds": round(time.perf_counter() - t0, 1)}
-        (work / MARKER).write_text(json.dumps(info, indent=2))
+        write_marker(work, preset=preset, seed=seed, site_id=site_id, bundles=bundles, example=example,
+                     build_seconds=time.perf_counter() - t0)
         if cache.exists():
             shutil.rmtree(cache)
         os.replace(work, cache)

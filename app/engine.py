@@ -68,7 +68,7 @@ def start_pose_array(start: Start) -> np.ndarray:
         raise ApiError("BAD_POSE", f"start.frame_id is {start.frame_id!r}; send the pose in the 'map' frame "
                                    f"(REP 105: odom drifts)", errors=[{"pointer": "/start/frame_id",
                                                                        "detail": "must be 'map'"}])
-    if start.pose is not None:
+    if start.pose is not None and start.pose.orientation is not None:
         pos = start.pose.position
         o = start.pose.orientation
         t = np.array([pos.x, pos.y, pos.z], dtype=np.float64)
@@ -90,15 +90,16 @@ def start_pose_array(start: Start) -> np.ndarray:
         if start.orientation_frame == "base_link":
             q = camera_quat_from_yaw(float(yaw_from_base_quat(q)))
     else:
-        pos = start.position
+        where = "/start/pose" if start.pose is not None else "/start"
+        pos = start.pose.position if start.pose is not None else start.position
+        yaw = float(start.pose.yaw if start.pose is not None else start.yaw)
         t = np.array([pos.x, pos.y, pos.z], dtype=np.float64)
-        yaw = float(start.yaw)
         if not np.all(np.isfinite(t)):
             raise ApiError("BAD_POSE", "start position has non-finite values",
-                           errors=[{"pointer": "/start/position", "detail": "non-finite"}])
+                           errors=[{"pointer": f"{where}/position", "detail": "non-finite"}])
         if not math.isfinite(yaw):
             raise ApiError("BAD_POSE", "start yaw is not finite",
-                           errors=[{"pointer": "/start/yaw", "detail": "non-finite"}])
+                           errors=[{"pointer": f"{where}/yaw", "detail": "non-finite"}])
         q = camera_quat_from_yaw(yaw)
     return np.concatenate([t, np.asarray(q, dtype=np.float64)])
 

@@ -70,12 +70,27 @@ class Goal(_Strict):
         None, description="Base64 image (PNG/JPEG); only on maps whose encoder embeds images (open_clip).")
 
 
+class StartPose(_Strict):
+    """A start pose: ``position`` with either ``orientation`` (quaternion) or ``yaw`` (rad)."""
+
+    position: Point
+    orientation: Quaternion | None = None
+    yaw: float | None = Field(None, description="Heading (rad, CCW from +x), instead of `orientation`.")
+
+    @model_validator(mode="after")
+    def _one_rotation(self) -> "StartPose":
+        if (self.orientation is None) == (self.yaw is None):
+            raise ValueError("give exactly one of 'orientation' (quaternion) or 'yaw' (rad)")
+        return self
+
+
 class Start(_Strict):
-    """Where the robot is: ``pose`` (quaternion) or ``position`` + ``yaw``, in the ``map`` frame."""
+    """Where the robot is, in the ``map`` frame: ``pose`` (``position`` + ``orientation`` or
+    ``yaw``), or ``position`` + ``yaw`` directly."""
 
     level_name: str | None = Field(None, description="Level (floor) of the start; optional on one-level sites.")
     frame_id: str = Field("map", description="Must be 'map' (REP 105): poses in 'odom' drift.")
-    pose: Pose | None = None
+    pose: StartPose | None = None
     position: Point | None = None
     yaw: float | None = Field(None, description="Heading (rad, CCW from +x), with `position`.")
     orientation_frame: Literal["base_link", "camera"] = Field(

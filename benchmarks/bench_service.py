@@ -151,7 +151,8 @@ def markdown(res: dict) -> str:
         f"(text embeddings cached after the warm-up pass), options `{json.dumps(res['options'])}`.",
         "",
         f"Machine: {m['cpus']} CPUs, {m['platform']}, Python {m['python']}; load average at start "
-        f"{m['loadavg_start']}. Ready after {res['ready_s']:.1f} s (includes the demo build on a fresh data dir).",
+        f"{m['loadavg_start']}. Ready after {res['ready_s']:.1f} s "
+        f"({'demo reused from the cache' if res['demo_cached'] else 'includes simulating and building the demo'}).",
         "",
         "| clients | completed | errors | queries/s | p50 ms | p90 ms | p99 ms | server p50 ms |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -194,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                LAMP_VIEWER="0", LAMP_LOG_LEVEL="info",
                PYTHONPATH=str(ROOT) + os.pathsep + env.get("PYTHONPATH", ""))
     log_path = data_dir / "bench-server.log"
+    demo_cached = (data_dir / "demo" / f"{args.preset}-seed{args.seed}" / "demo.json").is_file()
     load0 = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"bench: starting {' '.join(cmd)} on {base} (data {data_dir}, log {log_path})", flush=True)
     with open(log_path, "w") as log:
@@ -225,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {
         "preset": args.preset, "seed": args.seed, "site_id": bodies[0]["site_id"], "command": cmd,
         "distinct_texts": len({b["goal"]["text"] for b in bodies}), "options": bodies[0]["options"],
-        "queries_per_level": args.queries, "max_seconds_per_level": args.max_seconds, "ready_s": ready_s,
+        "demo_cached": demo_cached, "queries_per_level": args.queries, "max_seconds_per_level": args.max_seconds, "ready_s": ready_s,
         "cold_text_embed_ms": {"n": len(cold), "p50": round(percentile(cold, 0.5), 2)},
         "levels": levels,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),

@@ -66,7 +66,7 @@ def _presets() -> dict[str, BuildConfig]:
         "small": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=600),
                              train=replace(TRAIN_PRESETS["small"], epochs=60, patience=15)),
         "campus": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=2000),
-                              train=replace(TRAIN_PRESETS["default"], epochs=40, batch_size=2048, patience=10)),
+                              train=replace(TRAIN_PRESETS["default"], epochs=70, batch_size=1024, patience=10)),
         "default": BuildConfig(),
     }
 

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
-from .geometry import camera_quat_from_yaw, canonicalize_quat, quat_to_matrix, yaw_from_camera_quat
+from .geometry import canonicalize_quat, quat_to_matrix, yaw_from_camera_quat
 
 if TYPE_CHECKING:  # pragma: no cover
     from .graph import TopoGraph
@@ -61,11 +61,13 @@ class PlannerConfig:
     """The coarse stage also scores the field at points this far apart along every traversed
     edge polyline (positions the robot drove between nodes, already in the bundle), so a goal
     between sparse nodes is found; 0 scores the nodes only, as in the paper. Fixed at load."""
-    coarse_headings: int = 8
+    coarse_headings: int = 4
     """The coarse stage evaluates the field at every node turned to this many headings about
-    world z (the node's own first) and scores the node by the best: the field can look where
-    the node's camera did not. 1 uses the node poses as stored. Fixed when the map is loaded
-    (the node embeddings are cached)."""
+    world z (the node's own first, evenly spaced) and scores the node by the best: the field
+    can look where the node's camera did not. Match it to the rig (4 for four cameras 90°
+    apart): headings no camera ever looked along are extrapolation, and measured on the
+    campus site 8 headings (45° apart, half of them unseen) dropped coarse success from 15%
+    to 5%. 1 uses the node poses as stored. Fixed when the map is loaded (cached)."""
 
     def __post_init__(self) -> None:
         require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
@@ -209,8 +211,9 @@ class Planner:
         self.sup_pos = np.concatenate(pos)
         self.sup_edge = np.concatenate(edge)
         self.sup_arc = np.concatenate(arc)
-        pitch = float(np.median(camera_pitch(self.graph.poses[:, 3:])))
-        base = np.concatenate([self.sup_pos, np.repeat(camera_quat_from_yaw(0.0, pitch)[None], len(self.sup_pos), 0)], 1)
+        # Orientation: that of the edge's first node (a heading a camera really looked along).
+        q_u = self.graph.poses[self.graph.edges[self.sup_edge, 0], 3:]
+        base = np.concatenate([self.sup_pos, q_u], 1)
         self.sup_poses = self._turned(base, h)
         mu, k = self.field.predict(self.sup_poses.reshape(-1, 7))
         self.sup_mu = mu.reshape(len(base), h, self.dim)

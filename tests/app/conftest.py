@@ -1,9 +1,10 @@
 """Fixtures of the service tests.
 
-The ``tiny`` simulated site is simulated and built ONCE per test session (map builds cost
-CPU time) into a session temp dir, in the demo cache layout (``<dir>/demo/tiny-seed0``);
-apps under test get a fresh data dir seeded with a copy of that cache, so their start-up
-exercises the real demo path (import from cache) without rebuilding.
+The ``tiny`` simulated site is simulated and built ONCE per test session (the suite's
+``tiny_site`` fixture; map builds cost CPU time) and laid out as the service's demo cache
+(``<dir>/demo/tiny-seed0``); apps under test get a fresh data dir seeded with a copy of
+that cache, so their start-up exercises the real demo path (import from cache) without
+rebuilding.
 """
 
 from __future__ import annotations
@@ -59,14 +60,21 @@ def empty_client(make_settings):
 
 
 @pytest.fixture(scope="session")
-def tiny_cache(tmp_path_factory):
-    """``<dir>`` holding ``demo/tiny-seed0`` (the built tiny site); built once per session."""
-    pytest.importorskip("lamp_core.sim", reason="lamp_core.sim not available yet")
-    from app.demo import build_demo
+def tiny_cache(tmp_path_factory, tiny_site):
+    """``<dir>`` holding ``demo/tiny-seed0``: the suite's tiny site (``tests/conftest.py``, built
+    once per session) laid out as the service's demo cache, so apps under test import it
+    through the real demo path without building again."""
+    import json
 
-    root = tmp_path_factory.mktemp("tiny-site")
-    demo = build_demo(root, "tiny", 0)
-    assert demo.bundles, "the tiny demo produced no bundle"
+    from app.demo import demo_cache_dir, example_query, write_marker
+
+    root = tmp_path_factory.mktemp("tiny-demo")
+    cache = demo_cache_dir(root, "tiny", 0)
+    shutil.copytree(tiny_site["capture"], cache / "sim")
+    meta = json.loads((Path(tiny_site["bundle"]) / "bundle.json").read_text())
+    shutil.copytree(tiny_site["bundle"], cache / "bundles" / meta["level"])
+    write_marker(cache, preset="tiny", seed=0, site_id=meta["site"], bundles=[f"bundles/{meta['level']}"],
+                 example=example_query(tiny_site["truth"], meta["site"], meta["level"]))
     return root
 
 

@@ -96,7 +96,9 @@ def test_malformed_json_and_validation(empty_client, problem):
 
 @pytest.mark.parametrize("start,pointer", [
     ({"level_name": "L1", "position": {"x": 0, "y": 0}}, "/start"),  # no yaw
-    ({"level_name": "L1", "pose": {"position": {"x": 0, "y": 0, "z": 0}}}, "/start/pose/orientation"),
+    ({"level_name": "L1", "pose": {"position": {"x": 0, "y": 0, "z": 0}}}, "/start/pose"),
+    ({"level_name": "L1", "pose": {"position": {"x": 0, "y": 0, "z": 0}, "yaw": 0,
+                                   "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}, "/start/pose"),
     ({"level_name": "L1", "pose": {"position": {"x": "a", "y": 0, "z": 0},
                                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}, "/start/pose/position/x"),
 ])
@@ -261,3 +263,23 @@ def test_torch_threads_applied_and_restored(make_settings):
         assert threads_in_new_thread() == 1
         assert c.get("/readyz").status_code == 200
     assert threads_in_new_thread() == before
+
+
+@pytest.mark.slow
+def test_build_demo_from_scratch_then_cached(tmp_path):
+    """The embedded demo: simulate + build once, then reuse the cache (no second build)."""
+    import json
+
+    from app.demo import build_demo
+
+    msgs: list[str] = []
+    demo = build_demo(tmp_path, "tiny", 0, progress=msgs.append)
+    assert demo.site_id == "sim-tiny" and len(demo.bundles) == 1
+    assert (demo.bundles[0] / "bundle.json").is_file()
+    assert json.loads((demo.bundles[0] / "bundle.json").read_text())["simulated"] is True
+    assert demo.example["site_id"] == "sim-tiny" and demo.example["goal"]["text"]
+    assert any("simulated" in m for m in msgs)
+    again: list[str] = []
+    assert build_demo(tmp_path, "tiny", 0, progress=again.append) == demo
+    assert len(again) == 1 and "reusing" in again[0]
+    assert not [p for p in (tmp_path / "demo").iterdir() if p.name.startswith(".")]  # no temp dirs left

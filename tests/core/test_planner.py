@@ -27,8 +27,9 @@ def test_coarse_best_node_matches_brute_force(toy_field, toy_graph):
         z /= np.linalg.norm(z)
         best, best_s = -1, -np.inf
         for i in range(toy_graph.num_nodes):  # one field evaluation per node and heading, no cache
-            for h in range(8):
-                R = Rotation.from_euler("z", 2 * np.pi * h / 8) * Rotation.from_quat(toy_graph.poses[i, 3:])
+            H = p.config.coarse_headings
+            for h in range(H):
+                R = Rotation.from_euler("z", 2 * np.pi * h / H) * Rotation.from_quat(toy_graph.poses[i, 3:])
                 pose = np.concatenate([toy_graph.poses[i, :3], R.as_quat()])[None]
                 with torch.no_grad():
                     mu, _ = toy_field(torch.as_tensor(pose, dtype=torch.float32))

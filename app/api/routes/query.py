@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Callable
 
 from fastapi import APIRouter, Body, Request, Response
@@ -26,8 +27,6 @@ def query_examples(example: dict[str, Any] | None) -> dict[str, Any]:
     pose_start = dict(ex["start"])
     pos = pose_start.pop("position", {"x": 0.0, "y": 0.0, "z": 0.0})
     yaw = float(pose_start.pop("yaw", 0.0))
-    import math
-
     pose_start["pose"] = {"position": pos, "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2),
                                                            "w": math.cos(yaw / 2)}}
     return {

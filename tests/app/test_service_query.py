@@ -110,6 +110,10 @@ def test_start_forms_agree_and_alias(tiny_client, tiny_query):
     rb = tiny_client.post("/query", json=b).json()  # unversioned alias
     assert ra["goal"]["pose"] == rb["goal"]["pose"]
     assert ra["coarse_path"]["nodes"] == rb["coarse_path"]["nodes"]
+    # start.pose may carry a yaw instead of a quaternion.
+    d = copy.deepcopy(tiny_query)
+    d["start"] = {"level_name": "L1", "pose": {"position": d["start"]["position"], "yaw": yaw}}
+    assert tiny_client.post("/v1/query", json=d).json()["goal"]["pose"] == ra["goal"]["pose"]
     # The start level may be omitted on a one-level site.
     c = copy.deepcopy(tiny_query)
     c["start"].pop("level_name")
