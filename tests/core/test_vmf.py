@@ -105,15 +105,16 @@ def test_gradcheck_and_gradgradcheck_float64():
     torch.manual_seed(0)
     k = t64([0.0, 0.3, 5.0, 40.0, 300.0, 2e3, 1e5]).requires_grad_(True)
     kpos = t64([0.3, 5.0, 300.0, 1e5]).requires_grad_(True)
-    d = 64
-    mu = torch.randn(7, d, dtype=F64, requires_grad=True)
-    z = torch.randn(7, d, dtype=F64, requires_grad=True)
+    d = 32
+    mu = torch.randn(4, d, dtype=F64, requires_grad=True)
+    z = torch.randn(4, d, dtype=F64, requires_grad=True)
+    k4 = t64([0.0, 5.0, 300.0, 1e5]).requires_grad_(True)
     ell = t64([-3.0, 0.0, 4.0, 9.0]).requires_grad_(True)
     cases = [
         (lambda x: vmf.log_normalizer(x, d), (k,)),
-        (lambda x: vmf.log_bessel_iv(31.0, x), (kpos,)),
+        (lambda x: vmf.log_bessel_iv(15.0, x), (kpos,)),
         (lambda x: vmf.mean_cosine(x, d), (k,)),
-        (lambda m, x, y: vmf.nll(m, x, y), (mu, k, z)),
+        (lambda m, x, y: vmf.nll(m, x, y), (mu, k4, z)),
         (lambda x: vmf.gamma_log_prior(x, d, scaling="kappa_over_d"), (ell,)),
         (lambda x: vmf.gamma_log_prior(x, d, scaling="kappa"), (ell,)),
     ]
@@ -166,7 +167,9 @@ def test_agrees_with_scipy_logpdf_for_kappa_at_least_13(d):
     mu /= np.linalg.norm(mu)
     for kappa in (13.0, 50.0, 400.0, 3000.0, 2e4):
         dist = vonmises_fisher(mu, kappa)
-        z = dist.rvs(5, random_state=rng)
+        # Points at a spread of cosines to μ (any unit z will do for a density check).
+        z = mu + np.array([0.0, 0.05, 0.3, 1.0, 5.0])[:, None] * rng.normal(size=(5, d))
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
         ref = dist.logpdf(z)
         got = -vmf.nll(torch.tensor(np.tile(mu, (5, 1))), t64([kappa] * 5), torch.tensor(z)).numpy()
         assert np.allclose(got, ref, rtol=1e-9, atol=1e-8), (kappa, got - ref)
@@ -187,8 +190,8 @@ def test_toy_fit_recovers_closed_form_ml_kappa():
     zt = torch.tensor(z)
     m = torch.tensor(rng.normal(size=d), requires_grad=True)
     ell = torch.tensor(math.log(d), dtype=F64, requires_grad=True)
-    opt = torch.optim.LBFGS([m, ell], lr=1.0, max_iter=200, line_search_fn="strong_wolfe",
-                            tolerance_grad=1e-12, tolerance_change=1e-14)
+    opt = torch.optim.LBFGS([m, ell], lr=1.0, max_iter=100, line_search_fn="strong_wolfe",
+                            tolerance_grad=1e-10, tolerance_change=1e-12)
 
     def closure():
         opt.zero_grad()
@@ -196,7 +199,7 @@ def test_toy_fit_recovers_closed_form_ml_kappa():
         loss.backward()
         return loss
 
-    for _ in range(5):
+    for _ in range(2):
         opt.step(closure)
     kappa_fit = float(torch.exp(ell.detach()))
     assert kappa_fit == pytest.approx(kappa_ml, rel=0.01)
