@@ -14,7 +14,6 @@ from .capture import Capture
 from .config import require
 from .errors import CaptureError
 from .graph import GraphConfig, build_graph
-from .planner import PlannerConfig
 from .sampling import SamplingConfig, sample_graph
 from .train import TRAIN_PRESETS, TrainConfig
 
@@ -31,8 +30,6 @@ class BuildConfig:
     """Keyframe graph settings."""
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     """Graph sampling settings (method and node count)."""
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
-    """Default query settings stored in the bundle."""
     traversal_step_m: float = 0.5
     """Spacing (m) of the downsampled traversal kept in the bundle for display and the fine stage."""
 
@@ -140,7 +137,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         "training": report.to_dict(),
         "graph": {"full_nodes": full.num_nodes, "full_edges": full.num_edges,
                   "full_connected": full_connected, "nodes": sampled.num_nodes, "edges": sampled.num_edges},
-        "graph_config": asdict(cfg.graph), "sampling": asdict(cfg.sampling), "planner": asdict(cfg.planner),
+        "graph_config": asdict(cfg.graph), "sampling": asdict(cfg.sampling),
         "capture": {"poses": len(capture), "steps": int(len(np.unique(capture.steps)))},
     }
     t3 = time.perf_counter()

@@ -48,7 +48,8 @@ class LampMap:
         self.simulated: bool = bool(meta.get("simulated", False))
         self.random_weights: bool = bool(meta.get("random_weights", False))
         self.map_id: str = meta.get("map_id", "")
-        self._planner_config = planner_config or PlannerConfig(**meta.get("planner", {}))
+        # Query settings are the code's (or the caller's), not the bundle's: a bundle holds data only.
+        self._planner_config = planner_config or PlannerConfig()
         self._lock = threading.Lock()
         self._planner: Planner | None = None
 

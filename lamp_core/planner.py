@@ -33,12 +33,13 @@ if TYPE_CHECKING:  # pragma: no cover
 class PlannerConfig:
     lambda_dist: float = 5.0
     """Weight of the distance penalty in the fine stage (paper: 5), per unit of normalised position."""
-    n_candidates: int = 192
+    n_candidates: int = 96
     """Candidate poses sampled around the coarse goal node in the fine stage."""
     candidate_radius_m: float = 4.0
     """Radius (m) around the coarse goal node in which candidates are sampled."""
-    candidate_yaws: int = 8
-    """Candidate headings per sampled position (evenly spaced, random phase)."""
+    candidate_yaws: int = 4
+    """Candidate headings per sampled position: the coarse goal's heading turned by multiples
+    of 2π/candidate_yaws (see ``coarse_headings`` on unseen headings)."""
     refine_top: int = 4
     """How many of the best candidates are refined by Adam (in one batch)."""
     refine_steps: int = 25
@@ -325,8 +326,7 @@ class Planner:
         pos = np.concatenate([base[None, :3], pos], 0)
         # Headings: the node's own orientation rotated about world z.
         nyaw = cfg.candidate_yaws
-        dyaw = (np.arange(nyaw) / nyaw) * 2 * np.pi + rng.random() * 2 * np.pi / nyaw
-        dyaw[0] = 0.0
+        dyaw = (np.arange(nyaw) / nyaw) * 2 * np.pi
         quats = _np_qmul(_np_yaw_quat(dyaw), np.repeat(base[None, 3:], nyaw, 0))  # [Y, 4]
         P = np.concatenate([np.repeat(pos, nyaw, 0), np.tile(quats, (len(pos), 1))], 1)  # [C, 7]
         P[:, 3:] = canonicalize_quat(P[:, 3:])

@@ -80,18 +80,19 @@ def test_learns_smooth_field_above_mean_embedding_baseline(data, trained):
                       "val_median_kappa", "best_epoch", "stopped_early"}
 
 
-def test_same_seed_same_result_other_seed_differs(data, trained):
-    poses, z = data
-    field, rep = trained
-    field2, rep2 = train_field(poses, z, field_preset("tiny", D), BASE)
+def test_same_seed_same_result_other_seed_differs(data):
+    poses, z = data[0][:600], data[1][:600]
+    cfg = dataclasses.replace(BASE, epochs=4)
+    field, rep = train_field(poses, z, field_preset("tiny", D), cfg)
+    field2, rep2 = train_field(poses, z, field_preset("tiny", D), cfg)
     a, b = rep.to_dict(), rep2.to_dict()
     a.pop("seconds"), b.pop("seconds")
     assert a == b
     for (k, v), (k2, v2) in zip(field.state_dict().items(), field2.state_dict().items()):
         assert k == k2 and torch.equal(v, v2), k
-    short = dataclasses.replace(BASE, epochs=3, seed=1)
-    field3, _ = train_field(poses, z, field_preset("tiny", D), short)
+    field3, rep3 = train_field(poses, z, field_preset("tiny", D), dataclasses.replace(cfg, seed=1))
     assert not torch.equal(field3.mu_head.weight, field.mu_head.weight)
+    assert rep3.val_nll != rep.val_nll
 
 
 def test_literal_prior_lowers_kappa(data, trained):
@@ -99,7 +100,7 @@ def test_literal_prior_lowers_kappa(data, trained):
     _, rep_d = trained
     _, rep_lit = train_field(poses, z, field_preset("tiny", D), dataclasses.replace(BASE, prior_scaling="kappa"))
     _, rep_none = train_field(poses, z, field_preset("tiny", D),
-                              dataclasses.replace(BASE, prior_scaling="none", epochs=15))
+                              dataclasses.replace(BASE, prior_scaling="none", epochs=5))
     # docs-vmf.md: the literal Gamma(2, rate 0.5) on κ subtracts β from the target mean cosine, so κ
     # collapses; on κ/d it hardly moves κ. Mean direction is learnt either way.
     assert rep_lit.val_median_kappa < 0.3 * rep_d.val_median_kappa, (rep_lit, rep_d)
