@@ -112,12 +112,13 @@ class TrainConfig:
 
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
-    "tiny": TrainConfig(epochs=40, batch_size=256, lr=5e-3, patience=10, max_seconds=10.0),
+    "tiny": TrainConfig(epochs=40, batch_size=256, lr=5e-3, patience=10),
     "small": TrainConfig(epochs=150, batch_size=512, lr=3e-3, patience=20),
     "default": TrainConfig(epochs=300, batch_size=1024, lr=3e-3, patience=30),
 }
 """Named training settings: ``tiny`` (a few seconds on a few thousand samples, for tests),
-``small`` and ``default``."""
+``small`` and ``default``. All are bounded by epochs, not time, so a result does not
+depend on machine load; set ``max_seconds`` for a hard wall-clock cap."""
 
 
 @dataclass
