@@ -1,12 +1,12 @@
 """Two-stage goal search over an implicit language map.
 
-Coarse: evaluate the field at every sampled graph node (cached), take the node of
-highest cosine similarity to the goal embedding and plan A* from the node nearest the
-start. Fine: sample candidate poses around that node (kept near positions the robot
-visited), take the best ``x_best``, then run Adam on a pose offset ``dx`` maximising
-``sim(F(x_best + dx), z) - λ·‖t_best - t‖`` (``t`` in the field's normalised position
-coordinates, λ = 5 as in the paper). The refined goal stays within
-``max_offset_from_visited_m`` of a visited position.
+Coarse: evaluate the field at every sampled graph node (cached; each node turned to the
+rig's headings) and at support points along the traversed edges, take the pose of highest
+cosine similarity to the goal embedding and plan A* from the node nearest the start.
+Fine: sample candidate poses around that pose (kept near positions the robot visited),
+take the best ``x_best``, then run Adam on a pose offset ``dx`` (x, y, yaw) maximising
+``sim(F(x_best + dx), z) - λ·‖t_best - t‖`` (metres, λ = 5 as in the paper). The refined
+goal stays within ``max_offset_from_visited_m`` of a visited position.
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ if TYPE_CHECKING:  # pragma: no cover
 @dataclass(frozen=True)
 class PlannerConfig:
     lambda_dist: float = 5.0
-    """Weight of the distance penalty in the fine stage (paper: 5), per unit of normalised position."""
+    """Weight of the distance penalty in the fine stage (paper: 5), per metre of offset from
+    ``x_best``. (Per unit of normalised position — 170 m on the campus site — the
+    refinement wandered to extrapolated poses: campus success fell from 46% to 34%.)"""
     n_candidates: int = 96
     """Candidate poses sampled around the coarse goal node in the fine stage."""
     candidate_radius_m: float = 4.0
@@ -40,12 +42,12 @@ class PlannerConfig:
     candidate_yaws: int = 4
     """Candidate headings per sampled position: the coarse goal's heading turned by multiples
     of 2π/candidate_yaws (see ``coarse_headings`` on unseen headings)."""
-    refine_top: int = 4
+    refine_top: int = 2
     """How many of the best candidates are refined by Adam (in one batch)."""
-    refine_steps: int = 25
+    refine_steps: int = 15
     """Adam steps of the fine stage."""
-    refine_lr: float = 0.02
-    """Adam learning rate (on normalised position and on yaw in radians)."""
+    refine_lr: float = 0.03
+    """Adam learning rate (metres for the position offset, radians for the yaw offset)."""
     max_offset_from_visited_m: float = 2.0
     """The refined goal is kept within this distance of a position the robot visited."""
     top_k: int = 5
@@ -179,8 +181,6 @@ class Planner:
         self.visited = np.unique(np.concatenate(pts, 0).round(3), axis=0)
         self._visited_tree = cKDTree(self.visited)
         self.nx = graph.to_networkx()
-        desc = field_model.describe()
-        self.pos_scale = np.asarray(desc["pos_scale"], dtype=np.float64)
         self.device = next(field_model.parameters()).device
 
     def _init_support(self, spacing: float, h: int) -> None:
@@ -354,17 +354,16 @@ class Planner:
 
     def _refine(self, z: np.ndarray, x0: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
         dev = self.device
-        scale = torch.as_tensor(self.pos_scale, dtype=torch.float32, device=dev)
         t0 = torch.as_tensor(x0[:, :3], dtype=torch.float32, device=dev)
         q0 = torch.as_tensor(x0[:, 3:], dtype=torch.float32, device=dev)
         zt = torch.as_tensor(z, dtype=torch.float32, device=dev)
-        dt = torch.zeros(len(x0), 2, device=dev, requires_grad=True)  # normalised x, y offset
+        dt = torch.zeros(len(x0), 2, device=dev, requires_grad=True)  # x, y offset (m)
         dyaw = torch.zeros(len(x0), device=dev, requires_grad=True)
         opt = torch.optim.Adam([dt, dyaw], lr=cfg.refine_lr)
         # Gradients only w.r.t. the offsets (autograd.grad): the shared field's parameters
         # are never written, so concurrent queries on one map are safe.
         for _ in range(cfg.refine_steps):
-            t = torch.cat([t0[:, :2] + dt * scale[:2], t0[:, 2:]], 1)
+            t = torch.cat([t0[:, :2] + dt, t0[:, 2:]], 1)
             q = _qmul(_yaw_quat(dyaw), q0)
             mu, _ = self.field(torch.cat([t, q], 1))
             sim = mu @ zt
@@ -374,7 +373,7 @@ class Planner:
             dt.grad, dyaw.grad = g_dt, g_yaw
             opt.step()
         with torch.no_grad():
-            t = torch.cat([t0[:, :2] + dt * scale[:2], t0[:, 2:]], 1)
+            t = torch.cat([t0[:, :2] + dt, t0[:, 2:]], 1)
             q = _qmul(_yaw_quat(dyaw), q0)
         out = torch.cat([t, q], 1).double().cpu().numpy()
         out[:, 3:] = canonicalize_quat(out[:, 3:])
