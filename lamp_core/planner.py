@@ -2,7 +2,8 @@
 
 Coarse: evaluate the field at every sampled graph node (cached; each node turned to the
 rig's headings) and at support points along the traversed edges, take the pose of highest
-cosine similarity to the goal embedding and plan A* from the node nearest the start.
+cosine similarity to the goal embedding and plan the shortest traversable route (Dijkstra
+on the graph, the paths A* would find) from the node nearest the start.
 Fine: sample candidate poses around that pose (kept near positions the robot visited),
 take the best ``x_best``, then run Adam on a pose offset ``dx`` (x, y, yaw) maximising
 ``sim(F(x_best + dx), z) - λ·‖t_best - t‖`` (metres, λ = 5 as in the paper). The refined
@@ -16,9 +17,9 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING
 
-import networkx as nx
 import numpy as np
 import torch
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from .config import require, require_nonneg, require_positive
@@ -180,7 +181,9 @@ class Planner:
             pts.append(np.asarray(visited, dtype=np.float64)[:, :3])
         self.visited = np.unique(np.concatenate(pts, 0).round(3), axis=0)
         self._visited_tree = cKDTree(self.visited)
-        self.nx = graph.to_networkx()
+        self._adj = graph.adjacency(weighted=True, eps=1e-9)  # [K, K] edge lengths
+        self._edge_index = graph.edge_lookup()
+        self._sp_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.device = next(field_model.parameters()).device
 
     def _init_support(self, spacing: float, h: int) -> None:
@@ -254,24 +257,37 @@ class Planner:
     def nearest_node(self, position: np.ndarray) -> int:
         return int(self._node_tree.query(np.asarray(position, dtype=np.float64)[:3])[1])
 
+    def shortest_paths(self, start: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shortest traversed distance from ``start`` to every node and the predecessor tree
+        (``[K]``, ``[K]``), cached per start node. scipy's Dijkstra runs in C: on the campus
+        map's 2000 nodes it answers in about a millisecond, where networkx's pure-Python A*
+        took tens of milliseconds per route; the paths are the same shortest paths."""
+        hit = self._sp_cache.get(start)
+        if hit is None:
+            dist, pred = dijkstra(self._adj, directed=False, indices=int(start), return_predecessors=True)
+            hit = (dist, pred)
+            if len(self._sp_cache) >= 256:
+                self._sp_cache.clear()
+            self._sp_cache[start] = hit
+        return hit
+
     def route(self, start: int, goal: int) -> list[int]:
-        pos = self.node_pos
-
-        def h(a: int, b: int) -> float:
-            return float(np.linalg.norm(pos[a] - pos[b]))
-
-        try:
-            return nx.astar_path(self.nx, start, goal, heuristic=h, weight="length")
-        except (nx.NetworkXNoPath, nx.NodeNotFound):
+        """Node sequence of a shortest traversable route from ``start`` to ``goal``."""
+        dist, pred = self.shortest_paths(start)
+        if not np.isfinite(dist[goal]):
             raise QueryError(f"no traversable route from node {start} to node {goal} on this level",
-                             code="NO_VALID_ROUTE") from None
+                             code="NO_VALID_ROUTE")
+        path = [int(goal)]
+        while path[-1] != start:
+            path.append(int(pred[path[-1]]))
+        return path[::-1]
 
     def route_polyline(self, nodes: list[int]) -> np.ndarray:
+        n = self.graph.num_nodes
         pts = [self.node_pos[nodes[0]][None]]
         for a, b in zip(nodes[:-1], nodes[1:]):
-            e = self.nx.edges[a, b]["index"]
-            pl = self.graph.polyline(e, a)
-            pts.append(pl[1:])
+            e = self._edge_index[min(a, b) * n + max(a, b)]
+            pts.append(self.graph.polyline(e, a)[1:])
         return np.concatenate(pts, 0)
 
     def top_candidates(self, sims: np.ndarray, k: int) -> list[int]:
@@ -292,15 +308,11 @@ class Planner:
         u, v = (int(x) for x in self.graph.edges[e])
         L = float(self.graph.lengths[e])
         arc = float(self.sup_arc[j])
+        dist, _ = self.shortest_paths(start_node)
         best = None
         for end, along in ((u, arc), (v, L - arc)):
-            try:
-                d = nx.astar_path_length(self.nx, start_node, end, weight="length",
-                                         heuristic=lambda a, b: float(np.linalg.norm(self.node_pos[a] - self.node_pos[b])))
-            except (nx.NetworkXNoPath, nx.NodeNotFound):
-                continue
-            if best is None or d + along < best[0]:
-                best = (d + along, end, along)
+            if np.isfinite(dist[end]) and (best is None or dist[end] + along < best[0]):
+                best = (dist[end] + along, end, along)
         if best is None:
             raise QueryError(f"no traversable route from node {start_node} to edge {e}", code="NO_VALID_ROUTE")
         _, end, along = best

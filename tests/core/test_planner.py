@@ -41,7 +41,7 @@ def test_coarse_best_node_matches_brute_force(toy_field, toy_graph):
         assert res.node_scores[best] == pytest.approx(best_s, abs=1e-5)
 
 
-def test_astar_route_is_shortest(toy_field, toy_graph):
+def test_route_is_shortest_against_networkx_dijkstra(toy_field, toy_graph):
     p = make_planner(toy_field, toy_graph)
     G = toy_graph.to_networkx()
     for s, g in [(0, 35), (5, 30), (7, 7), (12, 23)]:
