@@ -91,28 +91,37 @@ def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, 
 
     for obj in truth["objects"]:
         for text in obj["queries"][: cfg.queries_per_object]:
-            t = time.perf_counter()
             z = enc.embed_text([text])[0]
-            t_embed = (time.perf_counter() - t) * 1e3
             for si, sp in enumerate(start_poses):
-                t = time.perf_counter()
                 res = lamp_map.query(z, sp)
-                times["implicit"].append(t_embed + (time.perf_counter() - t) * 1e3)
                 record("implicit", obj, si, res.goal_pose[:2], res.length_m)
                 # The coarse goal (before refinement) is the first candidate.
                 coarse_xy = res.candidates[0].pose[:2]
                 record("implicit_coarse_only", obj, si, coarse_xy,
                        res.coarse_length_m + float(np.linalg.norm(res.fine_poses[0, :2] - coarse_xy)))
                 if paper is not None:
-                    t = time.perf_counter()
                     pr = paper.query(z, sp)
-                    times["implicit_paper_coarse"].append(t_embed + (time.perf_counter() - t) * 1e3)
                     record("implicit_paper_coarse", obj, si, pr.goal_pose[:2], pr.length_m)
                 if explicit is not None:
-                    t = time.perf_counter()
                     b = explicit.query(z, sp)
-                    times["explicit"].append(t_embed + (time.perf_counter() - t) * 1e3)
                     record("explicit", obj, si, b.goal_pose[:2], b.length_m)
+
+    # Latency pass, apart from the accuracy pass so that methods do not interleave: every
+    # (phrasing, start) once per method, text embedding included (the encoder's cache cleared).
+    texts = [q for obj in truth["objects"] for q in obj["queries"][: cfg.queries_per_object]]
+    runners = {"implicit": lambda z, sp: lamp_map.query(z, sp)}
+    if paper is not None:
+        runners["implicit_paper_coarse"] = paper.query
+    if explicit is not None:
+        runners["explicit"] = explicit.query
+    for method, run in runners.items():
+        if hasattr(enc, "_cache"):
+            enc._cache.clear()
+        for text in texts:
+            for sp in start_poses:
+                t = time.perf_counter()
+                run(enc.embed_text([text])[0], sp)
+                times[method].append((time.perf_counter() - t) * 1e3)
 
     sizes = (lamp_map.meta.get("sizes") or {})
     graph_b = int(sizes.get("graph.npz", 0))
