@@ -57,6 +57,14 @@ def main() -> None:
         _, report = build_map(cap, BuildConfig.preset(args.preset), bundle_dir, progress=False)
         res["build"] = {"timing": report["timing"], "training": report["training"], "graph": report["graph"]}
     res["build_s"] = time.perf_counter() - t
+    prev_path = Path(__file__).parent / "results" / f"core_{args.preset}.json"
+    if args.reuse and "build" not in res and prev_path.exists():
+        # Reused capture and bundle: keep the timings of the run that made them.
+        prev = json.loads(prev_path.read_text())
+        for k in ("sim_s", "build_s", "build"):
+            if k in prev:
+                res[k] = prev[k]
+        res["reused_build"] = True
     res["bundle_bytes"] = dir_bytes(bundle_dir)
     m = load_bundle(bundle_dir)
     truth = json.loads((cap_dir / "truth.json").read_text())

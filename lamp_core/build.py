@@ -81,6 +81,32 @@ def robot_positions(capture: Capture) -> np.ndarray:
     return pos
 
 
+def rig_heading_offsets(capture: Capture, bin_deg: float = 5.0) -> list[float]:
+    """Heading offsets (rad, in [0, 2π), 0 first) between the cameras of one robot pose.
+
+    The most common set of camera headings relative to a step's first camera, closed under
+    differences (so it holds relative to any camera of the rig): four cameras 90° apart give
+    [0, π/2, π, 3π/2]; one camera gives [0].
+    """
+    from collections import Counter
+
+    from .geometry import yaw_from_camera_quat
+
+    yaw = yaw_from_camera_quat(capture.poses[:, 3:])
+    steps = capture.steps
+    order = np.argsort(steps, kind="stable")
+    uniq, first = np.unique(steps[order], return_index=True)
+    sets: Counter = Counter()
+    bounds = list(first) + [len(order)]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        y = yaw[order[a:b]]
+        rel = np.round(np.degrees((y - y[0]) % (2 * np.pi)) / bin_deg) * bin_deg % 360
+        sets[tuple(sorted(set(rel.tolist())))] += 1
+    common = np.array(sets.most_common(1)[0][0])
+    diffs = {round(float((a - b) % 360), 6) for a in common for b in common}
+    return [float(np.radians(d)) for d in sorted(diffs)]
+
+
 def downsample_path(points: np.ndarray, step: float) -> np.ndarray:
     keep = [0]
     last = points[0]
@@ -139,6 +165,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
                   "full_connected": full_connected, "nodes": sampled.num_nodes, "edges": sampled.num_edges},
         "graph_config": asdict(cfg.graph), "sampling": asdict(cfg.sampling),
         "capture": {"poses": len(capture), "steps": int(len(np.unique(capture.steps)))},
+        "rig": {"heading_offsets_rad": rig_heading_offsets(capture)},
     }
     t3 = time.perf_counter()
     out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,

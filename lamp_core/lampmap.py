@@ -48,6 +48,8 @@ class LampMap:
         self.simulated: bool = bool(meta.get("simulated", False))
         self.random_weights: bool = bool(meta.get("random_weights", False))
         self.map_id: str = meta.get("map_id", "")
+        self.rig_offsets: list[float] = list(meta.get("rig", {}).get("heading_offsets_rad", [0.0]))
+        """Heading offsets between the cameras of one robot pose in the capture (rad)."""
         # Query settings are the code's (or the caller's), not the bundle's: a bundle holds data only.
         self._planner_config = planner_config or PlannerConfig()
         self._lock = threading.Lock()
@@ -71,7 +73,7 @@ class LampMap:
                 if self._planner is None:
                     mu, kappa = self.field.predict(self.graph.poses)
                     self._planner = Planner(self.field, self.graph, mu, kappa, self._planner_config,
-                                            visited=self.traversal)
+                                            visited=self.traversal, rig_offsets=self.rig_offsets)
         return self._planner
 
     @property

@@ -40,9 +40,9 @@ class PlannerConfig:
     """Candidate poses sampled around the coarse goal node in the fine stage."""
     candidate_radius_m: float = 4.0
     """Radius (m) around the coarse goal node in which candidates are sampled."""
-    candidate_yaws: int = 4
+    candidate_yaws: int | None = None
     """Candidate headings per sampled position: the coarse goal's heading turned by multiples
-    of 2π/candidate_yaws (see ``coarse_headings`` on unseen headings)."""
+    of 2π/candidate_yaws; None turns it by the rig's heading offsets (see ``coarse_headings``)."""
     refine_top: int = 2
     """How many of the best candidates are refined by Adam (in one batch)."""
     refine_steps: int = 15
@@ -65,22 +65,26 @@ class PlannerConfig:
     """The coarse stage also scores the field at points this far apart along every traversed
     edge polyline (positions the robot drove between nodes, already in the bundle), so a goal
     between sparse nodes is found; 0 scores the nodes only, as in the paper. Fixed at load."""
-    coarse_headings: int = 4
-    """The coarse stage evaluates the field at every node turned to this many headings about
-    world z (the node's own first, evenly spaced) and scores the node by the best: the field
-    can look where the node's camera did not. Match it to the rig (4 for four cameras 90°
-    apart): headings no camera ever looked along are extrapolation, and measured on the
-    campus site 8 headings (45° apart, half of them unseen) dropped coarse success from 15%
-    to 5%. 1 uses the node poses as stored. Fixed when the map is loaded (cached)."""
+    coarse_headings: int | None = None
+    """The coarse stage evaluates the field at every node turned to several headings about
+    world z (the node's own first) and scores the node by the best: the field can look where
+    the node's camera did not. None (default) uses the capture rig's heading offsets recorded
+    in the bundle (four cameras 90° apart: 0, 90, 180, 270°), so that only headings a camera
+    really looked along are asked: measured on the campus site, 8 evenly spaced headings (45°
+    apart, half of them never seen) dropped coarse success from 15% to 5%. An integer forces
+    that many evenly spaced headings; 1 uses the node poses as stored. Fixed at load (cached)."""
 
     def __post_init__(self) -> None:
         require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
                        "edge_support_m")
         require_positive(self, "candidate_radius_m", "refine_lr")
-        for f in ("n_candidates", "candidate_yaws", "refine_top", "top_k", "fine_path_points",
-                  "coarse_headings"):
+        for f in ("n_candidates", "refine_top", "top_k", "fine_path_points"):
             v = getattr(self, f)
             require(isinstance(v, int) and v >= 1, "PlannerConfig", f, v, "must be an integer >= 1")
+        for f in ("candidate_yaws", "coarse_headings"):
+            v = getattr(self, f)
+            require(v is None or (isinstance(v, int) and v >= 1), "PlannerConfig", f, v,
+                    "must be None or an integer >= 1")
         require(isinstance(self.refine_steps, int) and self.refine_steps >= 0, "PlannerConfig",
                 "refine_steps", self.refine_steps, "must be an integer >= 0")
 
@@ -154,7 +158,8 @@ class Planner:
     """Coarse + fine goal search on one level's map (field + sampled graph)."""
 
     def __init__(self, field_model, graph: "TopoGraph", node_mu: np.ndarray, node_kappa: np.ndarray,
-                 config: PlannerConfig | None = None, visited: np.ndarray | None = None):
+                 config: PlannerConfig | None = None, visited: np.ndarray | None = None,
+                 rig_offsets: np.ndarray | list[float] | None = None):
         self.field = field_model
         self.graph = graph
         self.config = config or PlannerConfig()
@@ -162,8 +167,11 @@ class Planner:
         self.node_kappa = np.asarray(node_kappa, dtype=np.float32)  # [K]
         self.dim = int(self.node_mu.shape[1])
         # Node poses turned to H headings about world z: [K, H, 7]; heading 0 is the stored pose.
-        h = self.config.coarse_headings
-        self.heading_poses = self._turned(graph.poses, h)
+        rig = np.asarray([0.0] if rig_offsets is None else rig_offsets, dtype=np.float64)
+        self.rig_offsets = rig if rig.size and rig[0] == 0 else np.concatenate([[0.0], rig])  # [H], first 0
+        self.heading_offsets = self._offsets(self.config.coarse_headings)
+        h = len(self.heading_offsets)
+        self.heading_poses = self._turned(graph.poses, self.heading_offsets)
         if h > 1:
             mu_h, k_h = field_model.predict(self.heading_poses.reshape(-1, 7))
             self.heading_mu = mu_h.reshape(len(graph.poses), h, self.dim)  # [K, H, d]
@@ -218,16 +226,20 @@ class Planner:
         # Orientation: that of the edge's first node (a heading a camera really looked along).
         q_u = self.graph.poses[self.graph.edges[self.sup_edge, 0], 3:]
         base = np.concatenate([self.sup_pos, q_u], 1)
-        self.sup_poses = self._turned(base, h)
+        self.sup_poses = self._turned(base, self.heading_offsets)
         mu, k = self.field.predict(self.sup_poses.reshape(-1, 7))
         self.sup_mu = mu.reshape(len(base), h, self.dim)
         self.sup_kappa = k.reshape(len(base), h)
 
     # ---------------------------------------------------------------- coarse
+    def _offsets(self, n: int | None) -> np.ndarray:
+        """Heading offsets (rad, first 0): ``n`` evenly spaced, or the rig's when None."""
+        return self.rig_offsets if n is None else np.arange(n) * 2 * np.pi / n
+
     @staticmethod
-    def _turned(poses: np.ndarray, h: int) -> np.ndarray:
-        """``[K, 7]`` poses -> ``[K, h, 7]`` turned by ``2πj/h`` about world z."""
-        dyaw = np.arange(h) * 2 * np.pi / h
+    def _turned(poses: np.ndarray, dyaw: np.ndarray) -> np.ndarray:
+        """``[K, 7]`` poses -> ``[K, H, 7]`` turned by each of ``dyaw [H]`` about world z."""
+        h = len(dyaw)
         q = _np_qmul(np.repeat(_np_yaw_quat(dyaw)[None], len(poses), 0), np.repeat(poses[:, None, 3:], h, 1))
         out = np.repeat(poses[:, None, :], h, 1).copy()
         out[..., 3:] = canonicalize_quat(q)
@@ -337,8 +349,8 @@ class Planner:
         pos = pos[d <= cfg.max_offset_from_visited_m]
         pos = np.concatenate([base[None, :3], pos], 0)
         # Headings: the node's own orientation rotated about world z.
-        nyaw = cfg.candidate_yaws
-        dyaw = (np.arange(nyaw) / nyaw) * 2 * np.pi
+        dyaw = self._offsets(cfg.candidate_yaws)
+        nyaw = len(dyaw)
         quats = _np_qmul(_np_yaw_quat(dyaw), np.repeat(base[None, 3:], nyaw, 0))  # [Y, 4]
         P = np.concatenate([np.repeat(pos, nyaw, 0), np.tile(quats, (len(pos), 1))], 1)  # [C, 7]
         P[:, 3:] = canonicalize_quat(P[:, 3:])

@@ -69,7 +69,9 @@ def test_query_agrees_with_core(tiny_client, tiny_query):
     start = np.concatenate([[p["x"], p["y"], p["z"]], camera_quat_from_yaw(body["start"]["yaw"])])
     res = m.query(z, start, top_k=body["options"]["top_k"])
     sims = m.node_similarities(z)
-    assert d["goal"]["node_id"] == res.goal_node == int(np.argmax(sims))
+    assert d["goal"]["node_id"] == res.goal_node
+    # The coarse goal is at least as similar as the best node (it may lie on an edge between nodes).
+    assert res.candidates[0].score >= float(sims.max()) - 1e-6
     assert [n["node_id"] for n in d["coarse_path"]["nodes"]] == list(res.coarse_nodes)
     assert d["goal"]["score"] == pytest.approx(res.goal_score, abs=1e-5)
     gp = d["goal"]["pose"]["position"]
@@ -78,22 +80,25 @@ def test_query_agrees_with_core(tiny_client, tiny_query):
     assert len(d["node_scores"]) == len(m.graph.poses)
 
 
-def test_fine_off_returns_node_pose(tiny_client, tiny_query):
+def test_fine_off_returns_coarse_goal(tiny_client, tiny_query):
+    from lamp_core.encoders import get_encoder
+    from lamp_core.geometry import camera_quat_from_yaw
+
     body = {**tiny_query, "options": {"top_k": 2, "fine": False}}
     d = tiny_client.post("/v1/query", json=body).json()
     m = _map(tiny_client)
-    node = m.graph.poses[d["goal"]["node_id"]]
-    gp = d["goal"]["pose"]
-    # The goal is the coarse node itself (possibly turned about z to its best heading).
-    assert [gp["position"][k] for k in "xyz"] == pytest.approx(node[:3].tolist())
-    from lamp_core.encoders import get_encoder
-    from lamp_core.planner import camera_pitch
-
-    q = np.array([gp["orientation"][k] for k in "xyzw"])
-    assert float(camera_pitch(q)) == pytest.approx(float(camera_pitch(node[3:])), abs=1e-6)
     z = get_encoder(m.encoder_id).embed_text([body["goal"]["text"]])[0]
-    assert d["goal"]["score"] == pytest.approx(float(m.node_similarities(z)[d["goal"]["node_id"]]), abs=1e-5)
-    assert d["fine_path"]["length_m"] == pytest.approx(0.0, abs=1e-9)
+    p = body["start"]["position"]
+    start = np.concatenate([[p["x"], p["y"], p["z"]], camera_quat_from_yaw(body["start"]["yaw"])])
+    res = m.query(z, start, top_k=2, fine=False)
+    gp = d["goal"]["pose"]
+    # Without the fine stage the goal is the coarse goal: a node, or a support point on an edge.
+    assert [gp["position"][k] for k in "xyz"] == pytest.approx(res.candidates[0].pose[:3].tolist(), abs=1e-5)
+    assert d["goal"]["score"] == pytest.approx(res.candidates[0].score, abs=1e-5)
+    assert d["goal"]["score"] >= float(m.node_similarities(z).max()) - 1e-6
+    node = m.graph.poses[d["goal"]["node_id"]]
+    first = d["fine_path"]["poses"][0]["pose"]["position"]
+    assert [first[k] for k in "xyz"] == pytest.approx(node[:3].tolist(), abs=1e-5)
     assert len(d["candidates"]) == 2
 
 

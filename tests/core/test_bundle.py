@@ -31,9 +31,10 @@ def test_node_cache_matches_fresh_field_evaluation(tmp_path, toy_field, toy_grap
     z = np.random.default_rng(0).normal(size=32).astype(np.float32)
     z /= np.linalg.norm(z)
     sims = []
-    for h in range(m.planner_config.coarse_headings):
+    assert list(m.planner.heading_offsets) == [0.0]  # no rig recorded: the stored poses only
+    for off in m.planner.heading_offsets:
         turned = m.graph.poses.copy()
-        R = Rotation.from_euler("z", 2 * np.pi * h / m.planner_config.coarse_headings)
+        R = Rotation.from_euler("z", off)
         turned[:, 3:] = (R * Rotation.from_quat(turned[:, 3:])).as_quat()
         fresh, _ = m.field.predict(turned)
         sims.append(fresh @ z)

@@ -90,3 +90,21 @@ def test_cli_eval_json(tiny_site):
                   "--json", "--queries-per-object", "1", "--starts", "1")
     assert out.returncode == 0, out.stderr
     assert "implicit" in json.loads(out.stdout)["methods"]
+
+
+def test_rig_heading_offsets():
+    from lamp_core.build import rig_heading_offsets
+    from lamp_core.capture import Capture
+
+    yaws = np.array([0.3, 0.3 + np.pi / 2, 0.3 + np.pi, 0.3 - np.pi / 2] * 3)
+    poses = np.concatenate([np.zeros((12, 3)), camera_quat_from_yaw(yaws)], 1)
+    cap = Capture(site="s", level="L1", encoder="e", poses=poses, ids=[str(i) for i in range(12)],
+                  trajectory_step=np.repeat(np.arange(3), 4))
+    np.testing.assert_allclose(rig_heading_offsets(cap), [0, np.pi / 2, np.pi, 3 * np.pi / 2], atol=1e-9)
+    one = Capture(site="s", level="L1", encoder="e", poses=poses[:3], ids=["a", "b", "c"])
+    assert rig_heading_offsets(one) == [0.0]
+
+
+def test_bundle_records_rig(tiny_site):
+    m = load_bundle(tiny_site["bundle"])
+    np.testing.assert_allclose(m.rig_offsets, [0, np.pi / 2, np.pi, 3 * np.pi / 2], atol=1e-6)

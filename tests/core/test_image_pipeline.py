@@ -8,7 +8,6 @@ test opt-in), so the embeddings only distinguish pixels, not meanings — enough
 check that an image query returns a pose where that image was seen.
 """
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -21,7 +20,6 @@ from lamp_core.bundle import load_bundle  # noqa: E402
 from lamp_core.encoders import get_encoder  # noqa: E402
 from lamp_core.geometry import base_quat_from_yaw, wrap_angle, yaw_from_camera_quat  # noqa: E402
 from lamp_core.importers import import_tum  # noqa: E402
-from lamp_core.train import TRAIN_PRESETS  # noqa: E402
 
 ENCODER = "open_clip:lamp-tiny:random"
 SEG, STEP = 6.0, 0.25
@@ -78,7 +76,7 @@ def test_image_query_returns_pose_where_it_was_seen(corridor):
     cap = import_tum(corridor / "odom.txt", corridor / "cap", site="corridor", level="L1", axes="rep103",
                      images=corridor / "rgb", encoder=ENCODER)
     assert len(cap) == 192 and cap.embeddings is None
-    cfg = build.BuildConfig.preset("tiny", train=dataclasses.replace(TRAIN_PRESETS["tiny"], max_seconds=120.0))
+    cfg = build.BuildConfig.preset("tiny")
     out, report = build.build_map(cap, cfg, corridor / "bundle", progress=False)
     assert report["random_weights"] is True
     assert (corridor / "cap" / ".lamp-cache" / "open_clip__lamp-tiny__random" / "manifest.json").is_file()

@@ -10,9 +10,12 @@ from lamp_core.graph import TopoGraph
 from lamp_core.planner import Planner, PlannerConfig
 
 
-def make_planner(field, graph, **cfg):
+RIG4 = [0.0, np.pi / 2, np.pi, 3 * np.pi / 2]
+
+
+def make_planner(field, graph, rig=RIG4, **cfg):
     mu, kappa = field.predict(graph.poses)
-    return Planner(field, graph, mu, kappa, PlannerConfig(**cfg))
+    return Planner(field, graph, mu, kappa, PlannerConfig(**cfg), rig_offsets=rig)
 
 
 def start_pose(x, y):
@@ -27,9 +30,8 @@ def test_coarse_best_node_matches_brute_force(toy_field, toy_graph):
         z /= np.linalg.norm(z)
         best, best_s = -1, -np.inf
         for i in range(toy_graph.num_nodes):  # one field evaluation per node and heading, no cache
-            H = p.config.coarse_headings
-            for h in range(H):
-                R = Rotation.from_euler("z", 2 * np.pi * h / H) * Rotation.from_quat(toy_graph.poses[i, 3:])
+            for off in RIG4:
+                R = Rotation.from_euler("z", off) * Rotation.from_quat(toy_graph.poses[i, 3:])
                 pose = np.concatenate([toy_graph.poses[i, :3], R.as_quat()])[None]
                 with torch.no_grad():
                     mu, _ = toy_field(torch.as_tensor(pose, dtype=torch.float32))
@@ -160,3 +162,10 @@ def test_edge_support_points_between_nodes(toy_field, toy_graph):
                          for pl in toy_graph.polylines)
             assert d_edge < 1e-6  # the support point lies on a traversed edge
     assert used_support > 0
+
+
+def test_rig_offsets_and_forced_headings(toy_field, toy_graph):
+    p = make_planner(toy_field, toy_graph, rig=[0.0])
+    assert p.heading_mu.shape[1] == 1
+    p = make_planner(toy_field, toy_graph, coarse_headings=6)
+    np.testing.assert_allclose(p.heading_offsets, np.arange(6) * np.pi / 3)
