@@ -253,19 +253,7 @@ class QueryEngine:
         if goal.text is not None:
             return self.embed_text(lamp_map.encoder_id, self.check_text(goal.text))
         if goal.embedding is not None:
-            z = np.asarray(goal.embedding, dtype=np.float64)
-            if z.shape[0] != lamp_map.dim:
-                raise ApiError("WRONG_DIMENSION", f"goal.embedding has {z.shape[0]} values; this map's encoder "
-                                                  f"({lamp_map.encoder_id}) has dimension {lamp_map.dim}",
-                               errors=[{"pointer": "/goal/embedding", "detail": f"expected {lamp_map.dim} values"}])
-            if not np.all(np.isfinite(z)):
-                raise ApiError("BAD_GOAL", "goal.embedding has non-finite values",
-                               errors=[{"pointer": "/goal/embedding", "detail": "non-finite"}])
-            n = float(np.linalg.norm(z))
-            if n < 1e-8:
-                raise ApiError("BAD_GOAL", "goal.embedding is the zero vector",
-                               errors=[{"pointer": "/goal/embedding", "detail": "zero vector"}])
-            return (z / n).astype(np.float32)
+            return lamp_map.planner.check_goal(goal.embedding)  # QueryError: WRONG_DIMENSION / BAD_GOAL
         return self._embed_image(goal.image, lamp_map)
 
     def _embed_image(self, data: str, lamp_map) -> np.ndarray:

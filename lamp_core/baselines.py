@@ -42,7 +42,7 @@ class ExplicitNodeMap:
 
     def query(self, goal: np.ndarray, start_pose: np.ndarray) -> BaselineResult:
         t0 = time.perf_counter()
-        z = self.planner._check_goal(goal)
+        z = self.planner.check_goal(goal)
         sims = self.emb @ z
         best = int(np.argmax(sims))
         start = self.planner.nearest_node(np.asarray(start_pose)[:3])

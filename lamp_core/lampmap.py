@@ -97,7 +97,7 @@ class LampMap:
         The grid is coarsened (resolution raised) until it has at most ``max_cells`` cells.
         Cameras are at ``height`` (default: the median node height) with the median node pitch.
         """
-        z = self.planner._check_goal(goal)
+        z = self.planner.check_goal(goal)
         lo, hi = self.bounds()
         res = float(resolution)
         if not np.isfinite(res) or res <= 0:

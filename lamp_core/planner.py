@@ -251,13 +251,14 @@ class Planner:
 
     def node_similarities(self, goal: np.ndarray) -> np.ndarray:
         """Best cosine over the coarse headings at every node ``[K]``."""
-        z = self._check_goal(goal)
+        z = self.check_goal(goal)
         return self.heading_similarities(z).max(1)
 
-    def _check_goal(self, goal: np.ndarray) -> np.ndarray:
+    def check_goal(self, goal: np.ndarray) -> np.ndarray:
+        """The goal embedding ``[d]`` as a unit float32 vector; QueryError if it cannot be one."""
         z = np.asarray(goal, dtype=np.float32).reshape(-1)
         if z.shape[0] != self.dim:
-            raise QueryError(f"goal embedding has dimension {z.shape[0]}, this map's encoder uses {self.dim}",
+            raise QueryError(f"goal embedding has {z.shape[0]} values; this map's encoder has dimension {self.dim}",
                              code="WRONG_DIMENSION", pointer="/goal/embedding")
         if not np.all(np.isfinite(z)):
             raise QueryError("goal embedding has non-finite values", code="BAD_GOAL", pointer="/goal/embedding")
@@ -407,7 +408,7 @@ class Planner:
     def query(self, goal: np.ndarray, start_pose: np.ndarray, config: PlannerConfig | None = None) -> QueryResult:
         cfg = config or self.config
         t0 = time.perf_counter()
-        z = self._check_goal(goal)
+        z = self.check_goal(goal)
         start = np.asarray(start_pose, dtype=np.float64).reshape(-1)
         if start.shape[0] != 7 or not np.all(np.isfinite(start)):
             raise QueryError("start pose must be 7 finite numbers [tx,ty,tz,qx,qy,qz,qw]",

@@ -113,7 +113,7 @@ def test_heatmap_errors(tiny_client, problem):
     problem(tiny_client.get(url, params={"text": "a", "format": "gif"}), 400, "BAD_REQUEST")
 
 
-def test_viridis_lut_without_matplotlib():
+def test_viridis_lut():
     from app import heatmap
 
     lut = heatmap.viridis_lut()

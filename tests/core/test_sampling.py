@@ -11,10 +11,10 @@ from scipy.sparse.csgraph import dijkstra
 from lamp_core.errors import ConfigError, LampError
 from lamp_core.geometry import camera_quat_from_yaw, polyline_length
 from lamp_core.graph import GraphConfig, TopoGraph, build_graph
+from traversals import RIG, rig_capture
 from lamp_core.sampling import (METHODS, SamplingConfig, compute_scores, contract_graph, raw_field_terms,
                                 sample_graph, select_nodes, view_coverage)
 
-RIG = 4
 Y_EDGE = 5.0
 STEEP = 3.0
 
@@ -51,18 +51,6 @@ class FakeField:
 
 
 # --------------------------------------------------------------------------- traversals
-def rig_capture(pos, heading, cams=RIG, offset=0.1):
-    s = len(pos)
-    poses = np.zeros((s * cams, 7))
-    for c in range(cams):
-        yaw = heading + c * 2 * np.pi / cams
-        p = pos.copy()
-        if c:
-            p[:, 0] += offset * np.cos(yaw)
-            p[:, 1] += offset * np.sin(yaw)
-        poses[c::cams, :3] = p
-        poses[c::cams, 3:] = camera_quat_from_yaw(yaw)
-    return poses, np.repeat(np.arange(s), cams)
 
 
 def along(corners, step=0.25):
