@@ -29,6 +29,8 @@ def add_serve_subparser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--viewer-port", type=int, help="viser viewer port (LAMP_VIEWER_PORT, default 8080)")
     p.add_argument("--no-viewer", action="store_true", help="do not start the 3D viewer (LAMP_VIEWER=0)")
     p.add_argument("--log-level", help="debug | info | warning | error (LAMP_LOG_LEVEL)")
+    p.add_argument("--threads", type=int, help="torch intra-op threads (LAMP_TORCH_THREADS; default "
+                                              "min(cores, 2); 0: torch's own)")
     p.set_defaults(func=run_serve)
     return p
 
@@ -39,7 +41,8 @@ def run_serve(args: argparse.Namespace) -> int:
         settings = load_settings(host=args.host, port=args.port, data_dir=args.data_dir,
                                  database_url=args.database_url, demo_preset=args.demo_preset,
                                  device=args.device, viewer_port=args.viewer_port,
-                                 viewer=False if args.no_viewer else None, log_level=args.log_level)
+                                 viewer=False if args.no_viewer else None, log_level=args.log_level,
+                                 torch_threads=getattr(args, "threads", None))
     except SettingsError as e:
         print(f"lamp serve: {e}", file=sys.stderr)
         return 2

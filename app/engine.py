@@ -291,7 +291,7 @@ class QueryEngine:
     def _thread_setup(self) -> None:
         """Apply ``LAMP_TORCH_THREADS`` to the calling worker thread (torch keeps the setting per
         thread once a thread has used it)."""
-        n = self.settings.torch_threads
+        n = self.settings.resolved_torch_threads
         if n > 0 and not getattr(_THREAD, "torch_threads_set", False):
             import torch
 

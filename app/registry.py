@@ -52,7 +52,7 @@ def load_map(path: Path, device: str = "cpu"):
     """Load a bundle and precompute its node embeddings (so the first query is fast)."""
     from lamp_core.bundle import load_bundle
 
-    lamp_map = load_bundle(path, device=device)
+    lamp_map = load_bundle(path, device=device, evaluation=False)  # the explicit baseline is never served
     lamp_map.node_embeddings()
     return lamp_map
 

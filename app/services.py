@@ -67,6 +67,8 @@ class Services:
     load_failures: list[str] = field(default_factory=list)
     _thread: threading.Thread | None = None
     _torch_threads_before: int | None = None
+    torch_threads: dict[str, Any] | None = None
+    """The service's torch thread choice (``lamp_core.threads.ThreadChoice``), once ready."""
 
     @classmethod
     def create(cls, settings: Settings, db: Engine, sessions: sessionmaker[Session]) -> "Services":
@@ -109,14 +111,18 @@ class Services:
         self._start_viewer()
 
     def _apply_torch_threads(self) -> None:
-        n = self.settings.torch_threads
-        if n <= 0:
-            return
+        from lamp_core.threads import ThreadChoice, apply_threads, available_cores
+
         import torch
 
-        self._torch_threads_before = torch.get_num_threads()
-        torch.set_num_threads(n)
-        log.info("torch intra-op threads: %d (was %d)", n, self._torch_threads_before)
+        n = self.settings.resolved_torch_threads
+        source = "default" if self.settings.torch_threads is None else "settings"
+        if n <= 0:
+            choice = ThreadChoice(torch.get_num_threads(), "torch-default", "serve", available_cores())
+        else:
+            self._torch_threads_before = torch.get_num_threads()
+            choice = ThreadChoice(n, source, "serve", available_cores())
+        self.torch_threads = apply_threads(choice).to_dict()
 
     def warm_encoders(self) -> None:
         """Load each map's text encoder and run one query per map now, so the first client

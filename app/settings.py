@@ -50,10 +50,11 @@ class Settings(BaseSettings):
     """Port of the viser viewer (0: any free port)."""
     device: str = "cpu"
     """Torch device for fields and encoders: ``cpu``, ``cuda``, ``cuda:N`` or ``mps``."""
-    torch_threads: int = Field(1, ge=0, le=1024)
-    """Torch intra-op threads once the service is ready (0: torch's default, all cores). One
-    thread per query keeps latency stable under concurrent requests and on shared CPUs; the
-    demo build at start-up always uses torch's default."""
+    torch_threads: int | None = Field(None, ge=0, le=1024)
+    """Torch intra-op threads once the service is ready (``lamp serve --threads``). Unset: a
+    bounded default, ``min(available cores, 2)`` (``lamp_core.threads``): queries are small
+    and several run at once, so more threads thrash. 0 leaves torch's own setting. The demo
+    build at start-up runs before this is applied, with torch's setting at start-up."""
     demo_preset: str = "small"
     """Simulated site built and served when the data dir holds no map: ``tiny``, ``small``,
     ``campus`` or ``none``. The demo's sensor is simulated (see docs/api.md)."""
@@ -132,6 +133,13 @@ class Settings(BaseSettings):
         return self
 
     # ------------------------------------------------------------------ derived
+    @property
+    def resolved_torch_threads(self) -> int:
+        """``torch_threads``, or the service's default when unset (0: leave torch alone)."""
+        from lamp_core.threads import default_threads
+
+        return default_threads("serve") if self.torch_threads is None else self.torch_threads
+
     @property
     def admin_key_list(self) -> list[str]:
         """The admin keys, split."""

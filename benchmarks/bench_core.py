@@ -54,7 +54,7 @@ def main() -> None:
     res["capture_poses"] = len(cap)
     t = time.perf_counter()
     if not (args.reuse and (bundle_dir / "bundle.json").exists()):
-        _, report = build_map(cap, BuildConfig.preset(args.preset), bundle_dir, progress=False)
+        _, report = build_map(cap, BuildConfig.preset(args.preset), bundle_dir, progress=False, with_baseline=True)
         res["build"] = {"timing": report["timing"], "training": report["training"], "graph": report["graph"]}
     res["build_s"] = time.perf_counter() - t
     prev_path = Path(__file__).parent / "results" / f"core_{args.preset}.json"

@@ -117,13 +117,47 @@ def downsample_path(points: np.ndarray, step: float) -> np.ndarray:
     return points[keep]
 
 
+class _Stages:
+    """Announces each build stage and its duration (stderr when ``progress``; always logged)."""
+
+    def __init__(self, progress: bool) -> None:
+        self.progress = progress
+        self.seconds: dict[str, float] = {}
+
+    def __call__(self, name: str, detail: str = ""):
+        import contextlib
+        import sys
+
+        @contextlib.contextmanager
+        def stage():
+            msg = f"build: {name}" + (f" ({detail})" if detail else "")
+            log.info("%s ...", msg)
+            if self.progress:
+                print(f"{msg} ...", file=sys.stderr, flush=True)
+            t = time.perf_counter()
+            yield
+            dt = time.perf_counter() - t
+            self.seconds[name] = self.seconds.get(name, 0.0) + dt
+            log.info("%s: %.1f s", msg, dt)
+            if self.progress:
+                print(f"{msg}: done in {dt:.1f} s", file=sys.stderr, flush=True)
+
+        return stage()
+
+
 def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progress: bool = True,
-              device: str = "cpu") -> tuple[Path, dict[str, Any]]:
-    """Build a bundle from ``capture``; returns ``(bundle_dir, report)``."""
+              device: str = "cpu", with_baseline: bool = False) -> tuple[Path, dict[str, Any]]:
+    """Build a bundle from ``capture``; returns ``(bundle_dir, report)``.
+
+    ``with_baseline`` also stores the explicit baseline's node embeddings (``explicit.npy``,
+    an evaluation part the service never loads). Progress (when ``progress``) names every
+    stage: embedding, training (with its own bar), graph, sampling, saving.
+    """
     from .bundle import save_bundle
     from .field import field_preset
     from .train import train_field
 
+    stages = _Stages(progress)
     t0 = time.perf_counter()
     emb = capture.embeddings
     random_weights = bool(capture.meta.get("random_weights", False))
@@ -135,7 +169,8 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
 
         enc = get_encoder(capture.encoder, device=device)
         random_weights = random_weights or bool(getattr(enc, "random_weights", False))
-        emb = ensure_embeddings(capture, enc, device=device, progress=progress)
+        with stages("embedding images", f"{len(capture)} images"):
+            emb = ensure_embeddings(capture, enc, device=device, progress=progress)
     if capture.embedding_dim is not None and emb.shape[1] != capture.embedding_dim:
         raise CaptureError(f"embeddings have dimension {emb.shape[1]}, capture.json says {capture.embedding_dim}",
                            file="embeddings.npy")
@@ -144,17 +179,20 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     train_cfg = cfg.train if device == "cpu" else TrainConfig(**{**asdict(cfg.train), "device": device})
     if progress != train_cfg.progress:
         train_cfg = TrainConfig(**{**asdict(train_cfg), "progress": progress})
-    log.info("training field on %d poses (dim %d)", len(capture), dim)
-    field_model, report = train_field(capture.poses, emb, fcfg, train_cfg)
-    field_model = field_model.to("cpu").eval()
+    with stages("training", f"{len(capture)} poses, dim {dim}, up to {train_cfg.epochs} epochs"):
+        field_model, report = train_field(capture.poses, emb, fcfg, train_cfg)
+        field_model = field_model.to("cpu").eval()
     t1 = time.perf_counter()
-    full = build_graph(capture.poses, capture.steps, cfg.graph)
-    full_connected = full.is_connected()
-    if not full_connected:
-        full = full.largest_component()
-    sampled = sample_graph(full, field_model, cfg.sampling)
+    with stages("graph", f"{len(capture)} poses"):
+        full = build_graph(capture.poses, capture.steps, cfg.graph)
+        full_connected = full.is_connected()
+        if not full_connected:
+            full = full.largest_component()
+    keep = cfg.sampling.n_nodes or f"{cfg.sampling.fraction:.0%}"
+    with stages("sampling", f"{cfg.sampling.method}: {keep} of {full.num_nodes} nodes"):
+        sampled = sample_graph(full, field_model, cfg.sampling)
     t2 = time.perf_counter()
-    explicit = emb[sampled.source_index]
+    explicit = emb[sampled.source_index] if with_baseline else None
     traversal = downsample_path(robot_positions(capture), cfg.traversal_step_m)
     meta = {
         "site": capture.site, "level": capture.level, "elevation": capture.elevation,
@@ -168,8 +206,13 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         "rig": {"heading_offsets_rad": rig_heading_offsets(capture)},
     }
     t3 = time.perf_counter()
-    out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,
-                      traversal=traversal)
+    with stages("saving", str(out_dir)):
+        out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,
+                          traversal=traversal)
     t4 = time.perf_counter()
-    timing = {"train_s": t1 - t0, "graph_s": t2 - t1, "save_s": t4 - t3, "total_s": t4 - t0}
-    return out, {**meta, "timing": timing}
+    timing = {"train_s": t1 - t0, "graph_s": t2 - t1, "save_s": t4 - t3, "total_s": t4 - t0,
+              "stages_s": stages.seconds}
+    from .bundle import read_meta
+
+    saved = read_meta(out)
+    return out, {**meta, "timing": timing, "parts": saved["parts"], "served_bytes": saved["served_bytes"]}

@@ -7,9 +7,15 @@ renamed into place)::
                        training/graph/sampling summaries, planner settings, sha256 of files
     field.safetensors  the field's weights (safetensors, never pickle)
     graph.npz          sampled nodes (poses, score terms) and edges (u, v, length, polyline)
-    explicit.npy       optional: capture embeddings at the sampled nodes (explicit baseline)
     traversal.npy      optional: downsampled traversed positions (display, fine-stage support)
+    explicit.npy       evaluation part, only with ``lamp build --with-baseline``: capture
+                       embeddings at the sampled nodes (the explicit baseline). Listed under
+                       ``evaluation_files``, not ``files``: the service copies and loads only
+                       ``files``, so it never carries the baseline's data. (Bundles written
+                       before this listed it under ``files``; they still load.)
 
+``bundle.json`` states the bytes at rest of every part (``parts``: bytes and role of each
+file) and ``served_bytes``, the sum over the parts that answer a query.
 Nothing in a bundle is executable; every file's hash is checked on load.
 """
 
@@ -33,6 +39,11 @@ from .errors import BundleError
 FORMAT = "lamp-bundle/1"
 REQUIRED_FILES = ("field.safetensors", "graph.npz")
 OPTIONAL_FILES = ("explicit.npy", "traversal.npy")
+"""``explicit.npy`` here only in bundles written before it became an evaluation part."""
+EVALUATION_FILES = ("explicit.npy",)
+"""Parts used by evaluation only (``evaluation_files`` in bundle.json); never served."""
+PART_ROLES = {"field.safetensors": "field", "graph.npz": "graph", "traversal.npy": "traversal",
+              "explicit.npy": "evaluation"}
 
 
 def sha256_file(path: Path) -> str:
@@ -62,11 +73,15 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
             np.save(tmp / "explicit.npy", np.asarray(explicit, dtype=np.float32))
         if traversal is not None:
             np.save(tmp / "traversal.npy", np.asarray(traversal, dtype=np.float32))
-        files = {f: sha256_file(tmp / f) for f in REQUIRED_FILES + OPTIONAL_FILES if (tmp / f).exists()}
+        served = [f for f in REQUIRED_FILES + OPTIONAL_FILES if f not in EVALUATION_FILES]
+        files = {f: sha256_file(tmp / f) for f in served if (tmp / f).exists()}
+        eval_files = {f: sha256_file(tmp / f) for f in EVALUATION_FILES if (tmp / f).exists()}
         full = {"format": FORMAT, **meta, "field": field.describe(),
                 "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "map_id": meta.get("map_id") or uuid.uuid4().hex, "files": files}
-        full["sizes"] = {f: (tmp / f).stat().st_size for f in files}
+        if eval_files:
+            full["evaluation_files"] = eval_files
+        full.update(part_sizes(tmp, list(files) + list(eval_files)))
         with open(tmp / "bundle.json.tmp", "w") as fh:
             json.dump(full, fh, indent=2, default=_json_default)
         os.replace(tmp / "bundle.json.tmp", tmp / "bundle.json")
@@ -75,6 +90,15 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def part_sizes(root: Path, names: list[str]) -> dict[str, Any]:
+    """``sizes`` (bytes per file), ``parts`` (bytes and role per file) and ``served_bytes``
+    (the parts that answer a query: everything but evaluation parts)."""
+    sizes = {f: (root / f).stat().st_size for f in names}
+    parts = {f: {"bytes": n, "role": PART_ROLES.get(f, "other")} for f, n in sizes.items()}
+    served = sum(p["bytes"] for p in parts.values() if p["role"] != "evaluation")
+    return {"sizes": sizes, "parts": parts, "served_bytes": served}
 
 
 def _json_default(o):
@@ -105,17 +129,29 @@ def read_meta(path: str | os.PathLike) -> dict[str, Any]:
     return meta
 
 
-def verify_bundle(path: str | os.PathLike) -> dict[str, Any]:
-    """Check every file named in bundle.json against its sha256; returns the metadata."""
+def verify_bundle(path: str | os.PathLike, *, evaluation: bool = False) -> dict[str, Any]:
+    """Check every file named in bundle.json against its sha256; returns the metadata.
+
+    Evaluation parts (``evaluation_files``) are checked when ``evaluation`` and present: a
+    served copy of a bundle leaves them out.
+    """
     root = Path(path)
     meta = read_meta(root)
     files = meta["files"]
     for f in REQUIRED_FILES:
         if f not in files:
             raise BundleError(f"{root}: bundle.json lists no hash for required file {f!r}")
-    for f, digest in files.items():
+    for f in files:
         if f not in REQUIRED_FILES + OPTIONAL_FILES:
             raise BundleError(f"{root}: unexpected file {f!r} in bundle.json")
+    eval_files = meta.get("evaluation_files") or {}
+    for f in eval_files:
+        if f not in EVALUATION_FILES:
+            raise BundleError(f"{root}: unexpected evaluation file {f!r} in bundle.json")
+    checks = dict(files)
+    if evaluation:
+        checks.update({f: d for f, d in eval_files.items() if (root / f).is_file()})
+    for f, digest in checks.items():
         fp = root / f
         if not fp.is_file():
             raise BundleError(f"{root}: missing file {f!r}")
@@ -131,14 +167,18 @@ def bundle_digest(meta: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(meta["files"], sort_keys=True).encode()).hexdigest()
 
 
-def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = True):
-    """Load and verify a bundle; returns a :class:`lamp_core.lampmap.LampMap`."""
+def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = True, evaluation: bool = True):
+    """Load and verify a bundle; returns a :class:`lamp_core.lampmap.LampMap`.
+
+    ``evaluation=False`` (the service) leaves the explicit baseline's data on disk, even in a
+    bundle written before it became an evaluation part.
+    """
     from .field import load_field
     from .graph import TopoGraph
     from .lampmap import LampMap
 
     root = Path(path)
-    meta = verify_bundle(root) if verify else read_meta(root)
+    meta = verify_bundle(root, evaluation=evaluation) if verify else read_meta(root)
     try:
         field = load_field(root / "field.safetensors", meta["field"], device=device)
     except BundleError:
@@ -151,6 +191,9 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
         raise BundleError(f"{root}: cannot load graph: {e}") from e
     if int(meta["field"]["dim"]) != int(meta["embedding_dim"]):
         raise BundleError(f"{root}: field dim {meta['field']['dim']} != embedding_dim {meta['embedding_dim']}")
-    explicit = np.load(root / "explicit.npy", allow_pickle=False) if "explicit.npy" in meta["files"] else None
+    listed = {**meta["files"], **(meta.get("evaluation_files") or {})}
+    exp_path = root / "explicit.npy"
+    explicit = np.load(exp_path, allow_pickle=False) if evaluation and "explicit.npy" in listed \
+        and exp_path.is_file() else None
     traversal = np.load(root / "traversal.npy", allow_pickle=False) if "traversal.npy" in meta["files"] else None
     return LampMap(meta, field, graph, explicit=explicit, traversal=traversal, path=root)

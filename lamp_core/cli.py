@@ -66,9 +66,12 @@ def cmd_build(args) -> int:
         cfg = replace(cfg, sampling=SamplingConfig(**{**s.__dict__,
                                                       **({"n_nodes": args.nodes} if args.nodes else {}),
                                                       **({"method": args.sampling} if args.sampling else {})}))
-    out, report = build_map(cap, cfg, args.out, progress=not args.quiet, device=args.device)
+    out, report = build_map(cap, cfg, args.out, progress=not args.quiet, device=args.device,
+                            with_baseline=args.with_baseline)
+    choice = getattr(args, "thread_choice", None)
     print(json.dumps({"bundle": str(out), "preset": preset, "graph": report["graph"],
-                      "training": report["training"], "timing": report["timing"]}, default=float))
+                      "training": report["training"], "timing": report["timing"], "parts": report["parts"],
+                      "torch_threads": choice.to_dict() if choice else None}, default=float))
     return 0
 
 
@@ -142,6 +145,12 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _threads_arg(parser: argparse.ArgumentParser, default: str) -> None:
+    parser.add_argument("--threads", type=int, default=None,
+                        help=f"torch intra-op threads (overrides LAMP_TORCH_THREADS; default: {default}; "
+                             f"0: torch's own)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lamp", description="LAMP: implicit language maps for robot navigation")
     p.add_argument("-v", "--verbose", action="store_true", help="log progress at INFO level")
@@ -162,7 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lamp|random_node|random_degree|random_walk|forest_fire")
     b.add_argument("--device", default="cpu")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
+    b.add_argument("--with-baseline", action="store_true",
+                   help="also store the explicit baseline's node embeddings (explicit.npy, an evaluation "
+                        "part the service never loads); needed by 'lamp eval' for its explicit row")
     b.add_argument("--clip-checkpoint", help="local open_clip weights (sets LAMP_CLIP_CHECKPOINT)")
+    _threads_arg(b, "the cores available")
     b.set_defaults(func=cmd_build)
 
     q = sub.add_parser("query", help="answer a language goal on a bundle; prints JSON")
@@ -176,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--compact", action="store_true", help="one-line JSON")
     q.add_argument("--device", default="cpu")
     q.add_argument("--clip-checkpoint", help="local open_clip weights (sets LAMP_CLIP_CHECKPOINT)")
+    _threads_arg(q, "min(cores, 2)")
     q.set_defaults(func=cmd_query)
 
     e = sub.add_parser("eval", help="success rate, SPL and GDist against simulator ground truth")
@@ -184,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.add_argument("--queries-per-object", type=int, default=2)
     e.add_argument("--starts", type=int, default=3)
+    _threads_arg(e, "the cores available")
     e.set_defaults(func=cmd_eval)
 
     try:
@@ -209,6 +224,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        if args.command in ("build", "query", "eval"):
+            from .threads import set_threads
+
+            args.thread_choice = set_threads(args.command, getattr(args, "threads", None))
         return int(args.func(args) or 0)
     except LampError as e:
         print(f"lamp {args.command}: error [{e.code}]: {e}", file=sys.stderr)

@@ -20,6 +20,7 @@ def tiny_site(tmp_path_factory) -> dict:
 
     root = tmp_path_factory.mktemp("tiny-site")
     cap_dir = write_sim(root / "capture", preset="tiny", seed=0)
-    _, report = build_map(read_capture(cap_dir), BuildConfig.preset("tiny"), root / "bundle", progress=False)
+    _, report = build_map(read_capture(cap_dir), BuildConfig.preset("tiny"), root / "bundle", progress=False,
+                          with_baseline=True)  # the explicit baseline's evaluation part, for eval tests
     truth = json.loads((Path(cap_dir) / "truth.json").read_text())
     return {"capture": Path(cap_dir), "bundle": root / "bundle", "truth": truth, "report": report}

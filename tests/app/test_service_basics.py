@@ -262,6 +262,7 @@ def test_torch_threads_applied_and_restored(make_settings):
         assert app.state.services.readiness.wait(30)
         assert threads_in_new_thread() == 1
         assert c.get("/readyz").status_code == 200
+        assert c.get("/healthz").json()["torch_threads"]["threads"] == 1  # reported
     assert threads_in_new_thread() == before
 
 

@@ -22,8 +22,46 @@ def test_roundtrip_same_answers(tmp_path, toy_field, toy_graph):
     np.testing.assert_allclose(k1, k0, rtol=1e-5)
     np.testing.assert_array_equal(m.explicit, explicit)
     meta = json.loads((out / "bundle.json").read_text())
-    assert meta["format"] == "lamp-bundle/1" and set(meta["files"]) == {"field.safetensors", "graph.npz",
-                                                                          "explicit.npy"}
+    assert meta["format"] == "lamp-bundle/1" and set(meta["files"]) == {"field.safetensors", "graph.npz"}
+    assert set(meta["evaluation_files"]) == {"explicit.npy"}
+
+
+def test_parts_state_bytes_at_rest_and_baseline_is_evaluation_only(tmp_path, toy_field, toy_graph):
+    import shutil
+
+    explicit = np.ones((toy_graph.num_nodes, 32), np.float32)
+    out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph, explicit=explicit)
+    meta = json.loads((out / "bundle.json").read_text())
+    for name, part in meta["parts"].items():
+        assert part["bytes"] == (out / name).stat().st_size
+    assert meta["parts"]["explicit.npy"]["role"] == "evaluation"
+    assert meta["parts"]["field.safetensors"]["role"] == "field"
+    assert meta["served_bytes"] == (out / "field.safetensors").stat().st_size + (out / "graph.npz").stat().st_size
+    assert load_bundle(out, evaluation=False).explicit is None
+    # A served copy holds the files of "files" only: it loads, without the baseline.
+    served = tmp_path / "served"
+    served.mkdir()
+    for name in ["bundle.json", *meta["files"]]:
+        shutil.copyfile(out / name, served / name)
+    assert load_bundle(served).explicit is None
+    # A corrupt evaluation part is caught when evaluation asks for it.
+    (out / "explicit.npy").write_bytes(b"x" * 10)
+    with pytest.raises(BundleError, match="explicit.npy"):
+        load_bundle(out)
+    load_bundle(out, evaluation=False)
+
+
+def test_bundle_listing_the_baseline_under_files_still_loads(tmp_path, toy_field, toy_graph):
+    """Bundles written before the baseline became an evaluation part list it under ``files``."""
+    explicit = np.ones((toy_graph.num_nodes, 32), np.float32)
+    out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph, explicit=explicit)
+    meta = json.loads((out / "bundle.json").read_text())
+    meta["files"].update(meta.pop("evaluation_files"))
+    for k in ("parts", "served_bytes"):
+        meta.pop(k)
+    (out / "bundle.json").write_text(json.dumps(meta))
+    np.testing.assert_array_equal(load_bundle(out).explicit, explicit)
+    assert load_bundle(out, evaluation=False).explicit is None
 
 
 def test_node_cache_matches_fresh_field_evaluation(tmp_path, toy_field, toy_graph):

@@ -19,7 +19,8 @@ def livez() -> dict:
 def healthz(services: ServicesDep) -> dict:
     rd = services.readiness
     return {"status": "ok", "ready": rd.ready, "state": rd.state, "detail": rd.detail,
-            "maps_loaded": len(services.registry), "viewer": services.viewer is not None}
+            "maps_loaded": len(services.registry), "viewer": services.viewer is not None,
+            "torch_threads": services.torch_threads}
 
 
 @router.get("/readyz", summary="Readiness: maps loaded (503 with Retry-After until then)",
