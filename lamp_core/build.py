@@ -64,6 +64,9 @@ def _presets() -> dict[str, BuildConfig]:
                              train=replace(TRAIN_PRESETS["small"], epochs=60, patience=15)),
         "campus": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=2000),
                               train=replace(TRAIN_PRESETS["default"], epochs=70, batch_size=1024, patience=10)),
+        # One level of the simulated 3-level building (~2.5k poses a level; lamp_core.sim_building).
+        "building": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=250),
+                                train=replace(TRAIN_PRESETS["small"], epochs=80, patience=None)),
         "default": BuildConfig(),
     }
 

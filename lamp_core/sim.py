@@ -438,6 +438,12 @@ SIM_PRESETS: dict[str, SimConfig] = {
     "campus": SimConfig(preset="campus", site="sim-campus", size_m=340.0, blocks_per_side=8, open_blocks=10,
                         n_buildings=64, setback_m=(3.0, 8.0), building_height_m=(8.0, 30.0),
                         n_large=20, n_small=20, step_m=0.5, max_range_m=50.0),
+    # One level of the 3-level indoor ``building`` (lamp_core.sim_building): 57 m x 57 m, corridors
+    # 3 m wide, walled rooms and open halls, 12 objects of an indoor catalogue per level.
+    "building": SimConfig(preset="building", site="sim-building", size_m=57.0, blocks_per_side=3,
+                          road_width_m=3.0, verge_m=1.5, open_blocks=2, n_buildings=8, setback_m=(2.5, 3.5),
+                          building_height_m=(3.0, 3.0), n_large=6, n_small=6, max_object_offset_m=4.5,
+                          success_radius_m=5.0, step_m=1.0, wander_m=0.2, max_range_m=20.0, n_starts=6),
 }
 
 
@@ -541,8 +547,10 @@ def _boxes_overlap(a: np.ndarray, boxes: np.ndarray, gap: float) -> np.ndarray:
 
 
 def build_world(cfg: SimConfig, rng: np.random.Generator | None = None,
-                obj_rng: np.random.Generator | None = None) -> World:
-    """Lay out roads, buildings and ground regions, then place the objects."""
+                obj_rng: np.random.Generator | None = None,
+                categories: list[Category] | None = None) -> World:
+    """Lay out roads, buildings and ground regions, then place the objects (``categories``:
+    exactly these kinds instead of ``n_large`` + ``n_small`` drawn from :data:`CATALOGUE`)."""
     streams = _rng_streams(cfg.seed)
     rng = streams["layout"] if rng is None else rng
     obj_rng = streams["objects"] if obj_rng is None else obj_rng
@@ -587,7 +595,7 @@ def build_world(cfg: SimConfig, rng: np.random.Generator | None = None,
                   heights=np.array(heights), facades=facades, objects=[], zones=np.array(zones),
                   zone_grounds=grounds, default_ground=ROAD_GROUND, roads=np.array(roads),
                   road_width_m=cfg.road_width_m)
-    world.objects = _place_objects(cfg, world, obj_rng)
+    world.objects = _place_objects(cfg, world, obj_rng, categories)
     return world
 
 
@@ -597,9 +605,14 @@ def _road_strips(cfg: SimConfig) -> np.ndarray:
     return np.array([[0, y - rh, s, y + rh] for y in p] + [[x - rh, 0, x + rh, s] for x in p])
 
 
-def _place_objects(cfg: SimConfig, world: World, rng: np.random.Generator) -> list[SimObject]:
-    large = [LARGE_CATEGORIES[i] for i in rng.choice(len(LARGE_CATEGORIES), cfg.n_large, replace=False)]
-    small = [SMALL_CATEGORIES[i] for i in rng.choice(len(SMALL_CATEGORIES), cfg.n_small, replace=False)]
+def _place_objects(cfg: SimConfig, world: World, rng: np.random.Generator,
+                   categories: list[Category] | None = None) -> list[SimObject]:
+    if categories is None:
+        large = [LARGE_CATEGORIES[i] for i in rng.choice(len(LARGE_CATEGORIES), cfg.n_large, replace=False)]
+        small = [SMALL_CATEGORIES[i] for i in rng.choice(len(SMALL_CATEGORIES), cfg.n_small, replace=False)]
+    else:
+        large = [c for c in categories if c.size_class == "large"]
+        small = [c for c in categories if c.size_class != "large"]
     p, rh = cfg.road_lines, cfg.road_width_m / 2
     strips = _road_strips(cfg)
     placed: list[np.ndarray] = []
@@ -970,8 +983,10 @@ def truth_dict(cfg: SimConfig, world: World, traj: Trajectory, starts: np.ndarra
     }
 
 
-def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None) -> tuple[Capture, dict[str, Any]]:
-    """Simulate ``cfg`` (with ``seed`` overriding ``cfg.seed`` when given).
+def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None,
+             world: World | None = None) -> tuple[Capture, dict[str, Any]]:
+    """Simulate ``cfg`` (with ``seed`` overriding ``cfg.seed`` when given); ``world``: drive
+    this world instead of the one ``cfg`` lays out (the multi-level ``building`` preset).
 
     Returns the capture (embeddings from the simulated semantic camera, encoder ``encoder.id``;
     default the offline MiniLM) and the ground-truth dict (``lamp-sim-truth/1``).
@@ -985,7 +1000,8 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None) -> tuple[
 
         encoder = get_encoder(MINILM_ID)
     streams = _rng_streams(cfg.seed)
-    world = build_world(cfg, streams["layout"], streams["objects"])
+    if world is None:
+        world = build_world(cfg, streams["layout"], streams["objects"])
     traj = build_trajectory(cfg, streams["trajectory"])
     poses, steps, yaws = camera_rig(cfg, traj)
     camera = SemanticCamera(world, cfg, encoder)
@@ -1006,7 +1022,14 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None) -> tuple[
 
 def write_sim(out_dir, preset: str = "tiny", seed: int = 0, cfg_overrides: dict[str, Any] | None = None,
               encoder=None) -> Path:
-    """Simulate a preset and write the capture directory with ``truth.json`` inside (atomically)."""
+    """Simulate a preset and write the capture directory with ``truth.json`` inside (atomically).
+
+    ``building`` (several levels) writes one capture per level plus the site file instead
+    (:func:`lamp_core.sim_building.write_building`)."""
+    if preset == "building":
+        from .sim_building import write_building
+
+        return write_building(out_dir, seed=seed, encoder=encoder, cfg_overrides=cfg_overrides)
     cfg = sim_config(preset, seed, **(cfg_overrides or {}))
     cap, truth = simulate(cfg, encoder)
     out = Path(out_dir)
