@@ -24,6 +24,8 @@ log = logging.getLogger(__name__)
 class BuildConfig:
     field_preset: str = "default"
     """Name in ``lamp_core.field.FIELD_PRESETS`` (architecture; the dimension comes from the capture)."""
+    field_overrides: dict[str, Any] = field(default_factory=dict)
+    """``FieldConfig`` fields that replace the preset's (e.g. ``{"grid_finest_m": 0.5}``)."""
     train: TrainConfig = field(default_factory=lambda: TRAIN_PRESETS["default"])
     """Trainer settings."""
     graph: GraphConfig = field(default_factory=GraphConfig)
@@ -178,7 +180,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         raise CaptureError(f"embeddings have dimension {emb.shape[1]}, capture.json says {capture.embedding_dim}",
                            file="embeddings.npy")
     dim = int(emb.shape[1])
-    fcfg = field_preset(cfg.field_preset, dim)
+    fcfg = field_preset(cfg.field_preset, dim, **cfg.field_overrides)
     train_cfg = cfg.train if device == "cpu" else TrainConfig(**{**asdict(cfg.train), "device": device})
     if progress != train_cfg.progress:
         train_cfg = TrainConfig(**{**asdict(train_cfg), "progress": progress})

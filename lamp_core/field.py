@@ -42,8 +42,10 @@ from .config import require
 from .errors import BundleError, ConfigError, QueryError
 from .vmf import MIN_DIM
 
-FIELD_ARCH = "lamp-field/1"
-"""Architecture tag written by ``describe`` and checked by ``from_description``."""
+FIELD_ARCH = "lamp-field/2"
+"""Architecture tag written by ``describe`` and checked by ``from_description``. ``/2`` added the
+floor-plane feature grid (``grid_*``) and fp16 weights at rest; ``/1`` fields still load."""
+READABLE_ARCHS = ("lamp-field/1", FIELD_ARCH)
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,17 @@ class FieldConfig:
     """Upper bound of ℓ = log κ."""
     init_kappa: float | None = None
     """κ everywhere at initialisation; None means κ ≈ dim."""
+    grid_levels: int = 0
+    """Levels of the multi-resolution feature grid over the floor plane (x, y), Instant-NGP style,
+    whose interpolated features join the encoding; 0: none (the pure NeRF encoding)."""
+    grid_features: int = 4
+    """Features per grid level."""
+    grid_log2_size: int = 14
+    """log2 of the largest table of one level: finer levels with more cells are hashed into it."""
+    grid_coarsest_m: float = 16.0
+    """Cell size (m) of the coarsest grid level."""
+    grid_finest_m: float = 1.0
+    """Cell size (m) of the finest grid level (levels are geometric in between)."""
 
     def __post_init__(self) -> None:
         c = "FieldConfig"
@@ -93,6 +106,18 @@ class FieldConfig:
                 f"must be > log_kappa_min = {self.log_kappa_min}")
         require(self.log_kappa_max <= math.log(1e7), c, "log_kappa_max", self.log_kappa_max,
                 "must be <= log(1e7)")
+        require(is_int(self.grid_levels) and 0 <= self.grid_levels <= 24, c, "grid_levels", self.grid_levels,
+                "must be an integer in [0, 24]")
+        require(is_int(self.grid_features) and self.grid_features >= 1, c, "grid_features", self.grid_features,
+                "must be an integer >= 1")
+        require(is_int(self.grid_log2_size) and 8 <= self.grid_log2_size <= 24, c, "grid_log2_size",
+                self.grid_log2_size, "must be an integer in [8, 24]")
+        for f in ("grid_coarsest_m", "grid_finest_m"):
+            v = getattr(self, f)
+            require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
+                    c, f, v, "must be a finite number > 0")
+        require(self.grid_finest_m <= self.grid_coarsest_m, c, "grid_finest_m", self.grid_finest_m,
+                f"must be <= grid_coarsest_m = {self.grid_coarsest_m}")
         if self.init_kappa is not None:
             ok = isinstance(self.init_kappa, (int, float)) and math.isfinite(self.init_kappa) and self.init_kappa > 0
             require(ok and self.log_kappa_min < math.log(self.init_kappa) < self.log_kappa_max,
@@ -110,14 +135,18 @@ class FieldConfig:
 
     @property
     def encoding_dim(self) -> int:
-        """Width of the input encoding: 3·(1 + 2·pos_freqs) + 9·(1 + 2·rot_freqs)."""
-        return 3 * (1 + 2 * self.pos_freqs) + 9 * (1 + 2 * self.rot_freqs)
+        """Width of the input encoding: 3·(1 + 2·pos_freqs) + 9·(1 + 2·rot_freqs) + grid features."""
+        return 3 * (1 + 2 * self.pos_freqs) + 9 * (1 + 2 * self.rot_freqs) + self.grid_levels * self.grid_features
 
 
 FIELD_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(hidden=128, depth=4, skip_at=2, pos_freqs=6, rot_freqs=3),
     "small": dict(hidden=256, depth=4, skip_at=2, pos_freqs=8, rot_freqs=4),
     "default": dict(hidden=256, depth=8, skip_at=4, pos_freqs=10, rot_freqs=4),
+    # Local features: a hashed multi-resolution grid over the floor plane (16 m .. 1 m cells) with a
+    # small MLP head; low-frequency NeRF encoding of position and the rotation encoding as before.
+    "grid": dict(hidden=128, depth=3, skip_at=None, pos_freqs=4, rot_freqs=4, grid_levels=8,
+                 grid_features=4, grid_log2_size=14, grid_coarsest_m=16.0, grid_finest_m=1.0),
 }
 """Named architectures (everything but ``dim``, which comes from the encoder); see ``field_preset``.
 ``tiny`` is for tests, ``small`` for fast planning on CPU, ``default`` the NeRF-like 8×256."""
@@ -194,6 +223,61 @@ def _frequency_matrix(pos_freqs: int, rot_freqs: int) -> torch.Tensor:
     return b
 
 
+class FloorGrid(nn.Module):
+    """Multi-resolution feature grid over the floor plane (x, y), bilinearly interpolated.
+
+    Level ``l`` has square cells of ``cell_m[l]`` metres (geometric from ``grid_coarsest_m`` to
+    ``grid_finest_m``) over the normalised extent ``[−1, 1]²`` (``2·pos_scale`` metres per axis). A
+    level whose ``(nx+1)·(ny+1)`` corners fit in ``2^grid_log2_size`` entries is stored densely;
+    finer levels are hashed into that many entries (the spatial hash of Instant-NGP, x·1 ⊕ y·2654435761).
+    Positions outside the extent are clamped to its border. Differentiable in the position.
+    """
+
+    PRIME = 2654435761
+
+    def __init__(self, cfg: FieldConfig, pos_scale: torch.Tensor):
+        super().__init__()
+        L = cfg.grid_levels
+        extent = (2.0 * pos_scale[:2].double()).tolist()  # metres per axis
+        if L > 1:
+            ratio = (cfg.grid_finest_m / cfg.grid_coarsest_m) ** (1.0 / (L - 1))
+            cells = [cfg.grid_coarsest_m * ratio ** i for i in range(L)]
+        else:
+            cells = [cfg.grid_finest_m]
+        T = 2 ** cfg.grid_log2_size
+        res, sizes, hashed = [], [], []
+        for c in cells:
+            nx, ny = (max(1, math.ceil(e / c)) for e in extent)
+            dense = (nx + 1) * (ny + 1) <= T
+            res.append((nx, ny))
+            sizes.append((nx + 1) * (ny + 1) if dense else T)
+            hashed.append(not dense)
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self.register_buffer("res", torch.tensor(res, dtype=torch.float32), persistent=False)  # [L, 2]
+        self.register_buffer("offsets", torch.as_tensor(offsets), persistent=False)  # [L]
+        self.register_buffer("sizes", torch.tensor(sizes, dtype=torch.int64), persistent=False)  # [L]
+        self.register_buffer("hashed", torch.tensor(hashed), persistent=False)  # [L]
+        self.table = nn.Parameter(torch.empty(int(sum(sizes)), cfg.grid_features).uniform_(-1e-4, 1e-4))
+        self.n_features = cfg.grid_features
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        """``p [N, ≥2]`` normalised positions -> ``[N, L·F]`` features."""
+        u = ((p[:, None, :2] + 1.0) * 0.5).clamp(0.0, 1.0) * self.res  # [N, L, 2] in cells
+        i0 = torch.minimum(u.floor(), self.res - 1)  # [N, L, 2]
+        f = u - i0  # [N, L, 2] in [0, 1]
+        i0 = i0.long()
+        out = 0
+        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            ix, iy = i0[..., 0] + dx, i0[..., 1] + dy  # [N, L]
+            dense_idx = ix + iy * (self.res[:, 0].long() + 1)
+            hash_idx = (ix ^ (iy * self.PRIME)) % self.sizes
+            idx = torch.where(self.hashed, hash_idx, dense_idx) + self.offsets  # [N, L]
+            wx = f[..., 0] if dx else 1 - f[..., 0]
+            wy = f[..., 1] if dy else 1 - f[..., 1]
+            out = out + (wx * wy)[..., None] * self.table[idx]  # [N, L, F]
+        return out.flatten(1)
+
+
 class LanguageField(nn.Module):
     """``F(pose) -> (μ, log κ)``; see the module docstring for the architecture.
 
@@ -219,6 +303,7 @@ class LanguageField(nn.Module):
         self.register_buffer("pos_scale", sc)  # [3]
         self.register_buffer("freqs", _frequency_matrix(cfg.pos_freqs, cfg.rot_freqs),
                              persistent=False)  # [12, 3·Lp + 9·Lr]
+        self.grid = FloorGrid(cfg, sc) if cfg.grid_levels > 0 else None
         enc = cfg.encoding_dim
         layers = []
         for i in range(cfg.depth):
@@ -244,7 +329,10 @@ class LanguageField(nn.Module):
         r = quat_to_matrix_entries(poses[:, 3:7])  # [N, 9]
         x = torch.cat([p, r], dim=-1)  # [N, 12]
         xb = x @ self.freqs  # [N, F], every 2^k·π·x_i
-        return torch.cat([x, torch.sin(xb), torch.cos(xb)], dim=-1)  # [N, 12 + 2F]
+        parts = [x, torch.sin(xb), torch.cos(xb)]  # [N, 12 + 2F]
+        if self.grid is not None:
+            parts.append(self.grid(p))  # [N, L·F]
+        return torch.cat(parts, dim=-1)
 
     def forward(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``poses [N, 7]`` (xyz + quaternion xyzw, any dtype) -> ``(μ [N, d] unit, log κ [N])``.
@@ -300,8 +388,9 @@ class LanguageField(nn.Module):
         """A freshly initialised field with the architecture and normalisation of ``desc``."""
         if not isinstance(desc, dict):
             raise BundleError(f"field description must be a dict, got {type(desc).__name__}")
-        if desc.get("arch") != FIELD_ARCH:
-            raise BundleError(f"field description has arch {desc.get('arch')!r}, expected {FIELD_ARCH!r}",
+        if desc.get("arch") not in READABLE_ARCHS:
+            raise BundleError(f"field description has arch {desc.get('arch')!r}; this lamp reads "
+                              f"{list(READABLE_ARCHS)}: rebuild the map with this version of lamp",
                               pointer="arch")
         names = {f.name for f in dataclasses.fields(FieldConfig)}
         known = names | {"arch", "pos_offset", "pos_scale"}
@@ -315,11 +404,25 @@ class LanguageField(nn.Module):
         return cls(cfg, desc["pos_offset"], desc["pos_scale"])
 
 
-def save_field(field: LanguageField, path: str | Path) -> None:
+WEIGHT_DTYPES = {"float16": torch.float16, "float32": torch.float32}
+
+
+def save_field(field: LanguageField, path: str | Path, weights_dtype: str = "float16") -> None:
     """Write the weights and normalisation to ``path`` (safetensors; the description goes in
-    the header metadata under ``lamp_field``)."""
-    tensors = {k: v.detach().to("cpu", copy=True).contiguous() for k, v in field.state_dict().items()}
-    save_file(tensors, str(path), metadata={"arch": FIELD_ARCH, "lamp_field": json.dumps(field.describe())})
+    the header metadata under ``lamp_field``).
+
+    Learned weights are stored as ``weights_dtype`` (default float16: half the bytes; measured on
+    the small site, rounding every weight to float16 changed no success, see
+    benchmarks/results/field_encoding.md); the normalisation buffers stay float32 (positions of
+    hundreds of metres need it). Loading casts everything back to float32.
+    """
+    require(weights_dtype in WEIGHT_DTYPES, "save_field", "weights_dtype", weights_dtype,
+            f"must be one of {sorted(WEIGHT_DTYPES)}")
+    params = {n for n, _ in field.named_parameters()}
+    tensors = {k: v.detach().to("cpu", copy=True).to(WEIGHT_DTYPES[weights_dtype] if k in params else v.dtype)
+               .contiguous() for k, v in field.state_dict().items()}
+    save_file(tensors, str(path), metadata={"arch": FIELD_ARCH, "lamp_field": json.dumps(field.describe()),
+                                            "weights_dtype": weights_dtype})
 
 
 def load_field(path: str | Path, desc: dict[str, Any] | None = None, device: str | torch.device = "cpu"
@@ -340,7 +443,7 @@ def load_field(path: str | Path, desc: dict[str, Any] | None = None, device: str
             if "lamp_field" not in meta:
                 raise BundleError(f"{path}: no field description in the file metadata; pass desc")
             desc = json.loads(meta["lamp_field"])
-        state = load_file(str(path), device="cpu")
+        state = {k: v.float() for k, v in load_file(str(path), device="cpu").items()}
     except BundleError:
         raise
     except Exception as e:  # safetensors raises its own error types on corrupt files

@@ -73,7 +73,8 @@ class LampMap:
                 if self._planner is None:
                     mu, kappa = self.field.predict(self.graph.poses)
                     self._planner = Planner(self.field, self.graph, mu, kappa, self._planner_config,
-                                            visited=self.traversal, rig_offsets=self.rig_offsets)
+                                            visited=self.traversal, rig_offsets=self.rig_offsets,
+                                            found_calibration=self.meta.get("found_calibration"))
         return self._planner
 
     @property

@@ -45,8 +45,11 @@ class PlannerConfig:
     of 2π/candidate_yaws; None turns it by the rig's heading offsets (see ``coarse_headings``)."""
     refine_top: int = 2
     """How many of the best candidates are refined by Adam (in one batch)."""
-    refine_steps: int = 15
-    """Adam steps of the fine stage."""
+    refine_steps: int = 0
+    """Adam steps of the fine stage after the sampled local search (the paper's gradient ascent on
+    ``sim − λ·dist``). Default 0: measured on the small site (seed 0, tuning), 15 steps at lr 0.03
+    moved the pose ≤ 1.5 cm and changed no success, yet took 24 of 28 ms; the sampled candidates
+    alone gave the whole gain (large objects 60% → 70%) in 4 ms. See benchmarks/results/fine_stage_*."""
     refine_lr: float = 0.03
     """Adam learning rate (metres for the position offset, radians for the yaw offset)."""
     max_offset_from_visited_m: float = 2.0
@@ -57,6 +60,11 @@ class PlannerConfig:
     """Top-k candidate goals are at least this far apart (non-maximum suppression)."""
     fine: bool = True
     """Run the fine stage; when False the goal is the best node's pose."""
+    fine_places: int = 1
+    """How many of the best distinct coarse places (the top-k candidates, best first) the fine stage
+    searches around; the best refined pose over all of them wins and the route goes to its place."""
+    found_threshold: float = 0.5
+    """``found`` is ``confidence >= found_threshold`` ("not on this map" below it); per query."""
     fine_path_points: int = 6
     """Poses in the fine path from the coarse goal node to the refined goal."""
     seed: int = 0
@@ -78,7 +86,9 @@ class PlannerConfig:
         require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
                        "edge_support_m")
         require_positive(self, "candidate_radius_m", "refine_lr")
-        for f in ("n_candidates", "refine_top", "top_k", "fine_path_points"):
+        require(isinstance(self.found_threshold, (int, float)) and 0.0 <= self.found_threshold <= 1.0,
+                "PlannerConfig", "found_threshold", self.found_threshold, "must be a number in [0, 1]")
+        for f in ("n_candidates", "refine_top", "top_k", "fine_path_points", "fine_places"):
             v = getattr(self, f)
             require(isinstance(v, int) and v >= 1, "PlannerConfig", f, v, "must be an integer >= 1")
         for f in ("candidate_yaws", "coarse_headings"):
@@ -95,6 +105,13 @@ class PlannerConfig:
             raise QueryError(f"unknown planner option(s) {sorted(unknown)}", code="BAD_OPTIONS")
         d.update({k: v for k, v in kw.items() if v is not None})
         return PlannerConfig(**d)
+
+
+FOUND_CALIBRATION: dict[str, dict[str, float]] = {
+    # Fitted by benchmarks/calibrate_found.py on seed 0 (the tuning seed) of the simulated sites.
+    "default": {"b": -1.998, "w_max": 2.341, "w_prom": 1.030},
+}
+"""Logistic weights of ``Planner.confidence`` (bias ``b``, best score ``w_max``, prominence ``w_prom``)."""
 
 
 @dataclass
@@ -122,6 +139,10 @@ class QueryResult:
     fine_length_m: float
     node_scores: np.ndarray  # [K] cosine of every sampled node to the goal
     timing_ms: dict[str, float] = field(default_factory=dict)
+    confidence: float = 1.0
+    """Calibrated probability (0–1) that the goal is on this map (see ``Planner.confidence``)."""
+    found: bool = True
+    """``confidence >= found_threshold``: False means "not on this map" (the goal is still the best guess)."""
 
     @property
     def length_m(self) -> float:
@@ -159,8 +180,10 @@ class Planner:
 
     def __init__(self, field_model, graph: "TopoGraph", node_mu: np.ndarray, node_kappa: np.ndarray,
                  config: PlannerConfig | None = None, visited: np.ndarray | None = None,
-                 rig_offsets: np.ndarray | list[float] | None = None):
+                 rig_offsets: np.ndarray | list[float] | None = None,
+                 found_calibration: dict[str, float] | None = None):
         self.field = field_model
+        self.found_calibration = dict(found_calibration or FOUND_CALIBRATION["default"])
         self.graph = graph
         self.config = config or PlannerConfig()
         self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d] at the stored poses
@@ -334,6 +357,24 @@ class Planner:
         inner = pl[(cum > 1e-9) & (cum < along - 1e-9)]
         return end, inner
 
+    def confidence(self, hs: np.ndarray, ss: np.ndarray, cfg: PlannerConfig | None = None) -> float:
+        """Probability (0–1) that the goal is on this map, from the coarse scores of one query.
+
+        Two features of all coarse scores ``s`` (nodes × headings and edge support points): the best
+        score and the peak's prominence ``(max − q99) / std`` (a present target stands out of the rest
+        of the map; an absent one's best pose is one of many alike). A logistic model maps them to a
+        probability; its weights (``found_calibration`` in the bundle, else ``FOUND_CALIBRATION`` for
+        the encoder family) were fitted on the simulator's tuning seed (see
+        ``benchmarks/calibrate_found.py``).
+        """
+        s = np.concatenate([hs.ravel(), ss.ravel()])
+        mx = float(s.max())
+        sd = float(s.std())
+        prom = (mx - float(np.partition(s, int(0.99 * (len(s) - 1)))[int(0.99 * (len(s) - 1))])) / max(sd, 1e-6)
+        w = self.found_calibration
+        logit = w["b"] + w["w_max"] * mx + w["w_prom"] * prom
+        return float(1.0 / (1.0 + math.exp(-max(min(logit, 50.0), -50.0))))
+
     # ---------------------------------------------------------------- fine
     def _fine(self, z: np.ndarray, node: int, base: np.ndarray, cfg: PlannerConfig
               ) -> tuple[np.ndarray, float, float]:
@@ -422,8 +463,8 @@ class Planner:
         base_score = float(sims[goal_node])
         base_kappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
         approach = np.zeros((0, 3))  # traversed points from the goal node to base_pose (ends excluded)
+        ss = self.sup_mu @ z  # [S, H]
         if len(self.sup_pos):
-            ss = self.sup_mu @ z  # [S, H]
             j, jh = np.unravel_index(int(np.argmax(ss)), ss.shape)
             if ss[j, jh] > base_score:
                 goal_node, approach = self._approach(start_node, int(j))
@@ -436,12 +477,21 @@ class Planner:
                            float(self.heading_kappa[i, best_h[i]])) for i in self.top_candidates(sims, cfg.top_k)]
         if approach.size or cands[0].node != goal_node:
             cands = [Candidate(goal_node, base_pose.copy(), base_score, base_kappa)] + cands[: cfg.top_k - 1]
+        confidence = self.confidence(hs, ss, cfg)
         t1 = time.perf_counter()
-        node_pose = self.graph.poses[goal_node]
         if cfg.fine:
             gpose, gscore, gkappa = self._fine(z, goal_node, base_pose, cfg)
+            for c in cands[1:cfg.fine_places]:  # other distinct places: the best refined pose wins
+                p_, s_, k_ = self._fine(z, c.node, c.pose, cfg)
+                if s_ > gscore:
+                    gpose, gscore, gkappa = p_, s_, k_
+                    goal_node, base_pose, approach = c.node, c.pose.copy(), np.zeros((0, 3))
+                    nodes = self.route(start_node, goal_node)
+                    waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
+                    coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
         else:
             gpose, gscore, gkappa = base_pose.copy(), base_score, base_kappa
+        node_pose = self.graph.poses[goal_node]
         # Fine path: along the traversed polyline to the base pose, then to the refined goal.
         pts = np.concatenate([node_pose[None, :3], approach, base_pose[None, :3], gpose[None, :3]], 0)
         keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
@@ -472,6 +522,7 @@ class Planner:
             goal_node=goal_node, start_node=start_node, candidates=cands, coarse_nodes=nodes,
             coarse_waypoints=waypoints, coarse_length_m=coarse_len, fine_poses=fine, fine_length_m=fine_len,
             node_scores=sims, timing_ms={"coarse": (t1 - t0) * 1e3, "fine": (t2 - t1) * 1e3},
+            confidence=confidence, found=bool(confidence >= cfg.found_threshold),
         )
 
 

@@ -148,7 +148,7 @@ def test_save_load_round_trip(tmp_path):
     field = LanguageField(field_preset("tiny", D), [1.0, -2.0, 0.5], [4.0, 3.0, 1.0]).eval()
     with torch.no_grad():  # make κ vary with the pose, so the head's weights are checked too
         field.kappa_head.weight.normal_(0.0, 0.1)
-    save_field(field, path)
+    save_field(field, path, weights_dtype="float32")
     raw = path.read_bytes()
     header_len = struct.unpack("<Q", raw[:8])[0]
     header = json.loads(raw[8:8 + header_len])  # a safetensors header, not a pickle
@@ -174,7 +174,7 @@ def test_save_load_round_trip(tmp_path):
 
 
 def test_presets_build_and_unknown_preset():
-    assert set(FIELD_PRESETS) == {"tiny", "small", "default"}
+    assert set(FIELD_PRESETS) == {"tiny", "small", "default", "grid"}
     assert field_preset("default", 512) == FieldConfig(dim=512)
     for name in FIELD_PRESETS:
         f = LanguageField(field_preset(name, 384), [0, 0, 0], [1, 1, 1])
@@ -224,3 +224,51 @@ def test_cuda_matches_cpu(field):
     gpu.load_state_dict(field.state_dict())
     out = gpu.to("cuda").eval().predict(p)
     assert np.allclose(out[0], ref[0], atol=1e-4) and np.allclose(out[1], ref[1], rtol=1e-3)
+
+
+def test_float16_at_rest_round_trips_within_tolerance(tmp_path):
+    """Default save: weights as float16 (half the bytes), buffers float32; loaded back as float32.
+    Stated tolerance: every μ within cosine 0.999 of the original, κ within 2 %."""
+    field = LanguageField(field_preset("tiny", D), [120.0, -80.0, 1.2], [170.0, 170.0, 1.0]).eval()
+    with torch.no_grad():
+        field.kappa_head.weight.normal_(0.0, 0.1)
+    save_field(field, tmp_path / "f16.safetensors")
+    save_field(field, tmp_path / "f32.safetensors", weights_dtype="float32")
+    assert (tmp_path / "f16.safetensors").stat().st_size < 0.55 * (tmp_path / "f32.safetensors").stat().st_size
+    loaded = load_field(tmp_path / "f16.safetensors")
+    assert all(v.dtype == torch.float32 for v in loaded.state_dict().values())
+    assert torch.equal(loaded.pos_offset, field.pos_offset)  # normalisation kept exactly
+    p = random_poses(200)
+    p[:, :3] = p[:, :3] * 100 + np.array([120.0, -80.0, 1.2])
+    (mu0, k0), (mu1, k1) = field.predict(p), loaded.predict(p)
+    assert (mu0 * mu1).sum(1).min() > 0.999
+    assert np.abs(k1 / k0 - 1).max() < 0.02
+    with pytest.raises(ConfigError, match="weights_dtype"):
+        save_field(field, tmp_path / "x.safetensors", weights_dtype="int4")
+
+
+def test_floor_grid_shapes_gradients_and_locality():
+    """The grid preset: encoding width includes L·F grid features; gradients reach the table and
+    the pose; a table entry changes the field only near its cell (locality)."""
+    cfg = field_preset("grid", D, grid_levels=3, grid_features=2, grid_coarsest_m=8.0, grid_finest_m=2.0,
+                       grid_log2_size=8)
+    field = LanguageField(cfg, [0.0, 0.0, 0.0], [20.0, 20.0, 1.0])
+    assert cfg.encoding_dim == 3 * (1 + 2 * cfg.pos_freqs) + 9 * (1 + 2 * cfg.rot_freqs) + 6
+    g = field.grid
+    assert g.res[:, 0].tolist() == [5.0, 10.0, 20.0]  # 40 m extent / 8, 4, 2 m cells
+    assert g.hashed.tolist() == [False, False, True]  # 21 x 21 corners > 2^8 entries: hashed
+    poses = torch.as_tensor(random_poses(16), dtype=torch.float32).requires_grad_(True)
+    mu, lk = field(poses)
+    assert mu.shape == (16, D) and lk.shape == (16,)
+    (mu.sum() + lk.sum()).backward()
+    assert poses.grad is not None and torch.isfinite(poses.grad).all() and poses.grad[:, :2].abs().sum() > 0
+    assert g.table.grad is not None and g.table.grad.abs().sum() > 0
+    # locality: change the coarsest level's entry at corner (0, 0) (world (-20, -20)); a pose far
+    # away (beyond one coarse cell) sees exactly the same features.
+    near = torch.tensor([[-19.0, -19.0, 0.0]]) / field.pos_scale
+    far = torch.tensor([[15.0, 15.0, 0.0]]) / field.pos_scale
+    before_near, before_far = g(near).detach().clone(), g(far).detach().clone()
+    with torch.no_grad():
+        g.table[0] += 1.0
+    assert not torch.equal(g(near), before_near)
+    assert torch.equal(g(far), before_far)

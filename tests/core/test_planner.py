@@ -169,3 +169,68 @@ def test_rig_offsets_and_forced_headings(toy_field, toy_graph):
     assert p.heading_mu.shape[1] == 1
     p = make_planner(toy_field, toy_graph, coarse_headings=6)
     np.testing.assert_allclose(p.heading_offsets, np.arange(6) * np.pi / 3)
+
+
+class _PeakField(torch.nn.Module):
+    """Synthetic field with a known optimum: μ turns from ``a`` towards ``b`` near ``peak`` (x, y)."""
+
+    def __init__(self, peak, dim=32, width=3.0):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))  # a parameter, so the planner finds a device
+        self.peak = torch.tensor(peak, dtype=torch.float32)
+        self.a = torch.nn.functional.one_hot(torch.tensor(0), dim).float()
+        self.b = torch.nn.functional.one_hot(torch.tensor(1), dim).float()
+        self.width = width
+
+    def forward(self, poses):
+        poses = poses.float()
+        g = torch.exp(-((poses[:, :2] - self.peak) ** 2).sum(1) / self.width ** 2)[:, None]
+        mu = torch.nn.functional.normalize(self.a * (1 - g) + self.b * g + 0 * self.w, dim=-1)
+        return mu, torch.zeros(len(poses))
+
+    def predict(self, poses):
+        with torch.no_grad():
+            mu, lk = self(torch.as_tensor(np.asarray(poses), dtype=torch.float32))
+        return mu.numpy(), np.exp(lk.numpy())
+
+
+def test_gradient_refinement_moves_toward_known_optimum(toy_graph):
+    """The paper's Adam refinement (refine_steps > 0) climbs the field towards its optimum, and with a
+    steep distance penalty λ stays put."""
+    node = toy_graph.poses[14]
+    peak = node[:2] + np.array([1.5, 0.0])  # 1.5 m from the node, within max_offset_from_visited_m
+    field = _PeakField(peak.tolist())
+    base = dict(n_candidates=1, candidate_radius_m=1e-3, refine_top=1, max_offset_from_visited_m=5.0,
+                edge_support_m=0.0, coarse_headings=1, candidate_yaws=1)
+    z = np.eye(32, dtype=np.float32)[1]
+    start = start_pose(*toy_graph.poses[0, :2])
+    p = make_planner(field, toy_graph, rig=[0.0], **base)
+    x0 = p.query(z, start, PlannerConfig(**base, refine_steps=0)).goal_pose[:2]
+    x1 = p.query(z, start, PlannerConfig(**base, refine_steps=60, refine_lr=0.1, lambda_dist=0.0)).goal_pose[:2]
+    x5 = p.query(z, start, PlannerConfig(**base, refine_steps=60, refine_lr=0.1, lambda_dist=5.0)).goal_pose[:2]
+    d0, d1, d5 = (float(np.linalg.norm(x - peak)) for x in (x0, x1, x5))
+    assert d1 < 0.5 * d0, (d0, d1)
+    assert d5 > d1  # λ = 5 per metre outweighs the field's gradient here
+
+
+def test_found_accepts_present_and_rejects_synthetic_absent_goal(tiny_site):
+    """On the tiny site: a placed object's own description is found; a random direction of the
+    embedding space (no object of the site looks like it) is "not on this map"."""
+    from lamp_core.bundle import load_bundle
+    from lamp_core.encoders import get_encoder
+
+    m = load_bundle(tiny_site["bundle"])
+    enc = get_encoder(m.encoder_id)
+    s = np.asarray(tiny_site["truth"]["starts"][0], float)
+    start = np.concatenate([s[:3], camera_quat_from_yaw(s[3])])
+    large = [o for o in tiny_site["truth"]["objects"] if o["size_class"] == "large"]
+    present = m.query(enc.embed_text([large[0]["sensor_description"]])[0], start)
+    z = np.random.default_rng(0).normal(size=m.dim).astype(np.float32)
+    absent = m.query(z / np.linalg.norm(z), start)
+    assert 0.0 <= absent.confidence < 0.5 <= present.confidence <= 1.0
+    assert present.found and not absent.found
+    assert absent.goal_pose.shape == (7,) and len(absent.candidates) >= 1  # still a best guess
+    # the threshold is per query
+    strict = m.query(enc.embed_text([large[0]["sensor_description"]])[0], start,
+                     found_threshold=min(1.0, present.confidence + 1e-6))
+    assert not strict.found and strict.confidence == pytest.approx(present.confidence)
