@@ -207,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         add_import_subparser(sub)
+    from .bench.cli import add_bench_subparser
+
+    add_bench_subparser(sub)
 
     for ep in entry_points(group="lamp.commands"):
         try:

@@ -53,15 +53,52 @@ def _summ(rows: list[dict]) -> dict[str, Any]:
             "mean_dist_m": float(d.mean())}
 
 
-def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, Any]:
-    from .sim import free_space_distance
+def summarize(rows: list[dict]) -> dict[str, dict[str, Any]]:
+    """``{all, easy, hard}`` summaries (easy: large objects, hard: small) of scored rows."""
+    return {"all": _summ(rows), "easy": _summ([r for r in rows if r["size_class"] == "large"]),
+            "hard": _summ([r for r in rows if r["size_class"] == "small"])}
 
+
+def truth_starts(truth: dict, n: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The first ``n`` start entries ``[x, y, z, yaw]`` of ``truth`` and their camera poses ``[7]``."""
+    starts = [np.asarray(s, dtype=np.float64) for s in truth["starts"][:n]]
+    return starts, [np.concatenate([s[:3], camera_quat_from_yaw(s[3] if len(s) > 3 else 0.0)]) for s in starts]
+
+
+class Scorer:
+    """Success, SPL and distance of a goal against the truth (``l*`` cached per start and object)."""
+
+    def __init__(self, truth: dict, starts: list[np.ndarray]):
+        self.truth, self.starts = truth, starts
+        self.R = float(truth["success_radius_m"])
+        self._lstar: dict[tuple[int, str], float] = {}
+
+    def lstar(self, si: int, obj: dict) -> float:
+        from .sim import free_space_distance
+
+        key = (si, obj["id"])
+        if key not in self._lstar:
+            c = np.asarray(obj["center"], dtype=np.float64)[:2]
+            self._lstar[key] = float(free_space_distance(self.truth, self.starts[si][:2], c, self.R))
+        return self._lstar[key]
+
+    def score(self, obj: dict, si: int, goal_xy: np.ndarray, length: float) -> dict[str, Any]:
+        c = np.asarray(obj["center"], dtype=np.float64)[:2]
+        lstar = self.lstar(si, obj)
+        dist = float(np.linalg.norm(np.asarray(goal_xy, dtype=np.float64)[:2] - c))
+        success = dist <= self.R
+        spl = float(success) * (lstar / max(length, lstar, 1e-9))
+        return {"object": obj["id"], "size_class": obj["size_class"], "start": si,
+                "success": success, "spl": spl, "dist": dist, "length": length}
+
+
+def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, Any]:
     cfg = cfg or EvalConfig()
     R = float(truth["success_radius_m"])
     enc = get_encoder(lamp_map.encoder_id)
     explicit = ExplicitNodeMap(lamp_map) if lamp_map.explicit is not None else None
-    starts = [np.asarray(s, dtype=np.float64) for s in truth["starts"][: cfg.starts]]
-    start_poses = [np.concatenate([s[:3], camera_quat_from_yaw(s[3] if len(s) > 3 else 0.0)]) for s in starts]
+    starts, start_poses = truth_starts(truth, cfg.starts)
+    scorer = Scorer(truth, starts)
     rows: dict[str, list[dict]] = {"implicit": [], "implicit_coarse_only": [], "explicit": []}
     times: dict[str, list[float]] = {"implicit": [], "explicit": []}
     paper = None
@@ -74,20 +111,10 @@ def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, 
                         visited=lamp_map.traversal, rig_offsets=lamp_map.rig_offsets)
         rows["implicit_paper_coarse"] = []
         times["implicit_paper_coarse"] = []
-    lstar_cache: dict[tuple[int, str], float] = {}
     _ = lamp_map.planner  # build the node cache outside the timings
 
     def record(method: str, obj: dict, si: int, goal_xy: np.ndarray, length: float) -> None:
-        c = np.asarray(obj["center"], dtype=np.float64)[:2]
-        key = (si, obj["id"])
-        if key not in lstar_cache:
-            lstar_cache[key] = float(free_space_distance(truth, starts[si][:2], c, R))
-        lstar = lstar_cache[key]
-        dist = float(np.linalg.norm(goal_xy - c))
-        success = dist <= R
-        spl = float(success) * (lstar / max(length, lstar, 1e-9))
-        rows[method].append({"object": obj["id"], "size_class": obj["size_class"], "start": si,
-                             "success": success, "spl": spl, "dist": dist, "length": length})
+        rows[method].append(scorer.score(obj, si, goal_xy, length))
 
     for obj in truth["objects"]:
         for text in obj["queries"][: cfg.queries_per_object]:
@@ -141,9 +168,7 @@ def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, 
     for m, rs in rows.items():
         if not rs:
             continue
-        out["methods"][m] = {"all": _summ(rs),
-                             "easy": _summ([r for r in rs if r["size_class"] == "large"]),
-                             "hard": _summ([r for r in rs if r["size_class"] == "small"])}
+        out["methods"][m] = summarize(rs)
     for m, ts in times.items():
         if ts:
             out["query_ms"][m] = {"p50": float(np.percentile(ts, 50)), "p95": float(np.percentile(ts, 95)),

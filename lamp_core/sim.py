@@ -66,7 +66,9 @@ map). Validation requires ``success_radius_m ≥ max_object_offset_m``.
 
 Ground truth (``truth.json``, format ``lamp-sim-truth/1``) lists bounds, obstacles, objects
 (centre, size, size class, sensor description, queries), the road centrelines and ≥ 5 start
-poses ``[x, y, z, yaw]`` on the roads (``z`` = camera height, as in the capture). Shortest
+poses ``[x, y, z, yaw]`` on the roads (``z`` = camera height, as in the capture), and
+``absent_queries``: up to 20 catalogue categories *not* placed on the site, with their query
+phrasings (what a map answers for something it does not hold). Shortest
 obstacle-free path lengths for SPL come from :func:`free_space_distance` (an exact
 visibility graph over the building corners; a grid Dijkstra for cross-checking).
 
@@ -961,6 +963,24 @@ class SemanticCamera:
 # Simulation and ground truth
 
 
+ABSENT_CATEGORIES = 20
+"""Most absent categories written to truth.json (``absent_queries``; two phrasings each)."""
+
+
+def absent_queries(cfg: SimConfig, world: World, n: int = ABSENT_CATEGORIES) -> list[dict[str, Any]]:
+    """Queries for catalogue categories that were **not** placed on this site, phrased like the
+    real ones (their catalogue query phrasings): at most ``n`` categories, picked by a
+    generator of their own (``seed``, 1) so that no other random stream moves. Each entry is
+    ``{"id", "name", "size_class", "queries"}``; a benchmark asks them to see what a map
+    answers for something it does not hold."""
+    placed = {o.name for o in world.objects}
+    pool = [c for c in CATALOGUE if c.name not in placed]
+    rng = np.random.default_rng([cfg.seed, 1])
+    pick = np.sort(rng.choice(len(pool), size=min(n, len(pool)), replace=False)) if pool else []
+    return [{"id": f"absent-{i:02d}", "name": pool[j].name, "size_class": pool[j].size_class,
+             "queries": list(pool[j].queries)} for i, j in enumerate(pick)]
+
+
 def truth_dict(cfg: SimConfig, world: World, traj: Trajectory, starts: np.ndarray,
                encoder_id: str) -> dict[str, Any]:
     """The ``lamp-sim-truth/1`` document."""
@@ -975,6 +995,7 @@ def truth_dict(cfg: SimConfig, world: World, traj: Trajectory, starts: np.ndarra
                      "size": o.size.tolist(), "sensor_description": o.description, "queries": list(o.queries)}
                     for o in world.objects],
         "starts": starts.tolist(),
+        "absent_queries": absent_queries(cfg, world),
         "roads": [{"a": r[:2].tolist(), "b": r[2:].tolist(), "width": world.road_width_m} for r in world.roads],
         "zones": [{"min": z[:2].tolist(), "max": z[2:].tolist(), "ground": g}
                   for z, g in zip(world.zones, world.zone_grounds)],

@@ -1,0 +1,70 @@
+"""``lamp bench paper --preset P --seeds 1,2,3 [--out DIR]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from ..errors import ConfigError
+
+
+def _seeds(s: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--seeds {s!r}: expected comma-separated integers such as 1,2,3", pointer="seeds") from None
+    if not seeds or any(x < 0 for x in seeds):
+        raise ConfigError(f"--seeds {s!r}: expected one or more integers >= 0", pointer="seeds")
+    return seeds
+
+
+def cmd_bench_paper(args) -> int:
+    from .config import BENCH_PRESETS, GROUPS
+    from .report import write_report
+    from .run import run_bench
+
+    preset = BENCH_PRESETS[args.preset]
+    if args.groups:
+        groups = tuple(g.strip() for g in args.groups.split(",") if g.strip())
+        bad = [g for g in groups if g not in GROUPS]
+        if bad:
+            raise ConfigError(f"--groups: unknown {bad}; choose from {', '.join(GROUPS)}", pointer="groups")
+        preset = replace(preset, groups=groups)
+    if args.starts is not None:
+        preset = replace(preset, starts=args.starts)
+    if args.queries_per_object is not None:
+        preset = replace(preset, queries_per_object=args.queries_per_object)
+    out = Path(args.out or f"bench-{args.preset}")
+    cache = Path(args.cache) if args.cache else out / "cache"
+    t = time.perf_counter()
+    doc = run_bench(preset, _seeds(args.seeds), cache=cache, progress=not args.quiet, threads=args.threads)
+    doc["preset"] = args.preset
+    written = write_report(doc, out, plots=not args.no_plots)
+    print(json.dumps({"report": str(written["report"]), "results": str(written["results"]),
+                      "plots": [str(p) for k, p in written.items() if k not in ("report", "results")],
+                      "wall_s": round(time.perf_counter() - t, 1)}))
+    return 0
+
+
+def add_bench_subparser(sub) -> None:
+    from .config import BENCH_PRESETS, GROUPS
+
+    b = sub.add_parser("bench", help="benchmarks (simulated sites)")
+    bs = b.add_subparsers(dest="bench_command", required=True)
+    p = bs.add_parser("paper", help="the paper's comparisons: grid/node baselines, node selection, ablations, seeds",
+                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--preset", default="tiny", choices=sorted(BENCH_PRESETS))
+    p.add_argument("--seeds", default="1,2,3", help="simulator seeds of the sites (seed 0 is for tuning)")
+    p.add_argument("--out", default=None, help="output directory (default: bench-<preset>)")
+    p.add_argument("--cache", default=None, help="cache of sites and builds (default: <out>/cache)")
+    p.add_argument("--groups", default=None, help=f"comma-separated subset of {','.join(GROUPS)}")
+    p.add_argument("--starts", type=int, default=None, help="starts per present query (default: the preset's)")
+    p.add_argument("--queries-per-object", type=int, default=None, help="phrasings per object (default: the preset's)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op threads (overrides LAMP_TORCH_THREADS; default: the cores available)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_bench_paper)

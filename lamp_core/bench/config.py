@@ -1,0 +1,153 @@
+"""What ``lamp bench paper`` runs: bench presets and the list of method / ablation variants.
+
+A :class:`Variant` is one row of a table: a method kind (``implicit``, ``node``, ``grid``)
+plus overrides. Adding a variant is one line in :func:`default_variants`:
+
+* ``planner``: :class:`lamp_core.planner.PlannerConfig` fields (implicit map, query time);
+* ``build``: :class:`lamp_core.build.BuildConfig` fields (e.g. ``field_preset``) or
+  :class:`lamp_core.train.TrainConfig` fields (e.g. ``prior_scaling``): the field is
+  retrained (and cached) for each distinct set;
+* ``sampling``: :class:`lamp_core.sampling.SamplingConfig` fields (``method``, ``weights``):
+  the graph is re-sampled from the same trained field;
+* ``baseline``: node maps ``{"nodes": "count" | "memory" | "dense", "select": <sampling
+  method>}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
+  :class:`lamp_core.baselines.GridConfig` field.
+
+Variants whose overrides come to the same configuration are evaluated once.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from ..config import require
+
+KINDS = ("implicit", "node", "grid")
+GROUPS = ("main", "sizes", "samplers", "coarse", "fine", "prior", "field")
+"""Tables of the report, in order."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    """Row label."""
+    group: str
+    """Table the row belongs to (one of :data:`GROUPS`)."""
+    kind: str
+    """``implicit``, ``node`` or ``grid``."""
+    planner: dict[str, Any] = field(default_factory=dict)
+    build: dict[str, Any] = field(default_factory=dict)
+    sampling: dict[str, Any] = field(default_factory=dict)
+    baseline: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        require(self.kind in KINDS, "Variant", "kind", self.kind, f"must be one of {KINDS}")
+        require(self.group in GROUPS, "Variant", "group", self.group, f"must be one of {GROUPS}")
+        require(self.kind == "implicit" or not self.planner, "Variant", "planner", self.planner,
+                "planner overrides apply to the implicit map only")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class BenchPreset:
+    """Sizes of one benchmark run (per seed)."""
+
+    sim_preset: str
+    """Simulator preset of the sites (one per seed)."""
+    build_preset: str
+    """Build preset of the implicit map (``lamp_core.build.BUILD_PRESETS``)."""
+    queries_per_object: int = 2
+    """Query phrasings asked per object."""
+    starts: int = 3
+    """Start poses each present-target query is asked from."""
+    absent_starts: int = 1
+    """Start poses each absent-target query is asked from."""
+    grid_dense_cell_m: float = 0.5
+    """Cell of the dense grid baseline (m)."""
+    grid_range_m: float = 20.0
+    """Splat range of the grid baselines (m)."""
+    grid_sizes_m: tuple[float, ...] = (1.0, 2.0, 4.0)
+    """Extra grid cell sizes for the success-against-memory plot (the ``sizes`` table)."""
+    figures: int = 3
+    """Top-down figures (queries of the first seed)."""
+    bootstrap: int = 2000
+    """Bootstrap resamples of the 95% intervals."""
+    groups: tuple[str, ...] = GROUPS
+    """Tables to run."""
+
+    def __post_init__(self) -> None:
+        for f in ("queries_per_object", "starts", "absent_starts", "bootstrap"):
+            v = getattr(self, f)
+            require(isinstance(v, int) and v >= 1, "BenchPreset", f, v, "must be an integer >= 1")
+        require(all(g in GROUPS for g in self.groups), "BenchPreset", "groups", self.groups,
+                f"must be a subset of {GROUPS}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+BENCH_PRESETS: dict[str, BenchPreset] = {
+    "tiny": BenchPreset(sim_preset="tiny", build_preset="tiny", starts=2, grid_sizes_m=(2.0,), figures=2,
+                        bootstrap=500),
+    "small": BenchPreset(sim_preset="small", build_preset="small", starts=3),
+    "campus": BenchPreset(sim_preset="campus", build_preset="campus", starts=3),
+}
+
+
+SAMPLERS: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("RN", {"method": "random_node"}),
+    ("RDN", {"method": "random_degree"}),
+    ("RW", {"method": "random_walk"}),
+    ("FF", {"method": "forest_fire"}),
+    ("S_vc only", {"method": "lamp", "weights": (1.0, 0.0, 0.0)}),
+    ("+ S_u", {"method": "lamp", "weights": (1.0, 1.0, 0.0)}),
+    ("+ S_ss", {"method": "lamp", "weights": (1.0, 0.0, 0.5)}),
+    ("all three", {"method": "lamp", "weights": (1.0, 1.0, 0.5)}),
+)
+"""The paper's node-selection study: four graph samplers and the LAMP score's ablations."""
+
+
+def default_variants(preset: BenchPreset) -> list[Variant]:
+    """Every row of the report (see the module docstring to add one)."""
+    from ..field import FIELD_PRESETS
+
+    V = Variant
+    dense = preset.grid_dense_cell_m
+    out = [
+        V("Grid sparse (memory-matched)", "main", "grid", baseline={"cell_m": "memory"}),
+        V("Node sparse (memory-matched, LAMP nodes)", "main", "node", baseline={"nodes": "memory", "select": "lamp"}),
+        V("Node sparse (memory-matched, random nodes)", "main", "node",
+          baseline={"nodes": "memory", "select": "random_node"}),
+        V("Node sparse (same nodes as implicit)", "main", "node", baseline={"nodes": "count"}),
+        V("Implicit (LAMP)", "main", "implicit"),
+        V(f"Grid dense ({dense:g} m)", "main", "grid", baseline={"cell_m": dense}),
+        V("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"}),
+    ]
+    out += [V(f"Grid ({c:g} m)", "sizes", "grid", baseline={"cell_m": float(c)}) for c in preset.grid_sizes_m]
+    for name, s in SAMPLERS:
+        out.append(V(name, "samplers", "implicit", sampling=dict(s)))
+        out.append(V(name, "samplers", "node", sampling=dict(s), baseline={"nodes": "count"}))
+    out += [
+        V("paper: nodes only", "coarse", "implicit", planner={"coarse_headings": 1, "edge_support_m": 0.0}),
+        V("+ rig headings", "coarse", "implicit", planner={"edge_support_m": 0.0}),
+        V("+ edge support points", "coarse", "implicit"),
+        V("fine off", "fine", "implicit", planner={"fine": False}),
+    ]
+    out += [V(f"fine on, λ = {lam:g} /m", "fine", "implicit", planner={"lambda_dist": float(lam)})
+            for lam in (0.0, 0.1, 0.5, 1.0, 5.0)]
+    out += [
+        V("prior on κ/d (default)", "prior", "implicit", build={"prior_scaling": "kappa_over_d"}),
+        V("prior on κ (paper)", "prior", "implicit", build={"prior_scaling": "kappa"}),
+        V("no prior", "prior", "implicit", build={"prior_scaling": "none"}),
+    ]
+    out += [V(f"field preset {p}", "field", "implicit", build={"field_preset": p}) for p in FIELD_PRESETS]
+    return [v for v in out if v.group in preset.groups]
+
+
+def canonical(d: dict[str, Any]) -> str:
+    """A stable string of an override dict (tuples and lists alike)."""
+    return json.dumps(d, sort_keys=True, default=list)

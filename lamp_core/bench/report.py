@@ -1,0 +1,399 @@
+"""The paper benchmark's report: tables in the paper's layout, a JSON of every number, plots.
+
+:func:`aggregate` turns the per-seed rows of :func:`lamp_core.bench.run.run_bench` into
+per-variant statistics (mean ± standard deviation over seeds, and a bootstrap 95% interval
+of the success rate over all asked queries, resampled within each seed);
+:func:`write_report` writes ``report.md``, ``results.json`` and the PNG plots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..evaluate import summarize
+from .config import GROUPS, SAMPLERS
+
+SUBSETS = ("all", "easy", "hard")
+METRICS = ("success_rate", "spl", "gdist_m")
+PAPER_MAIN = [
+    # The paper's Table (city 1.6 km x 1.8 km, success within 20 m): for reference only.
+    ("Grid sparse (12 m)", "0.055 GB", "0.0001", "0.08", "0.07", "15.50", "0.0", "0.0", "—"),
+    ("Node sparse (30k)", "0.057 GB", "0.0066", "0.41", "0.36", "12.69", "0.21", "0.17", "4.14"),
+    ("Implicit (LAMP)", "0.057 GB", "0.8041", "0.67", "0.62", "6.36", "0.42", "0.38", "1.74"),
+    ("Grid dense (0.4 m)", "56.34 GB", "0.1036", "0.83", "0.80", "2.44", "0.36", "0.33", "1.27"),
+    ("Node dense (2M)", "3.962 GB", "0.3395", "0.67", "0.61", "7.51", "0.47", "0.41", "2.38"),
+]
+PAPER_SAMPLERS = {"RN": (0.48, 0.44, 4.34), "RDN": (0.45, 0.40, 5.31), "RW": (0.48, 0.43, 4.13),
+                  "FF": (0.45, 0.41, 4.79), "S_vc only": (0.48, 0.43, 4.28), "+ S_u": (0.51, 0.47, 4.36),
+                  "+ S_ss": (0.48, 0.44, 4.66), "all three": (0.51, 0.47, 4.05)}
+
+
+# --------------------------------------------------------------------------- statistics
+def _ms(vals: list[float | None]) -> dict[str, Any]:
+    v = np.array([x for x in vals if x is not None and np.isfinite(x)], dtype=float)
+    if len(v) == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v))}
+
+
+def bootstrap_ci(groups: list[np.ndarray], n: int, seed: int = 0) -> tuple[float, float] | None:
+    """95% percentile interval of the pooled mean of ``groups`` (arrays of 0/1 or values),
+    resampling with replacement within each group."""
+    groups = [np.asarray(g, dtype=float) for g in groups if len(g)]
+    if not groups:
+        return None
+    rng = np.random.default_rng(seed)
+    total = sum(len(g) for g in groups)
+    stats = np.zeros(n)
+    for g in groups:
+        idx = rng.integers(0, len(g), size=(n, len(g)))
+        stats += g[idx].sum(1)
+    stats /= total
+    return float(np.quantile(stats, 0.025)), float(np.quantile(stats, 0.975))
+
+
+def auc(pos: np.ndarray, neg: np.ndarray) -> float | None:
+    """Area under the ROC curve of a score separating ``pos`` from ``neg`` (ties count ½)."""
+    from scipy.stats import rankdata
+
+    pos, neg = np.asarray(pos, float), np.asarray(neg, float)
+    if len(pos) == 0 or len(neg) == 0:
+        return None
+    r = rankdata(np.concatenate([pos, neg]))
+    return float((r[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def _absent_stats(rows: list[dict], absent: list[dict]) -> dict[str, Any]:
+    ps = np.array([r["score"] for r in rows], float)
+    ns = np.array([a["score"] for a in absent], float)
+    out = {"score_present": float(ps.mean()) if len(ps) else None,
+           "score_absent": float(ns.mean()) if len(ns) else None, "auc": auc(ps, ns),
+           "found_present": None, "rejected_absent": None, "auc_confidence": None}
+    if rows and all(r.get("found") is not None for r in rows) and absent and all(a.get("found") is not None for a in absent):
+        out["found_present"] = float(np.mean([r["found"] for r in rows]))
+        out["rejected_absent"] = float(np.mean([not a["found"] for a in absent]))
+    if rows and all(r.get("confidence") is not None for r in rows) and absent and \
+            all(a.get("confidence") is not None for a in absent):
+        out["auc_confidence"] = auc([r["confidence"] for r in rows], [a["confidence"] for a in absent])
+    return out
+
+
+def aggregate(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per variant key: ``{subset: {metric: {mean, std, n}}, sr_ci: {subset: [lo, hi]},
+    time_ms: {mean, p50, p95}, bytes_at_rest, resident_bytes, prepare_s: {mean, std},
+    absent: {stat: {mean, std}}, seeds}``."""
+    nboot = int(doc.get("bench_preset", {}).get("bootstrap", 1000))
+    out: dict[str, dict[str, Any]] = {}
+    for key, res in doc["results"].items():
+        per = res["per_seed"]
+        if not per:
+            continue
+        summ = {s: summarize(p["rows"]) for s, p in per.items()}
+        a: dict[str, Any] = {"seeds": sorted(per, key=int)}
+        for sub in SUBSETS:
+            a[sub] = {m: _ms([summ[s][sub][m] for s in per]) for m in METRICS}
+            a[sub]["n"] = int(sum(summ[s][sub]["n"] for s in per))
+        a["sr_ci"] = {}
+        for sub in SUBSETS:
+            keep = (lambda r: True) if sub == "all" else (lambda r, c={"easy": "large", "hard": "small"}[sub]:
+                                                          r["size_class"] == c)
+            ci = bootstrap_ci([np.array([r["success"] for r in p["rows"] if keep(r)], float) for p in per.values()],
+                              nboot)
+            a["sr_ci"][sub] = list(ci) if ci else None
+        ms = np.array([r["ms"] for p in per.values() for r in p["rows"]], float)
+        a["time_ms"] = {"mean": float(ms.mean()), "p50": float(np.percentile(ms, 50)),
+                        "p95": float(np.percentile(ms, 95))} if len(ms) else None
+        for f in ("bytes_at_rest", "resident_bytes", "prepare_s", "nodes", "cells", "cell_m"):
+            vals = [p.get(f) for p in per.values()]
+            if any(v is not None for v in vals):
+                a[f] = _ms(vals)
+        ab = {s: _absent_stats(p["rows"], p.get("absent", [])) for s, p in per.items()}
+        a["absent"] = {k: _ms([ab[s][k] for s in per]) for k in next(iter(ab.values()))}
+        out[key] = a
+    return out
+
+
+# --------------------------------------------------------------------------- formatting
+def _f(st: dict | None, digits: int = 2, scale: float = 1.0) -> str:
+    if not st or st.get("mean") is None:
+        return "—"
+    m = st["mean"] * scale
+    if st.get("n", 1) > 1:
+        return f"{m:.{digits}f} ± {st['std'] * scale:.{digits}f}"
+    return f"{m:.{digits}f}"
+
+
+def _mb(st: dict | None) -> str:
+    if not st or st.get("mean") is None:
+        return "—"
+    v = st["mean"] / 1e6
+    return f"{v:.3g}" if v < 100 else f"{v:.0f}"
+
+
+def _ci(a: dict, sub: str = "all") -> str:
+    ci = a.get("sr_ci", {}).get(sub)
+    return "—" if not ci else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
+
+
+def _time(a: dict) -> str:
+    t = a.get("time_ms")
+    return "—" if not t else f"{t['mean']:.2f}"
+
+
+def _size(v: dict, a: dict) -> str:
+    """Nodes, or cells and cell size, of a row (mean over seeds)."""
+    def m(f):
+        st = a.get(f)
+        return None if not st or st.get("mean") is None else st["mean"]
+
+    if v["kind"] == "grid" and m("cells") is not None:
+        return f"{m('cells'):.0f} cells of {m('cell_m'):.2f} m"
+    return "—" if m("nodes") is None else f"{m('nodes'):.0f} nodes"
+
+
+def _rows(doc: dict, group: str, kind: str | None = None) -> list[tuple[dict, str]]:
+    return [(v, v["key"]) for v in doc["variants"] if v["group"] == group and (kind is None or v["kind"] == kind)]
+
+
+def main_table(doc: dict, agg: dict) -> list[str]:
+    lines = ["| Method | Size | Memory (MB) | Caches (MB) | Time (ms) | SR easy | SPL easy | GDist easy (m) | "
+             "SR hard | SPL hard | GDist hard (m) | SR all (95% CI) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for v, k in _rows(doc, "main"):
+        a = agg.get(k)
+        if a is None:
+            continue
+        e, h = a["easy"], a["hard"]
+        lines.append(f"| {v['name']} | {_size(v, a)} | {_mb(a.get('bytes_at_rest'))} | {_mb(a.get('resident_bytes'))} | "
+                     f"{_time(a)} | {_f(e['success_rate'])} | "
+                     f"{_f(e['spl'])} | {_f(e['gdist_m'])} | {_f(h['success_rate'])} | {_f(h['spl'])} | "
+                     f"{_f(h['gdist_m'])} | {_f(a['all']['success_rate'])} {_ci(a)} |")
+    return lines
+
+
+def ablation_table(doc: dict, agg: dict, group: str) -> list[str]:
+    lines = ["| Variant | Memory (MB) | Time (ms) | SR all (95% CI) | SR easy | SR hard | SPL | GDist (m) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for v, k in _rows(doc, group):
+        a = agg.get(k)
+        if a is None:
+            continue
+        lines.append(f"| {v['name']} ({_size(v, a)}) | {_mb(a.get('bytes_at_rest'))} | {_time(a)} | "
+                     f"{_f(a['all']['success_rate'])} {_ci(a)} | {_f(a['easy']['success_rate'])} | "
+                     f"{_f(a['hard']['success_rate'])} | {_f(a['all']['spl'])} | {_f(a['all']['gdist_m'])} |")
+    return lines
+
+
+def selection_table(doc: dict, agg: dict) -> list[str]:
+    lines = ["| Sampler | Implicit SR | Implicit SPL | Implicit GDist (m) | Node SR | Node SPL | Node GDist (m) | "
+             "paper (implicit) SR / SPL / GDist |", "|---|---|---|---|---|---|---|---|"]
+    by = {(v["name"], v["kind"]): agg.get(k) for v, k in _rows(doc, "samplers")}
+    names = [n for n, _ in SAMPLERS] + sorted({n for n, _ in by} - {n for n, _ in SAMPLERS})
+    for n in names:
+        im, nd = by.get((n, "implicit")), by.get((n, "node"))
+        if im is None and nd is None:
+            continue
+        cells = []
+        for a in (im, nd):
+            cells += ["—"] * 3 if a is None else [_f(a["all"]["success_rate"]), _f(a["all"]["spl"]),
+                                                  _f(a["all"]["gdist_m"])]
+        p = PAPER_SAMPLERS.get(n)
+        cells.append(" / ".join(f"{x:.2f}" for x in p) if p else "—")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def absent_table(doc: dict, agg: dict) -> list[str]:
+    lines = ["| Method | mean best score, present | mean best score, absent | AUC (score) | AUC (confidence) | "
+             "found on present | rejected on absent |", "|---|---|---|---|---|---|---|"]
+    seen = set()
+    for v in doc["variants"]:
+        if v["group"] != "main" or v["key"] in seen or v["key"] not in agg:
+            continue
+        seen.add(v["key"])
+        ab = agg[v["key"]]["absent"]
+        lines.append(f"| {v['name']} | {_f(ab['score_present'], 3)} | {_f(ab['score_absent'], 3)} | {_f(ab['auc'])} | "
+                     f"{_f(ab['auc_confidence'])} | {_f(ab['found_present'])} | {_f(ab['rejected_absent'])} |")
+    return lines
+
+
+GROUP_TITLES = {
+    "sizes": "Success against memory (grid cell sizes beside the main rows)",
+    "coarse": "Ablation: coarse stage",
+    "fine": "Ablation: fine stage (λ per metre of offset)",
+    "prior": "Ablation: prior on the concentration (field retrained per row)",
+    "field": "Ablation: field size presets (field retrained per row)",
+}
+
+
+def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
+    mi = doc["machine"]
+    seeds = ", ".join(str(s) for s in doc["seeds"])
+    bp = doc["bench_preset"]
+    si = next(iter(doc["seed_info"].values()), {})
+    md = [f"# Paper benchmark — preset `{doc['preset']}`, seeds {seeds}", "",
+          f"Machine: {mi['cpu']}, {mi['cores']} core(s) available, torch {mi['torch']} with "
+          f"{mi['torch_threads']} thread(s), no GPU. Wall time {doc['wall_s'] / 60:.1f} min. {doc['created']}.", "",
+          "**Simulated sites**: the sensor is the simulated semantic camera (MiniLM text embeddings of what is "
+          "in view), not real images. Settings were tuned on seed 0; these seeds are held out.", "",
+          f"Per seed: {si.get('present_queries', '?')} present-target queries ({bp['queries_per_object']} phrasings "
+          f"per object x {bp['starts']} starts), {si.get('absent_queries', '?')} absent-target queries; "
+          f"{si.get('capture_poses', '?')} capture poses. Success within {doc['success_radius_m']:g} m "
+          "of the object's centre (floor plane); easy = large objects (≥ 1 m³), hard = small. Cells: mean ± "
+          "standard deviation over seeds; the 95% interval of SR is a bootstrap over all asked queries "
+          "(resampled within each seed). Memory: bytes at rest of what answers a query (implicit: field + "
+          "graph + traversal + bundle.json; node maps: vectors + poses + routing graph; grids: observed "
+          "cells + routing graph). Time: one query, goal embedding given (text embedding "
+          f"{si.get('timing', {}).get('text_embed_ms_per_query', float('nan')):.2f} ms a query, the same for "
+          "every method).", "",
+          "## Main comparison (the paper's table layout)", ""]
+    md += main_table(doc, agg)
+    md += ["", "The paper's figures (city 1.6 km × 1.8 km, success within 20 m), for reference:", "",
+           "| Method | Memory | Time (s) | SR easy | SPL easy | GDist easy | SR hard | SPL hard | GDist hard |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    md += ["| " + " | ".join(r) + " |" for r in PAPER_MAIN]
+    if any(v["group"] == "samplers" for v in doc["variants"]):
+        md += ["", "## Node selection (same trained field per seed; implicit map and the node baseline on the "
+               "same sampled nodes)", ""] + selection_table(doc, agg)
+    for g in GROUPS:
+        if g in ("main", "samplers") or not any(v["group"] == g for v in doc["variants"]):
+            continue
+        md += ["", f"## {GROUP_TITLES.get(g, g)}", ""] + ablation_table(doc, agg, g)
+    md += ["", "## Absent targets (queries for things that are not on the site)", "",
+           "AUC: the method's best score (or its confidence) as a detector of present against absent "
+           "targets (0.5 = no separation). `found` / `confidence` appear when the method's answer has them.", ""]
+    md += absent_table(doc, agg)
+    md += ["", "## Stages", "", "| seed | site (s) | builds | variants total (s) |", "|---|---|---|---|"]
+    for s, info in doc["seed_info"].items():
+        builds = "; ".join(f"{json.dumps(b['build']) if b['build'] else 'base'}: "
+                           + ("cached" if b["cached"] else f"{b['build_s']:.0f} s") for b in info["builds"])
+        md.append(f"| {s} | {info['timing']['site_s']:.1f} | {builds} | {info['timing']['total_s']:.0f} |")
+    if plots:
+        md += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
+    return "\n".join(md) + "\n"
+
+
+# --------------------------------------------------------------------------- plots
+KIND_COLOURS = {"implicit": "tab:red", "node": "tab:blue", "grid": "tab:green"}
+
+
+def plot_memory(doc: dict, agg: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    seen = set()
+    for v in doc["variants"]:
+        a = agg.get(v["key"])
+        if a is None or v["key"] in seen or v["group"] not in ("main", "sizes", "field"):
+            continue
+        seen.add(v["key"])
+        b, sr = a.get("bytes_at_rest", {}).get("mean"), a["all"]["success_rate"]
+        if b is None or sr["mean"] is None:
+            continue
+        ax.errorbar(b / 1e6, sr["mean"], yerr=sr["std"] or 0, fmt="o", color=KIND_COLOURS[v["kind"]], capsize=3)
+        ax.annotate(v["name"], (b / 1e6, sr["mean"]), fontsize=7, xytext=(4, 3), textcoords="offset points")
+    for k, c in KIND_COLOURS.items():
+        ax.plot([], [], "o", color=c, label=k)
+    ax.set_xscale("log")
+    ax.set_xlabel("memory at rest (MB, log scale)")
+    ax.set_ylabel("success rate (all queries)")
+    ax.set_ylim(0, 1)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="lower right")
+    ax.set_title(f"success against memory — {doc['preset']}, seeds {', '.join(map(str, doc['seeds']))} "
+                 "(simulated sensor)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_topdown(doc: dict, path_prefix: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    site = doc["figures"].get("_site")
+    if not site:
+        return []
+    R = doc["success_radius_m"]
+    methods = [(v["name"], doc["figures"][v["key"]]) for v in doc["variants"]
+               if v["group"] == "main" and v["key"] in doc["figures"]]
+    out = []
+    for qn, (obj, text) in enumerate(zip(site["objects"], site["texts"])):
+        n = len(methods)
+        cols = min(n, 4)
+        rows = math.ceil(n / cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
+        trav = np.asarray(site["traversal"])
+        for i, (name, fig_data) in enumerate(methods):
+            ax = axes[i // cols][i % cols]
+            for x0, y0, x1, y1 in site["obstacles"]:
+                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.8"))
+            if len(trav):
+                ax.plot(trav[:, 0], trav[:, 1], "-", color="0.6", lw=0.5)
+            p = next((d for d in fig_data["paths"] if d["text"] == text), None)
+            c = obj["center"]
+            ax.add_patch(Circle(c, R, fill=False, ls="--", color="tab:green"))
+            ax.plot(*c, "*", color="tab:green", ms=12, label="true object")
+            if p:
+                pts = np.asarray(p["path"])
+                ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:blue", lw=1.5, label="route")
+                ax.plot(*p["goal"], "X", color="tab:red" if not p["success"] else "tab:orange", ms=10, label="goal")
+            ax.plot(*site["start"], "o", color="k", ms=5, label="start")
+            ax.set_title(f"{name}\n{'success' if p and p['success'] else 'failure'}", fontsize=8)
+            ax.set_aspect("equal")
+            b = site["bounds"]
+            ax.set_xlim(b["min"][0], b["max"][0])
+            ax.set_ylim(b["min"][1], b["max"][1])
+            ax.tick_params(labelsize=6)
+        for j in range(n, rows * cols):
+            axes[j // cols][j % cols].axis("off")
+        axes[0][0].legend(fontsize=6, loc="upper right")
+        fig.suptitle(f"“{text}” — {obj['name']} (seed {site['seed']}, simulated sensor)", fontsize=10)
+        fig.tight_layout()
+        p_out = Path(f"{path_prefix}_{qn}.png")
+        fig.savefig(p_out, dpi=100)
+        plt.close(fig)
+        out.append(p_out)
+    return out
+
+
+# --------------------------------------------------------------------------- writer
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_report(doc: dict[str, Any], out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
+    """Write ``report.md``, ``results.json`` (every number, per-query rows included) and the
+    plots into ``out_dir``; returns the paths written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    agg = aggregate(doc)
+    doc = {**doc, "aggregate": agg}
+    written: dict[str, Path] = {}
+    names: list[str] = []
+    if plots:
+        pm = out / "success_vs_memory.png"
+        plot_memory(doc, agg, pm)
+        written["success_vs_memory"] = pm
+        names.append(pm.name)
+        for i, p in enumerate(plot_topdown(doc, out / "topdown")):
+            written[f"topdown_{i}"] = p
+            names.append(p.name)
+    _atomic_write(out / "results.json", json.dumps(doc, indent=1, default=lambda o: o.tolist()))
+    written["results"] = out / "results.json"
+    _atomic_write(out / "report.md", render_markdown(doc, agg, names))
+    written["report"] = out / "report.md"
+    return written

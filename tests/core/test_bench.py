@@ -1,0 +1,134 @@
+"""The paper benchmark (lamp_core.bench): variants, samplers, absent targets, the report writer."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from lamp_core.bench.config import BENCH_PRESETS, GROUPS, SAMPLERS, Variant, default_variants
+from lamp_core.bench.report import GROUP_TITLES, aggregate, auc, bootstrap_ci, write_report
+from lamp_core.bench.run import build_config, reweighted, variant_key
+from lamp_core.build import BuildConfig
+
+
+def test_absent_queries_are_for_things_not_on_the_site(tiny_site):
+    from lamp_core.sim import CATALOGUE
+
+    truth = tiny_site["truth"]
+    absent = truth["absent_queries"]
+    placed = {o["name"] for o in truth["objects"]}
+    cats = {c.name: c for c in CATALOGUE}
+    assert 10 <= sum(len(a["queries"]) for a in absent) <= 60
+    for a in absent:
+        assert a["name"] not in placed
+        assert a["queries"] == list(cats[a["name"]].queries)  # phrased as the catalogue's real queries
+    assert len({a["id"] for a in absent}) == len(absent)
+
+
+def test_equal_configurations_are_one_variant():
+    base = BuildConfig.preset("tiny")
+    same = [Variant("a", "main", "implicit"), Variant("b", "fine", "implicit", planner={"lambda_dist": 5.0}),
+            Variant("c", "prior", "implicit", build={"prior_scaling": "kappa_over_d"}),
+            Variant("d", "samplers", "implicit", sampling={"method": "lamp", "weights": (1.0, 1.0, 0.5)})]
+    assert len({variant_key(v, base) for v in same}) == 1
+    other = Variant("e", "fine", "implicit", planner={"lambda_dist": 1.0})
+    assert variant_key(other, base) != variant_key(same[0], base)
+    vs = default_variants(BENCH_PRESETS["tiny"])
+    assert {v.group for v in vs} == set(GROUPS)
+    cfg = build_config(base, {"prior_scaling": "none", "field_preset": "tiny"})
+    assert cfg.train.prior_scaling == "none" and cfg.field_preset == "tiny"
+    with pytest.raises(Exception, match="unknown build override"):
+        build_config(base, {"nope": 1})
+
+
+def test_samplers_return_the_requested_count_and_a_connected_graph(tiny_site):
+    from lamp_core.bundle import load_bundle
+    from lamp_core.capture import read_capture
+    from lamp_core.graph import build_graph
+    from lamp_core.sampling import SamplingConfig, compute_scores, sample_graph
+
+    cap = read_capture(tiny_site["capture"])
+    m = load_bundle(tiny_site["bundle"])
+    full = build_graph(cap.poses, cap.steps).largest_component()
+    scores = compute_scores(full, m.field, SamplingConfig())
+    for name, over in SAMPLERS:
+        cfg = SamplingConfig(**{**over, "n_nodes": 90})
+        g = sample_graph(full, None, cfg, scores=reweighted(scores, cfg.weights))
+        assert g.num_nodes == 90, name
+        assert g.is_connected(), name
+    w = (1.0, 0.0, 0.5)
+    np.testing.assert_allclose(reweighted(scores, w)["total"],
+                               compute_scores(full, m.field, SamplingConfig(weights=w))["total"], atol=1e-9)
+
+
+def _fixture_doc() -> dict:
+    """A results document as run_bench writes it: every default variant, two seeds, made-up rows."""
+    preset = BENCH_PRESETS["tiny"]
+    base = BuildConfig.preset(preset.build_preset)
+    variants = default_variants(preset)
+    keys = [variant_key(v, base) for v in variants]
+    rng = np.random.default_rng(0)
+    results = {}
+    for i, k in enumerate(dict.fromkeys(keys)):
+        per = {}
+        for seed in ("1", "2"):
+            rows = [{"object": f"obj-{j}", "size_class": "large" if j % 2 else "small", "start": 0, "query": j,
+                     "text": f"q{j}", "success": bool((j + i + int(seed)) % 3), "spl": 0.5, "dist": 3.0 + j % 4,
+                     "length": 20.0, "score": 0.5 + 0.01 * j, "found": True, "confidence": 0.8, "ms": 1.0 + i}
+                    for j in range(8)]
+            absent = [{"absent": j, "name": "x", "text": "t", "start": 0, "score": 0.4 + 0.01 * j, "found": j % 2 == 0,
+                       "confidence": 0.3, "ms": 1.0} for j in range(5)]
+            per[seed] = {"rows": rows, "absent": absent, "bytes_at_rest": int(1e6 * (i + 1)), "resident_bytes": 1000,
+                         "prepare_s": 0.1, "nodes": 100, "queries_s": 0.1,
+                         **({"cells": 500, "cell_m": 2.0} if '"grid"' in k else {})}
+        results[k] = {"per_seed": per}
+    main = [k for v, k in zip(variants, keys) if v.group == "main"]
+    paths = [{"query": 0, "text": "q0", "object": "obj-0", "goal": [10.0, 10.0], "path": [[0, 0], [10, 10]],
+              "success": True}]
+    figures = {k: {"seed": 1, "paths": paths} for k in main}
+    figures["_site"] = {"seed": 1, "obstacles": [[20, 20, 30, 30]], "traversal": [[0, 0], [50, 50]],
+                        "nodes": [[0, 0]], "objects": [{"id": "obj-0", "name": "bench", "center": [12.0, 9.0]}],
+                        "texts": ["q0"], "start": [0.0, 0.0], "bounds": {"min": [0, 0], "max": [60, 60]}}
+    info = {"timing": {"site_s": 1.0, "text_embed_ms_per_query": 2.0, "total_s": 10.0},
+            "builds": [{"build": {}, "bundle": "b", "build_s": None, "cached": True},
+                       {"build": {"prior_scaling": "none"}, "bundle": "c", "build_s": 5.0, "cached": False}],
+            "capture_poses": 100, "full_graph_nodes": 50, "present_queries": 8, "absent_queries": 5}
+    return {"format": "lamp-bench-paper/1", "preset": "tiny", "bench_preset": preset.to_dict(), "seeds": [1, 2],
+            "machine": {"cpu": "test cpu", "cores": 2, "torch": "x", "torch_threads": 1},
+            "variants": [{**v.to_dict(), "key": k} for v, k in zip(variants, keys)], "results": results,
+            "seed_info": {"1": info, "2": info}, "figures": figures, "success_radius_m": 8.0, "wall_s": 60.0,
+            "created": "2026-01-01T00:00:00Z"}
+
+
+def test_report_writer_produces_every_table(tmp_path):
+    doc = _fixture_doc()
+    written = write_report(doc, tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    for title in ["## Main comparison", "## Node selection", "## Absent targets", "## Stages",
+                  *(f"## {GROUP_TITLES[g]}" for g in GROUPS if g not in ("main", "samplers"))]:
+        assert title in md, title
+    for v in doc["variants"]:
+        assert v["name"] in md, v["name"]
+    for name, _ in SAMPLERS:
+        assert f"| {name} |" in md
+    assert (tmp_path / "success_vs_memory.png").stat().st_size > 1000
+    assert (tmp_path / "topdown_0.png").stat().st_size > 1000
+    out = json.loads(written["results"].read_text())
+    agg = out["aggregate"]
+    k = doc["variants"][0]["key"]
+    per = doc["results"][k]["per_seed"]
+    want = np.mean([np.mean([r["success"] for r in p["rows"]]) for p in per.values()])
+    assert agg[k]["all"]["success_rate"]["mean"] == pytest.approx(want)
+    assert agg[k]["all"]["success_rate"]["n"] == 2
+    assert agg[k]["absent"]["auc"]["mean"] is not None
+    assert agg[k]["absent"]["rejected_absent"]["mean"] == pytest.approx(0.4)
+    assert f"{agg[k]['all']['success_rate']['mean']:.2f} ± " in md
+    assert aggregate(doc).keys() == agg.keys()
+
+
+def test_auc_and_bootstrap():
+    assert auc([2, 3], [0, 1]) == 1.0 and auc([0, 1], [2, 3]) == 0.0 and auc([1], [1]) == 0.5
+    lo, hi = bootstrap_ci([np.array([1, 0] * 50), np.array([1] * 100)], 500)
+    assert lo < 0.75 < hi and hi - lo < 0.2
