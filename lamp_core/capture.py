@@ -20,7 +20,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from .errors import CaptureError
+from .fsio import replace_dir, staging_dir
 from .geometry import canonicalize_quat
 
 FORMAT = "lamp-capture/1"
@@ -235,9 +235,7 @@ def write_capture(cap: Capture, path: str | os.PathLike, *, copy_images_from: Pa
     capture is being written in place.
     """
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with staging_dir(out) as tmp:
         meta = {"format": FORMAT, "site": cap.site, "level": cap.level, "frame_id": cap.frame_id,
                 "encoder": cap.encoder,
                 "embedding_dim": int(cap.embedding_dim) if cap.embedding_dim else
@@ -275,22 +273,6 @@ def write_capture(cap: Capture, path: str | os.PathLike, *, copy_images_from: Pa
                 if src.is_file():
                     shutil.copy2(src, dst)
         replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
-def replace_dir(tmp: Path, out: Path) -> None:
-    """Move directory ``tmp`` to ``out`` atomically, replacing an existing ``out``.
-
-    The old directory is renamed aside first, so a reader sees either the old or the new
-    directory, never a half-written one.
-    """
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}-{np.random.randint(1 << 30)}")
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)

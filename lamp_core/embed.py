@@ -28,7 +28,6 @@ import logging
 import io
 import os
 import re
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -38,6 +37,7 @@ import numpy as np
 from .capture import Capture
 from .encoders import get_encoder
 from .errors import CaptureError, EncoderError
+from .fsio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -58,26 +58,10 @@ def default_cache_dir(capture: Capture, encoder_id: str) -> Path:
     return Path(capture.root) / CACHE_DIRNAME / sanitize_encoder_id(encoder_id)
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def _atomic_save_npy(path: Path, arr: np.ndarray) -> None:
     buf = io.BytesIO()
     np.save(buf, arr, allow_pickle=False)
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _chunk_fingerprint(capture: Capture, start: int, stop: int) -> str:
@@ -211,7 +195,7 @@ def ensure_embeddings(capture: Capture, encoder=None, *, device: str = "cpu", ba
     def write_manifest(done: int) -> None:
         man = {"format": CACHE_FORMAT, "encoder": enc_id, "dim": dim, "n_rows": n,
                "chunk_rows": chunk_rows, "done_chunks": done, "total_chunks": len(bounds)}
-        _atomic_write_bytes(manifest_path, json.dumps(man, indent=2).encode())
+        atomic_write_bytes(manifest_path, json.dumps(man, indent=2).encode())
 
     done = len(bounds) - len(todo)
     write_manifest(done)
@@ -259,5 +243,5 @@ def write_capture_embeddings(capture: Capture, embeddings: np.ndarray, encoder_i
     meta["encoder"] = encoder_id
     meta["embedding_dim"] = int(emb.shape[1])
     _atomic_save_npy(root / "embeddings.npy", emb)
-    _atomic_write_bytes(meta_path, json.dumps(meta, indent=2).encode())
+    atomic_write_bytes(meta_path, json.dumps(meta, indent=2).encode())
     return root / "embeddings.npy"

@@ -41,9 +41,9 @@ Design of :func:`build_graph`
 
 from __future__ import annotations
 
+import io
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +56,7 @@ from scipy.spatial import cKDTree
 
 from .config import require
 from .errors import BundleError, LampError
+from .fsio import atomic_write_bytes
 from .geometry import canonicalize_quat, wrap_angle, yaw_from_camera_quat
 
 GRAPH_FORMAT = "lamp-graph/1"
@@ -352,17 +353,9 @@ class TopoGraph:
             arrays[f"score__{k}"] = self.scores[k]
         if self.step is not None:
             arrays["step"] = self.step
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".graph-", suffix=".npz", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return path
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        return atomic_write_bytes(path, buf.getvalue(), fsync=False)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TopoGraph":

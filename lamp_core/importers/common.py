@@ -7,7 +7,6 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -17,6 +16,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from ..capture import Capture, read_capture, write_capture
 from ..errors import CaptureError
+from ..fsio import staging_dir
 from ..geometry import canonicalize_poses, canonicalize_quat
 
 log = logging.getLogger(__name__)
@@ -114,13 +114,14 @@ class CaptureBuilder:
                 raise CaptureError(f"output {self.out} already exists; pass --overwrite to replace it",
                                    file=str(self.out))
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.import-", dir=self.out.parent))
+        self._stage = staging_dir(self.out)  # locked while in use; removed on exit
+        self.staging = self._stage.__enter__()
 
     def __enter__(self) -> "CaptureBuilder":
         return self
 
     def __exit__(self, *exc) -> None:
-        shutil.rmtree(self.staging, ignore_errors=True)
+        self._stage.__exit__(*exc)
 
     def _unique(self, hint: str, key: Any) -> tuple[str, bool]:
         rel = PurePosixPath("images") / safe_rel(hint)
