@@ -15,6 +15,7 @@ import io
 import logging
 import math
 import queue
+import contextlib
 import threading
 import time
 import uuid
@@ -199,6 +200,8 @@ class QueryEngine:
         self._heatmap_cache: OrderedDict[tuple, Any] = OrderedDict()
         """Recent heatmaps (keyed by map version, so a replaced map is never served stale)."""
         self._cache_lock = threading.Lock()
+        self._heatmap_slots = threading.BoundedSemaphore(settings.heatmap_concurrency)
+        """At most ``LAMP_HEATMAP_CONCURRENCY`` heatmaps are computed at once; more get 503."""
 
     # ------------------------------------------------------------------ lookup
     def resolve(self, site_id: str, level_name: str | None) -> LoadedMap:
@@ -286,6 +289,27 @@ class QueryEngine:
                            errors=[{"pointer": "/goal/image", "detail": "unreadable image"}]) from None
         z = np.asarray(enc.embed_images([img]), dtype=np.float32)[0]
         return z / max(float(np.linalg.norm(z)), 1e-12)
+
+    # ------------------------------------------------------------------ heatmap limits
+    @contextlib.contextmanager
+    def heatmap_slot(self, lamp_map):
+        """Hold one of the ``LAMP_HEATMAP_CONCURRENCY`` heatmap slots (503 ``HEATMAP_BUSY`` with
+        ``Retry-After`` when none is free: a burst of heatmaps must not starve queries), with
+        the map's grid cache sized by ``LAMP_HEATMAP_CACHE_BYTES``."""
+        from lamp_core.grid import GridConfig
+
+        if not self._heatmap_slots.acquire(blocking=False):
+            if self.metrics is not None:
+                self.metrics.outcome("HEATMAP_BUSY")
+            raise ApiError("HEATMAP_BUSY", f"{self.settings.heatmap_concurrency} heatmap(s) are being computed; "
+                                           f"retry shortly (LAMP_HEATMAP_CONCURRENCY)", headers={"Retry-After": "1"})
+        try:
+            want = GridConfig(max_bytes=self.settings.heatmap_max_bytes, cache_bytes=self.settings.heatmap_cache_bytes)
+            if lamp_map.grid_config != want:
+                lamp_map.configure_grids(want)
+            yield
+        finally:
+            self._heatmap_slots.release()
 
     # ------------------------------------------------------------------ query
     def _thread_setup(self) -> None:
@@ -415,7 +439,9 @@ class QueryEngine:
                 self._heatmap_cache.move_to_end(key)
                 return entry, hit
         z = self.embed_text(entry.map.encoder_id, text)
-        hm = entry.map.similarity_grid(z, height=height, resolution=resolution, max_cells=cells)
+        with self.heatmap_slot(entry.map):
+            hm = entry.map.similarity_grid(z, height=height, resolution=resolution, max_cells=cells,
+                                           max_bytes=self.settings.heatmap_max_bytes)
         if self.metrics is not None:
             self.metrics.heatmaps_total.inc()
         with self._cache_lock:

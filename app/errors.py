@@ -94,6 +94,9 @@ _TYPES = [
     ProblemType("MAP_UNAVAILABLE", 503, "Map unavailable",
                 "The level is imported but its bundle failed to load; an admin must re-import it."),
     ProblemType("NOT_READY", 503, "Not ready", "Maps are still loading; retry after `Retry-After` seconds."),
+    ProblemType("HEATMAP_BUSY", 503, "Heatmaps busy",
+                "As many heatmaps as `LAMP_HEATMAP_CONCURRENCY` allows are being computed; retry after "
+                "`Retry-After` seconds."),
     ProblemType("INTERNAL", 500, "Internal error",
                 "An unexpected error; the response carries the request id to find it in the logs."),
 ]

@@ -54,6 +54,7 @@ def load_map(path: Path, device: str = "cpu"):
 
     lamp_map = load_bundle(path, device=device, evaluation=False)  # the explicit baseline is never served
     lamp_map.node_embeddings()
+    lamp_map.field_grid(lamp_map.grid_spec())  # the default heatmap's grid, so it answers in milliseconds
     return lamp_map
 
 

@@ -69,8 +69,14 @@ class Settings(BaseSettings):
     max_top_k: int = Field(50, ge=1, le=10_000)
     """Largest ``options.top_k`` a query may ask for."""
     max_heatmap_cells: int = Field(40_000, ge=16, le=4_000_000)
-    """Most cells a heatmap may have (the grid is coarsened to fit; each cell costs 8 field
-    evaluations)."""
+    """Most cells a heatmap may have (the grid is coarsened to fit)."""
+    heatmap_max_bytes: int = Field(64 << 20, ge=1 << 16, le=1 << 34)
+    """Memory cap of one heatmap request: the field values cached for its grid (cells × 4
+    headings × dim × 4 bytes); the grid is coarsened until they fit."""
+    heatmap_cache_bytes: int = Field(160 << 20, ge=1 << 16, le=1 << 36)
+    """Heatmap grids kept per map (bytes; least recently used evicted). Must be >= LAMP_HEATMAP_MAX_BYTES."""
+    heatmap_concurrency: int = Field(2, ge=1, le=64)
+    """Heatmaps computed at once; more concurrent requests get 503 HEATMAP_BUSY with Retry-After."""
     allow_random_weights: bool = False
     """Accept bundles marked ``random_weights`` (test-only open_clip weights). Never in production."""
     log_level: str = "info"
@@ -130,6 +136,9 @@ class Settings(BaseSettings):
     def _ports_differ(self) -> "Settings":
         if self.viewer and self.viewer_port and self.viewer_port == self.port:
             raise ValueError(f"LAMP_VIEWER_PORT ({self.viewer_port}) must differ from LAMP_PORT ({self.port})")
+        if self.heatmap_cache_bytes < self.heatmap_max_bytes:
+            raise ValueError(f"LAMP_HEATMAP_CACHE_BYTES ({self.heatmap_cache_bytes}) must be >= "
+                             f"LAMP_HEATMAP_MAX_BYTES ({self.heatmap_max_bytes}): one grid must fit")
         return self
 
     # ------------------------------------------------------------------ derived

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .geometry import canonicalize_quat, camera_quat_from_yaw
+from .grid import FieldGrid, GridCache, GridConfig, GridSpec, grid_spec
 from .planner import Planner, PlannerConfig, QueryResult, camera_pitch
 
 
@@ -52,6 +52,10 @@ class LampMap:
         """Heading offsets between the cameras of one robot pose in the capture (rad)."""
         # Query settings are the code's (or the caller's), not the bundle's: a bundle holds data only.
         self._planner_config = planner_config or PlannerConfig()
+        self.grid_config = GridConfig()
+        """Limits of heatmap grids (:meth:`configure_grids` changes them)."""
+        self._grids = GridCache(self.grid_config.cache_bytes)
+        self._pitch: float | None = None
         self._lock = threading.Lock()
         self._planner: Planner | None = None
 
@@ -91,35 +95,46 @@ class LampMap:
     def node_similarities(self, goal: np.ndarray) -> np.ndarray:
         return self.planner.node_similarities(goal)
 
+    def configure_grids(self, cfg: GridConfig) -> None:
+        """Set the heatmap grid limits (empties the grid cache)."""
+        self.grid_config = cfg
+        self._grids = GridCache(cfg.cache_bytes)
+
+    def grid_stats(self) -> dict[str, Any]:
+        """Grids cached for heatmaps: count, bytes, budget, hits and misses."""
+        return self._grids.stats()
+
+    def grid_spec(self, height: float | None = None, resolution: float = 1.0, max_cells: int = 40000,
+                  headings: int | None = None, max_bytes: int | None = None) -> GridSpec:
+        """The heatmap grid a request gets: coarsened until it has at most ``max_cells`` cells
+        and its cached field values fit ``max_bytes`` (default ``grid_config.max_bytes``)."""
+        lo, hi = self.bounds()
+        if self._pitch is None:
+            self._pitch = float(np.median(camera_pitch(self.graph.poses[:, 3:])))
+        h = float(np.median(self.graph.poses[:, 2])) if height is None else float(height)
+        cfg = self.grid_config
+        return grid_spec(lo, hi, resolution=resolution, max_cells=max_cells, dim=self.dim, height=h,
+                         pitch=self._pitch, headings=headings or cfg.headings,
+                         max_bytes=max_bytes or cfg.max_bytes)
+
+    def field_grid(self, spec: GridSpec) -> FieldGrid:
+        """The field's means on ``spec``'s grid, from the cache (evaluated on a miss)."""
+        return self._grids.get(spec, lambda s: FieldGrid.evaluate(self.field, s))
+
     def similarity_grid(self, goal: np.ndarray, height: float | None = None, resolution: float = 1.0,
-                        max_cells: int = 40000, headings: int = 8) -> Heatmap:
+                        max_cells: int = 40000, headings: int | None = None,
+                        max_bytes: int | None = None) -> Heatmap:
         """Best cosine over ``headings`` camera headings at each cell of a grid over the level.
 
-        The grid is coarsened (resolution raised) until it has at most ``max_cells`` cells.
-        Cameras are at ``height`` (default: the median node height) with the median node pitch.
+        Cameras are at ``height`` (default: the median node height) with the median node
+        pitch, turned to ``headings`` yaws (default ``grid_config.headings``). The grid is
+        coarsened (see :meth:`grid_spec`); its field values are cached (:mod:`lamp_core.grid`),
+        so only the first heatmap of a grid evaluates the field.
         """
         z = self.planner.check_goal(goal)
-        lo, hi = self.bounds()
-        res = float(resolution)
-        if not np.isfinite(res) or res <= 0:
-            raise ValueError(f"resolution must be > 0, got {resolution}")
-        span = np.maximum(hi[:2] - lo[:2], res)
-        while np.prod(np.ceil(span / res)) > max_cells:
-            res *= 1.25
-        nx_, ny_ = (np.ceil(span / res).astype(int))
-        xs = lo[0] + (np.arange(nx_) + 0.5) * res
-        ys = lo[1] + (np.arange(ny_) + 0.5) * res
-        h = float(np.median(self.graph.poses[:, 2])) if height is None else float(height)
-        pitch = float(np.median(camera_pitch(self.graph.poses[:, 3:])))
-        yaws = np.arange(headings) * 2 * np.pi / headings
-        quats = camera_quat_from_yaw(yaws, np.full(headings, pitch))  # [Y, 4]
-        X, Y = np.meshgrid(xs, ys)  # [H, W]
-        pos = np.stack([X.ravel(), Y.ravel(), np.full(X.size, h)], 1)
-        P = np.concatenate([np.repeat(pos, headings, 0), np.tile(quats, (len(pos), 1))], 1)
-        P[:, 3:] = canonicalize_quat(P[:, 3:])
-        mu, _ = self.field.predict(P)
-        sims = (mu @ z).reshape(len(pos), headings).max(1).reshape(ny_, nx_)
-        return Heatmap(xs=xs, ys=ys, sims=sims.astype(np.float32), height=h, resolution=res)
+        spec = self.grid_spec(height, resolution, max_cells, headings, max_bytes)
+        sims = self.field_grid(spec).similarity(z)
+        return Heatmap(xs=spec.xs, ys=spec.ys, sims=sims, height=spec.height, resolution=spec.resolution)
 
     def summary(self) -> dict[str, Any]:
         lo, hi = self.bounds()
