@@ -85,8 +85,19 @@ class SiteError(LampError, ValueError):
                  field: str | None = None, code: str | None = None):
         where = [w for w in (file, entry, f"field '{field}'" if field else None) if w]
         super().__init__(f"{': '.join(where)}: {message}" if where else message, code=code,
-                         pointer=field)
+                         pointer=_json_pointer(entry, field))
         self.file, self.entry, self.field = file, entry, field
+
+
+def _json_pointer(entry: str | None, field: str | None) -> str | None:
+    """``lifts[0] 'LIFT-1'`` + ``doors.L2.x`` -> ``/lifts/0/doors/L2/x`` (RFC 6901, in the site document)."""
+    import re
+
+    parts = []
+    for piece in (entry.split(" ")[0] if entry else None, field):
+        if piece:
+            parts += [p for p in re.split(r"[.\[\]]", piece) if p]
+    return "/" + "/".join(p.replace("~", "~0").replace("/", "~1") for p in parts) if parts else None
 
 
 # ------------------------------------------------------------------------------ config
@@ -872,7 +883,7 @@ def site_answer(site: Site, sres: SiteQueryResult, start, *, goal_start=None, si
                         "node_id": int(s0), "distance_to_graph_m": start_distance_m}
         out["scores"]["start_node_distance_m"] = float(np.linalg.norm(
             site.maps[lv0].graph.poses[s0, :3] - start.pose[:3]))
-    out["scores"]["level_scores"] = {k: float(v) for k, v in sres.level_scores.items()}
+    out["level_scores"] = {k: float(v) for k, v in sres.level_scores.items()}
     out["scores"]["route_cost_m"] = float(sres.route_cost_m)
     out["scores"]["path_length_m"] = float(sum(lg["length_m"] for lg in out["legs"]))
     out["site_version"] = site_version
@@ -916,9 +927,10 @@ def run_site_query(site: Site, request, *, site_version: int | None = None,
     except ConfigError as e:
         field_ = getattr(e, "pointer", None)
         raise QueryError(str(e), code="BAD_OPTIONS", pointer=f"/options/{field_}" if field_ else "/options") from None
+    # "coarse" includes scoring the goal on every level and the joined-graph route.
     timing = {"text_embed": goal.embed_ms if goal.kind == "text" else 0.0,
-              "levels": float(sres.timing_ms.get("levels", 0.0)),
-              "coarse": float(sres.timing_ms.get("coarse", 0.0)), "fine": float(sres.timing_ms.get("fine", 0.0)),
+              "coarse": float(sres.timing_ms.get("levels", 0.0) + sres.timing_ms.get("coarse", 0.0)),
+              "fine": float(sres.timing_ms.get("fine", 0.0)),
               "total": (time.perf_counter() - t0) * 1e3}
     goal_start = None
     if len(sres.legs) > 1:

@@ -178,7 +178,7 @@ def test_run_site_query_answer():
     assert a["legs"][0]["nav_path"]["poses"][-1]["pose"]["position"]["z"] == 0.0  # base_link at the floor
     assert a["transitions"] == [{**a["transitions"][0], "type": "lift", "id": "LIFT-A", "from_level": "L1",
                                  "to_level": "L3"}]
-    assert a["start"]["level_name"] == "L1" and set(a["scores"]["level_scores"]) == {"L1", "L2", "L3"}
+    assert a["start"]["level_name"] == "L1" and set(a["level_scores"]) == {"L1", "L2", "L3"}
     json.dumps(a)  # plain JSON
     with pytest.raises(QueryError) as e:
         run_site_query(site, {**req, "options": {"allow_stairs": "yes"}})
