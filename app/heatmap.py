@@ -1,4 +1,4 @@
-"""Heatmap rendering: cosine grids to viridis PNG (Pillow; the viewer's viridis table)."""
+"""Heatmap rendering: cosine grids to viridis PNG (Pillow; ``lamp_core.colormap``, the viewer's table)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import io
 
 import numpy as np
 
-from web.colors import VIRIDIS_LUT, viridis
+from lamp_core.colormap import VIRIDIS_LUT, viridis
 
 
 def viridis_lut() -> np.ndarray:

@@ -13,7 +13,8 @@ from typing import Any
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from .engine import LiveFeed, QueryEngine
+from .engine import QueryEngine
+from .live import LiveFeed
 from .metrics import Metrics
 from .registry import MapRegistry
 from .settings import Settings

@@ -14,6 +14,7 @@ from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from lamp_core.errors import ConfigError
+from lamp_core.query import DEFAULT_MAX_START_DISTANCE_M, DEFAULT_MAX_TEXT_LENGTH
 
 ENV_PREFIX = "LAMP_"
 DEMO_PRESETS = ("tiny", "small", "campus")
@@ -60,7 +61,7 @@ class Settings(BaseSettings):
     ``campus`` or ``none``. The demo's sensor is simulated (see docs/api.md)."""
     demo_seed: int = Field(0, ge=0)
     """Seed of the simulated demo site."""
-    max_text_length: int = Field(1000, ge=1, le=100_000)
+    max_text_length: int = Field(DEFAULT_MAX_TEXT_LENGTH, ge=1, le=100_000)
     """Longest accepted goal text (characters)."""
     max_body_bytes: int = Field(1 << 20, ge=1024)
     """Largest accepted request body outside admin uploads (bytes)."""
@@ -68,6 +69,9 @@ class Settings(BaseSettings):
     """Largest accepted admin upload (bundle archive, bytes); also caps the extracted size."""
     max_top_k: int = Field(50, ge=1, le=10_000)
     """Largest ``options.top_k`` a query may ask for."""
+    max_start_distance_m: float = Field(DEFAULT_MAX_START_DISTANCE_M, gt=0, le=100_000)
+    """Default of ``options.max_start_distance_m``: a start farther (m, in the floor plane) from
+    every graph node of its level is refused with ``START_OFF_MAP``."""
     max_heatmap_cells: int = Field(40_000, ge=16, le=4_000_000)
     """Most cells a heatmap may have (the grid is coarsened to fit)."""
     heatmap_max_bytes: int = Field(64 << 20, ge=1 << 16, le=1 << 34)

@@ -15,32 +15,27 @@ import sys
 from importlib.metadata import entry_points
 from pathlib import Path
 
-import numpy as np
-
 from .errors import LampError
 
 
-def _parse_start(s: str | None, lamp_map) -> np.ndarray:
-    from .geometry import camera_quat_from_yaw
-
-    if s is None:
-        return lamp_map.graph.poses[0].copy()
+def _start_arg(v, where: str = "--start") -> dict | None:
+    """A start as ``lamp_core.query.parse_start`` takes it, from ``x,y,z[,yaw]`` text, a
+    ``[x, y, z, yaw]`` list, or a JSON object (any start form, e.g. a PoseStamped)."""
+    if v is None or isinstance(v, dict):
+        return v
+    if isinstance(v, str) and v.lstrip().startswith("{"):
+        try:
+            return json.loads(v)
+        except json.JSONDecodeError as e:
+            raise LampError(f"{where}: not valid JSON ({e})", code="BAD_POSE") from None
+    vals = v.split(",") if isinstance(v, str) else v
+    if not isinstance(vals, list) or len(vals) not in (3, 4):
+        raise LampError(f"{where} {v!r}: expected x,y,z[,yaw] numbers or a JSON start object", code="BAD_POSE")
     try:
-        vals = [float(v) for v in s.split(",")]
-    except ValueError:
-        raise LampError(f"--start {s!r}: expected x,y,z[,yaw] numbers", code="BAD_POSE") from None
-    if len(vals) not in (3, 4) or not all(np.isfinite(vals)):
-        raise LampError(f"--start {s!r}: expected 3 or 4 finite numbers x,y,z[,yaw]", code="BAD_POSE")
-    yaw = vals[3] if len(vals) == 4 else 0.0
-    return np.concatenate([vals[:3], camera_quat_from_yaw(yaw)])
-
-
-def _start_from_list(v, lamp_map) -> np.ndarray:
-    if v is None:
-        return _parse_start(None, lamp_map)
-    if not isinstance(v, list):
-        raise LampError(f"start must be [x, y, z, yaw], got {v!r}", code="BAD_POSE")
-    return _parse_start(",".join(str(x) for x in v), lamp_map)
+        nums = [float(x) for x in vals]
+    except (TypeError, ValueError):
+        raise LampError(f"{where} {v!r}: expected x,y,z[,yaw] numbers", code="BAD_POSE") from None
+    return {"position": dict(zip("xyz", nums[:3])), "yaw": nums[3] if len(nums) == 4 else 0.0}
 
 
 def cmd_sim(args) -> int:
@@ -75,41 +70,24 @@ def cmd_build(args) -> int:
     return 0
 
 
-def _goal_embedding(lamp_map, text: str | None, image: str | None, device: str) -> tuple[np.ndarray, dict]:
-    import time
-
-    from .encoders import get_encoder
-
-    t = time.perf_counter()
-    enc = get_encoder(lamp_map.encoder_id, device=device)
-    if image is not None:
-        if not hasattr(enc, "embed_images"):
-            raise LampError(f"encoder {lamp_map.encoder_id} has no image tower; use --text",
-                            code="GOAL_NOT_SUPPORTED")
-        from PIL import Image
-
-        with Image.open(image) as im:
-            z = enc.embed_images([im.convert("RGB")])[0]
-        return z, {"image_embed": (time.perf_counter() - t) * 1e3}
-    if not text or not text.strip():
-        raise LampError("goal text is empty", code="EMPTY_TEXT")
-    z = enc.embed_text([text])[0]
-    return z, {"text_embed": (time.perf_counter() - t) * 1e3}
-
-
 def cmd_query(args) -> int:
     from .bundle import load_bundle
-    from .serialize import query_result_to_dict
+    from .query import default_start, run_query
 
     m = load_bundle(args.bundle)
-    opts = {"top_k": args.top_k}
+    try:
+        options = json.loads(args.options) if args.options else {}
+    except json.JSONDecodeError as e:
+        raise LampError(f"--options: not valid JSON ({e})", code="BAD_OPTIONS") from None
+    if not isinstance(options, dict):
+        raise LampError("--options must be a JSON object", code="BAD_OPTIONS")
+    options.setdefault("top_k", args.top_k)
     if args.no_fine:
-        opts["fine"] = False
+        options["fine"] = False
 
-    def one(text, image, start) -> dict:
-        z, timing = _goal_embedding(m, text, image, args.device)
-        res = m.query(z, start, **opts)
-        return query_result_to_dict(res, m, timing_extra=timing)
+    def one(goal: dict, start: dict | None, opts: dict) -> dict:
+        request = {"goal": goal, "start": start if start is not None else default_start(m), "options": opts}
+        return run_query(m, request, device=args.device)
 
     if args.batch:
         for ln, line in enumerate(Path(args.batch).read_text().splitlines(), start=1):
@@ -117,16 +95,27 @@ def cmd_query(args) -> int:
                 continue
             try:
                 item = json.loads(line)
-                out = one(item.get("text"), item.get("image"), _start_from_list(item.get("start"), m))
+                if not isinstance(item, dict):
+                    raise LampError("each line must be a JSON object", code="BAD_REQUEST")
+                goal = {k: item[k] for k in ("text", "embedding") if k in item}
+                if "image" in item:
+                    goal["image"] = Path(item["image"]).read_bytes()
+                out = one(goal, _start_arg(item.get("start"), "start"), {**options, **(item.get("options") or {})})
             except json.JSONDecodeError as e:
                 out = {"error": {"code": "BAD_REQUEST", "detail": f"{args.batch} line {ln}: {e}"}}
             except LampError as e:
                 out = {"error": {"code": e.code, "detail": f"{args.batch} line {ln}: {e}"}}
+            except OSError as e:
+                out = {"error": {"code": "BAD_GOAL", "detail": f"{args.batch} line {ln}: {e}"}}
             print(json.dumps(out))
         return 0
     if args.text is None and args.image is None:
         raise LampError("give --text, --image or --batch", code="BAD_GOAL")
-    print(json.dumps(one(args.text, args.image, _parse_start(args.start, m)), indent=None if args.compact else 2))
+    try:
+        goal = {"text": args.text} if args.image is None else {"image": Path(args.image).read_bytes()}
+    except OSError as e:
+        raise LampError(f"--image: {e}", code="BAD_GOAL") from None
+    print(json.dumps(one(goal, _start_arg(args.start), options), indent=None if args.compact else 2))
     return 0
 
 
@@ -178,12 +167,15 @@ def build_parser() -> argparse.ArgumentParser:
     _threads_arg(b, "the cores available")
     b.set_defaults(func=cmd_build)
 
-    q = sub.add_parser("query", help="answer a language goal on a bundle; prints JSON")
+    q = sub.add_parser("query", help="answer a language goal on a bundle; prints the JSON POST /v1/query answers")
     q.add_argument("bundle")
     q.add_argument("--text")
     q.add_argument("--image", help="an image file as the goal (maps with an image encoder)")
-    q.add_argument("--start", help="x,y,z[,yaw] (default: the first graph node)")
+    q.add_argument("--start", help="x,y,z[,yaw] in the map frame, or a JSON start as POST /v1/query takes it "
+                                   "(e.g. a PoseStamped); default: the first graph node")
     q.add_argument("--top-k", type=int, default=5)
+    q.add_argument("--options", help="JSON object of query options, as in POST /v1/query "
+                                     "(e.g. '{\"nav_path_spacing_m\": 1.0}')")
     q.add_argument("--batch", help="JSONL file, one {\"text\": ..., \"start\": [x,y,z,yaw]} a line")
     q.add_argument("--no-fine", action="store_true", help="skip the fine stage")
     q.add_argument("--compact", action="store_true", help="one-line JSON")

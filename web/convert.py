@@ -1,9 +1,11 @@
 """JSON <-> array conversions at the viewer boundary.
 
-Query JSON carries poses in ROS message shape (``{"position": {x, y, z},
-"orientation": {x, y, z, w}}``, scalar-last); arrays in ``lamp_core`` are
-``[tx, ty, tz, qx, qy, qz, qw]``; viser wants ``wxyz``. ``xyzw_to_wxyz`` is the
-only place the order changes.
+Query JSON is the answer of ``lamp_core.query.answer`` (the same for ``POST /v1/query``,
+``lamp query`` and the viewer backend): poses in ROS message shape (``{"position": {x, y, z},
+"orientation": {x, y, z, w}}``, scalar-last). ``pose`` of an answer item is the robot's
+base_link pose at ground height; ``camera_pose`` is the optical pose the viewer draws as a
+frustum. Arrays in ``lamp_core`` are ``[tx, ty, tz, qx, qy, qz, qw]``; viser wants ``wxyz``:
+``xyzw_to_wxyz`` is the only place the order changes.
 """
 
 from __future__ import annotations
@@ -70,39 +72,40 @@ def pose_to_json(pose: np.ndarray) -> dict:
             "orientation": {"x": float(p[3]), "y": float(p[4]), "z": float(p[5]), "w": float(p[6])}}
 
 
+def _member(item: Any, key: str, pointer: str) -> Any:
+    if not isinstance(item, dict) or not isinstance(item.get(key), dict):
+        raise ResponseError(f"missing {pointer}/{key}", pointer=f"{pointer}/{key}")
+    return item[key]
+
+
 def pose_of(item: Any, pointer: str = "") -> np.ndarray:
-    """``[7]`` of a pose given bare (``{position, orientation}``) or on a level
-    (``{level_name, pose: {position, orientation}, yaw}``, the service's ``PoseOnLevel``)."""
-    if isinstance(item, dict) and isinstance(item.get("pose"), dict):
-        return pose_from_json(item["pose"], f"{pointer}/pose")
-    return pose_from_json(item, pointer)
+    """``[7]`` base_link pose of an answer item (``{level_name, pose, yaw, ...}``)."""
+    return pose_from_json(_member(item, "pose", pointer), f"{pointer}/pose")
 
 
-def position_of(item: Any, pointer: str = "") -> np.ndarray:
-    """``[3]`` of a point ``{x, y, z}``, a pose, or a pose on a level."""
-    if isinstance(item, dict) and isinstance(item.get("pose"), dict):
-        return point_from_json(item["pose"].get("position"), f"{pointer}/pose/position")
-    if isinstance(item, dict) and "position" in item:
-        return point_from_json(item["position"], f"{pointer}/position")
-    return point_from_json(item, pointer)
+def camera_pose_of(item: Any, pointer: str = "") -> np.ndarray:
+    """``[7]`` camera pose ``T_map_camera`` (OpenCV axes) of an answer item: goal, candidate,
+    path node or fine-path pose (its ``camera_pose``)."""
+    return pose_from_json(_member(item, "camera_pose", pointer), f"{pointer}/camera_pose")
+
+
+def _positions(items: Any, pointer: str) -> np.ndarray:
+    if not isinstance(items, list):
+        raise ResponseError(f"{pointer} is not a list", pointer=pointer)
+    if not items:
+        return np.zeros((0, 3))
+    return np.stack([point_from_json(_member(_member(it, "pose", f"{pointer}/{i}"), "position",
+                                             f"{pointer}/{i}/pose"), f"{pointer}/{i}/pose/position")
+                     for i, it in enumerate(items)])
 
 
 def path_points(response: dict) -> tuple[np.ndarray, np.ndarray]:
-    """``(coarse [P, 3], fine [M, 3])`` positions of a query response (world, m).
-
-    The coarse path is ``coarse_path.waypoints`` (points or poses) when given, else the
-    poses of ``coarse_path.nodes``; the fine path is the positions of ``fine_path.poses``.
-    """
-    coarse = response.get("coarse_path") or {}
-    items, key = coarse.get("waypoints"), "waypoints"
-    if not items:
-        items, key = coarse.get("nodes") or [], "nodes"
-    c = (np.stack([position_of(w, f"/coarse_path/{key}/{i}") for i, w in enumerate(items)])
-         if items else np.zeros((0, 3)))
-    fine = (response.get("fine_path") or {}).get("poses") or []
-    f = (np.stack([position_of(p, f"/fine_path/poses/{i}") for i, p in enumerate(fine)])
-         if fine else np.zeros((0, 3)))
-    return c, f
+    """``(coarse [P, 3], fine [M, 3])`` positions (world, m, ground height) of an answer: its
+    ``coarse_path.waypoints`` and ``fine_path.poses``."""
+    coarse = _member(response, "coarse_path", "")
+    fine = _member(response, "fine_path", "")
+    return (_positions(coarse.get("waypoints"), "/coarse_path/waypoints"),
+            _positions(fine.get("poses"), "/fine_path/poses"))
 
 
 def response_level(request: dict, response: dict) -> str | None:

@@ -10,7 +10,7 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
-from ..errors import ApiError
+from ..errors import ApiError, not_ready
 from ..services import Services
 
 _bearer = HTTPBearer(auto_error=False, description="An admin key from LAMP_ADMIN_KEYS (RFC 6750).")
@@ -19,7 +19,7 @@ _bearer = HTTPBearer(auto_error=False, description="An admin key from LAMP_ADMIN
 def get_services(request: Request) -> Services:
     services = getattr(request.app.state, "services", None)
     if services is None:  # only before the lifespan has run
-        raise ApiError("NOT_READY", "the service is starting", headers={"Retry-After": "2"})
+        raise not_ready("the service is starting", retry_after=2)
     return services
 
 

@@ -216,3 +216,23 @@ def clone_bundle(src: Path, dst: Path, meta: dict | None = None, graph_fn=None) 
 def clone():
     """``clone(src, dst, meta=None, graph_fn=None) -> dst``: a modified copy of a bundle."""
     return clone_bundle
+
+
+def comparable_answer(d: dict, *, drop: tuple[str, ...] = ("query_id", "timing_ms")) -> dict:
+    """A query answer without what differs between two runs of the same query: its id, timings
+    and every ``stamp`` (time of answer) — and whatever else ``drop`` names at the top level."""
+
+    def strip(o):
+        if isinstance(o, dict):
+            return {k: strip(v) for k, v in o.items() if k != "stamp"}
+        if isinstance(o, list):
+            return [strip(v) for v in o]
+        return o
+
+    return strip({k: v for k, v in d.items() if k not in drop})
+
+
+@pytest.fixture(scope="session")
+def comparable():
+    """``comparable(answer, drop=...) -> dict``: see :func:`comparable_answer`."""
+    return comparable_answer

@@ -28,14 +28,19 @@ def test_query_response_shape(tiny_client, tiny_query):
     g = d["goal"]
     assert g["level_name"] == "L1" and math.isfinite(g["yaw"]) and abs(_unit(g["pose"]["orientation"]) - 1) < 1e-6
     assert 0 < g["kappa"] and -1 <= g["score"] <= 1 and 0 <= g["mean_cosine"] <= 1
-    # base_pose: same position, REP 103 heading yaw (rotation about z only).
-    bq = g["base_pose"]["orientation"]
-    assert g["base_pose"]["position"] == g["pose"]["position"]
+    # pose: REP 103 base_link at the level's ground height, heading yaw (rotation about z only);
+    # camera_pose: the optical pose the map scored, same x-y.
+    elev = _map(tiny_client).elevation
+    bq, bp, cp_ = g["pose"]["orientation"], g["pose"]["position"], g["camera_pose"]["position"]
+    assert (bp["x"], bp["y"]) == (cp_["x"], cp_["y"]) and bp["z"] == elev and cp_["z"] > elev
     assert abs(bq["x"]) < 1e-12 and abs(bq["y"]) < 1e-12
     assert abs(math.atan2(2 * bq["w"] * bq["z"], 1 - 2 * bq["z"] ** 2) - g["yaw"]) < 1e-6
+    assert isinstance(d["found"], bool) and (d["confidence"] is None or 0 <= d["confidence"] <= 1)
+    assert d["start"]["distance_to_graph_m"] >= 0 and d["start"]["pose"]["position"]["z"] == elev
     assert 1 <= len(d["candidates"]) <= tiny_query["options"]["top_k"]
     for c in d["candidates"]:
         assert c["level_name"] == "L1" and "yaw" in c and "node_id" in c and "kappa" in c
+        assert c["pose"]["position"]["z"] == elev and "camera_pose" in c
     scores = [c["score"] for c in d["candidates"]]
     assert scores == sorted(scores, reverse=True)
     cp = d["coarse_path"]
@@ -48,7 +53,14 @@ def test_query_response_shape(tiny_client, tiny_query):
     pts = np.array([[w["pose"]["position"][k] for k in "xyz"] for w in cp["waypoints"]])
     assert np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() == pytest.approx(cp["length_m"], rel=1e-6)
     fp = d["fine_path"]
-    assert fp["poses"] and fp["poses"][-1]["pose"] == g["pose"] and fp["length_m"] >= 0
+    assert fp["poses"] and fp["poses"][-1]["camera_pose"] == g["camera_pose"] and fp["length_m"] >= 0
+    assert fp["poses"][-1]["pose"] == g["pose"]
+    # nav_path: a nav_msgs/Path in the map frame ending at the goal's base pose; one leg.
+    nav = d["nav_path"]
+    assert nav["header"]["frame_id"] == "map" and set(nav["header"]["stamp"]) == {"sec", "nanosec"}
+    assert nav["poses"][-1]["pose"] == g["pose"] and all(p["header"]["frame_id"] == "map" for p in nav["poses"])
+    assert d["legs"] == [{"level_name": "L1", "elevation_m": elev, "coarse_path": cp, "fine_path": fp,
+                          "nav_path": nav}]
     assert set(d["timing_ms"]) == {"text_embed", "coarse", "fine", "total"}
     assert d["timing_ms"]["total"] >= d["timing_ms"]["coarse"] + d["timing_ms"]["fine"] - 1e-6
     assert d["node_scores"] is None
@@ -74,7 +86,7 @@ def test_query_agrees_with_core(tiny_client, tiny_query):
     assert res.candidates[0].score >= float(sims.max()) - 1e-6
     assert [n["node_id"] for n in d["coarse_path"]["nodes"]] == list(res.coarse_nodes)
     assert d["goal"]["score"] == pytest.approx(res.goal_score, abs=1e-5)
-    gp = d["goal"]["pose"]["position"]
+    gp = d["goal"]["camera_pose"]["position"]
     assert [gp["x"], gp["y"], gp["z"]] == pytest.approx(res.goal_pose[:3].tolist(), abs=1e-5)
     assert np.allclose(d["node_scores"], sims, atol=1e-5)
     assert len(d["node_scores"]) == len(m.graph.poses)
@@ -91,13 +103,13 @@ def test_fine_off_returns_coarse_goal(tiny_client, tiny_query):
     p = body["start"]["position"]
     start = np.concatenate([[p["x"], p["y"], p["z"]], camera_quat_from_yaw(body["start"]["yaw"])])
     res = m.query(z, start, top_k=2, fine=False)
-    gp = d["goal"]["pose"]
+    gp = d["goal"]["camera_pose"]
     # Without the fine stage the goal is the coarse goal: a node, or a support point on an edge.
     assert [gp["position"][k] for k in "xyz"] == pytest.approx(res.candidates[0].pose[:3].tolist(), abs=1e-5)
     assert d["goal"]["score"] == pytest.approx(res.candidates[0].score, abs=1e-5)
     assert d["goal"]["score"] >= float(m.node_similarities(z).max()) - 1e-6
     node = m.graph.poses[d["goal"]["node_id"]]
-    first = d["fine_path"]["poses"][0]["pose"]["position"]
+    first = d["fine_path"]["poses"][0]["camera_pose"]["position"]
     assert [first[k] for k in "xyz"] == pytest.approx(node[:3].tolist(), abs=1e-5)
     assert len(d["candidates"]) == 2
 
@@ -185,7 +197,7 @@ def test_non_finite_pose(tiny_client, tiny_query, problem):
     raw = json.dumps(body)
     p = problem(tiny_client.post("/v1/query", content=raw, headers={"content-type": "application/json"}),
                 422, "BAD_POSE")
-    assert p["errors"][0]["pointer"] == "/start/position"
+    assert p["errors"][0]["pointer"] == "/start/position/x"
 
 
 def test_odom_frame_refused(tiny_client, tiny_query, problem):

@@ -36,14 +36,11 @@ def test_list_sites_and_get_map(tiny_client):
     assert ei.value.code == "UNKNOWN_LEVEL"
 
 
-def test_query_same_json_as_http(tiny_client, tiny_query):
+def test_query_same_json_as_http(tiny_client, tiny_query, comparable):
     b = _backend(tiny_client)
     via_backend = b.query(tiny_query)
     via_http = tiny_client.post("/v1/query", json=tiny_query).json()
-    for d in (via_backend, via_http):
-        d.pop("query_id")
-        d.pop("timing_ms")
-    assert via_backend == via_http
+    assert comparable(via_backend) == comparable(via_http)
 
 
 def test_query_errors_carry_codes(tiny_client, tiny_query):

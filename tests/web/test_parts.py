@@ -9,7 +9,7 @@ from lamp_core.errors import ConfigError
 from web import colors as C
 from web.backend import ViewerBackend, ViewerBackendExtras, check_backend, optional_method
 from web.config import ViewerConfig
-from web.convert import (ResponseError, path_points, pose_from_json, pose_of, pose_to_json, position_of,
+from web.convert import (ResponseError, camera_pose_of, path_points, pose_from_json, pose_of, pose_to_json,
                          wxyz_to_xyzw, xyzw_to_wxyz)
 from web.scene import (downsample_grid, edge_segments, heatmap_layout, path_segments, polyline_segments,
                        ray_plane_z, upsample_factor)
@@ -119,28 +119,36 @@ def test_quaternion_order_conversion():
 
 def test_pose_json_round_trip_and_errors():
     p = np.array([1.0, 2.0, 3.0, 0.0, 0.0, 0.6, 0.8])
+    c = np.array([1.0, 2.0, 4.2, 0.5, -0.5, 0.5, -0.5])
+    item = {"level_name": "L1", "pose": pose_to_json(p), "camera_pose": pose_to_json(c), "yaw": 0.3}
     np.testing.assert_allclose(pose_from_json(pose_to_json(p)), p)
-    np.testing.assert_allclose(pose_of({"level_name": "L1", "pose": pose_to_json(p), "yaw": 0.3}), p)
+    np.testing.assert_allclose(pose_of(item), p)
+    np.testing.assert_allclose(camera_pose_of(item), c)
     with pytest.raises(ResponseError, match="/goal/pose/orientation/w"):
         pose_of({"pose": {"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0}}},
                 "/goal")
+    with pytest.raises(ResponseError, match="/goal/camera_pose"):
+        camera_pose_of({"pose": pose_to_json(p)}, "/goal")
     with pytest.raises(ResponseError, match="zero quaternion"):
         pose_from_json({"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 0}})
     with pytest.raises(ResponseError, match="not a finite number"):
-        position_of({"x": float("nan"), "y": 0, "z": 0})
+        pose_from_json({"position": {"x": float("nan"), "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0,
+                                                                                         "w": 1}})
 
 
-def test_path_points_accepts_points_and_poses():
-    pts = [{"x": 0, "y": 0, "z": 0}, {"x": 1, "y": 0, "z": 0}]
-    poses = [{"level_name": "L1", "pose": pose_to_json([2, 0, 0, 0, 0, 0, 1]), "yaw": 0.0},
-             {"level_name": "L1", "pose": pose_to_json([3, 0, 0, 0, 0, 0, 1]), "yaw": 0.0}]
-    c, f = path_points({"coarse_path": {"waypoints": pts}, "fine_path": {"poses": poses}})
+def test_path_points_read_the_answer_shape():
+    def on_level(x):
+        return {"level_name": "L1", "pose": pose_to_json([x, 0, 0, 0, 0, 0, 1]), "yaw": 0.0}
+
+    c, f = path_points({"coarse_path": {"waypoints": [on_level(0), on_level(1)]},
+                        "fine_path": {"poses": [on_level(2), on_level(3)]}})
     np.testing.assert_array_equal(c[:, 0], [0, 1])
     np.testing.assert_array_equal(f[:, 0], [2, 3])
-    # Without waypoints the nodes' poses are used.
-    c2, f2 = path_points({"coarse_path": {"nodes": poses}})
-    np.testing.assert_array_equal(c2[:, 0], [2, 3])
-    assert f2.shape == (0, 3)
+    c2, f2 = path_points({"coarse_path": {"waypoints": []}, "fine_path": {"poses": []}})
+    assert c2.shape == f2.shape == (0, 3)
+    with pytest.raises(ResponseError, match="/coarse_path/waypoints/1/pose"):
+        path_points({"coarse_path": {"waypoints": [on_level(0), {"x": 1, "y": 0, "z": 0}]}, "fine_path": {"poses": []}})
+
 
 
 def test_config_validation():

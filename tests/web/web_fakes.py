@@ -206,22 +206,27 @@ class FakeBackend:
         def on_level(p, q, yaw):
             return {"level_name": lv, "pose": pose(p, q), "yaw": float(yaw)}
 
+        def ground(p):
+            return np.array([p[0], p[1], float(m.elevation)])
+
+        def placed(p, q):  # the answer's shape: base_link pose on the ground + the camera pose
+            yaw = float(yaw_from_camera_quat(np.asarray(q)))
+            return {**on_level(ground(p), base_quat_from_yaw(yaw), yaw), "camera_pose": pose(p, q)}
+
         k = int(request.get("options", {}).get("top_k", 5))
         top = np.argsort(-sims)[:k]
         out = {
             "query_id": uuid.uuid4().hex,
             "site_id": m.site,
             "level_name": lv,
-            "goal": {"level_name": lv, "pose": pose(goal_pos, goal_q),
-                     "base_pose": pose(goal_pos, base_quat_from_yaw(goal_yaw)), "yaw": goal_yaw,
-                     "score": float(sims[g_node]), "kappa": 42.5, "node_id": g_node},
-            "candidates": [{"node_id": int(i), **on_level(P[i, :3], P[i, 3:], 0.0),
+            "goal": {**placed(goal_pos, goal_q), "score": float(sims[g_node]), "kappa": 42.5, "node_id": g_node},
+            "candidates": [{"node_id": int(i), **placed(P[i, :3], P[i, 3:]),
                             "score": float(sims[i]), "kappa": 10.0 + i} for i in top],
             "coarse_path": {"level_name": lv,
-                            "nodes": [{"node_id": int(i), **on_level(P[i, :3], P[i, 3:], 0.0)} for i in route],
-                            "waypoints": [on_level(w, base_quat_from_yaw(0.0), 0.0) for w in wps],
+                            "nodes": [{"node_id": int(i), **placed(P[i, :3], P[i, 3:])} for i in route],
+                            "waypoints": [on_level(ground(w), base_quat_from_yaw(0.0), 0.0) for w in wps],
                             "length_m": float(np.linalg.norm(np.diff(wps, axis=0), axis=1).sum())},
-            "fine_path": {"level_name": lv, "poses": [on_level(p, goal_q, goal_yaw) for p in fine],
+            "fine_path": {"level_name": lv, "poses": [placed(p, goal_q) for p in fine],
                           "length_m": float(np.linalg.norm(goal_pos - P[g_node, :3]))},
             "scores": {"best_node": float(sims[g_node])},
             "timing_ms": {"text_embed": 1.0, "coarse": 2.0, "fine": 3.0, "total": 6.0},

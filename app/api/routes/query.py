@@ -75,19 +75,19 @@ real images.
 """
 
 
-def _answer(request_model: QueryRequest, services) -> QueryResponse:
-    return services.engine.query(request_model, publish=True)
+def _answer(request_model: QueryRequest, services) -> dict:
+    return services.engine.query(request_model, publish=True)  # validated by response_model
 
 
 @router.post("/v1/query", response_model=QueryResponse, summary="Answer a language goal",
              description=_DESCRIPTION, responses=PROBLEM_RESPONSES, operation_id="query")
 def post_query(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
-               services: ServicesDep) -> QueryResponse:
+               services: ServicesDep) -> dict:
     return _answer(body, services)
 
 
 @router.post("/query", response_model=QueryResponse, summary="Alias of POST /v1/query",
              responses=PROBLEM_RESPONSES, operation_id="query_alias", include_in_schema=True)
 def post_query_alias(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
-                     services: ServicesDep) -> QueryResponse:
+                     services: ServicesDep) -> dict:
     return _answer(body, services)

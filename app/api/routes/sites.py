@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import func, select
 from sqlalchemy.orm import selectinload
 
-from ...errors import ApiError
+from ...errors import ApiError, not_ready
 from ...heatmap import png_bytes
 from ...models import Edge, Level, Node, Site
 from ...schemas import (Bounds, EdgePublic, EdgesPublic, HeatmapPublic, LevelPublic, NodePublic, NodesPublic,
@@ -48,7 +48,7 @@ def _site(session, site_id: str, services) -> Site:
     site = session.scalar(select(Site).options(selectinload(Site.levels)).where(Site.site_id == site_id))
     if site is None:
         if not services.readiness.ready:
-            raise ApiError("NOT_READY", "maps are still loading; retry shortly", headers={"Retry-After": "5"})
+            raise not_ready()
         known = session.scalars(select(Site.site_id).order_by(Site.site_id).limit(20)).all()
         raise ApiError("UNKNOWN_SITE", f"no site {site_id!r}; known sites: {', '.join(known) or 'none'}",
                        errors=[{"pointer": "/path/site_id", "detail": "unknown site"}])
