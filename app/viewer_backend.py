@@ -42,9 +42,11 @@ def level_summary(entry) -> dict[str, Any]:
 class ServiceViewerBackend:
     """``ViewerBackend`` over the service's registry and query engine."""
 
-    def __init__(self, registry: MapRegistry, engine: QueryEngine) -> None:
+    def __init__(self, registry: MapRegistry, engine: QueryEngine, readiness=None) -> None:
         self.registry = registry
         self.engine = engine
+        self.readiness = readiness
+        """The service's ``Readiness`` (start-up state and demo build progress), if any."""
 
     # ------------------------------------------------------------------ required
     def list_sites(self) -> list[dict]:
@@ -59,7 +61,8 @@ class ServiceViewerBackend:
 
     def query(self, request: dict) -> dict:
         try:
-            return self.engine.query(QueryRequest.model_validate(request))
+            req = QueryRequest.model_validate(request)
+            return self.engine.query(req).model_dump(mode="json")
         except ValidationError as e:
             errs = validation_errors([{**err, "loc": ("body", *err.get("loc", ()))} for err in e.errors()])
             detail = "; ".join(f"{x['pointer']}: {x['detail']}" for x in errs)
@@ -84,6 +87,10 @@ class ServiceViewerBackend:
         except ApiError as e:
             raise QueryError(str(e.detail), code=e.code) from None
         return hm
+
+    def progress(self) -> dict | None:
+        """Start-up state and demo build progress (``/readyz``'s), polled by the viewer."""
+        return None if self.readiness is None else self.readiness.report()
 
     def traversal_points(self, site_id: str, level_name: str) -> np.ndarray | None:
         t = getattr(self.get_map(site_id, level_name), "traversal", None)

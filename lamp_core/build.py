@@ -6,7 +6,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -151,15 +151,20 @@ class _Stages:
 
 
 def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progress: bool = True,
-              device: str = "cpu", with_baseline: bool = False) -> tuple[Path, dict[str, Any]]:
+              device: str = "cpu", with_baseline: bool = False,
+              on_progress: Callable[[str, float], None] | None = None) -> tuple[Path, dict[str, Any]]:
     """Build a bundle from ``capture``; returns ``(bundle_dir, report)``.
 
     ``with_baseline`` also stores the explicit baseline's node embeddings (``explicit.npy``,
     an evaluation part the service never loads). Progress (when ``progress``) names every
     stage: embedding, training (with its own bar), graph, sampling, saving.
+    ``on_progress(stage, fraction)`` (optional) hears the stage and the build's overall
+    fraction done in [0, 1] (training counts as 0.05-0.85, by epochs), e.g. for ``/readyz``.
     """
+    say = on_progress or (lambda stage, fraction: None)
     from .bundle import save_bundle
     from .field import field_preset
+    from .floorplan import find_nav2_map, read_nav2_map
     from .train import train_field
 
     stages = _Stages(progress)
@@ -185,9 +190,12 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     if progress != train_cfg.progress:
         train_cfg = TrainConfig(**{**asdict(train_cfg), "progress": progress})
     with stages("training", f"{len(capture)} poses, dim {dim}, up to {train_cfg.epochs} epochs"):
-        field_model, report = train_field(capture.poses, emb, fcfg, train_cfg)
+        say("training", 0.05)
+        field_model, report = train_field(capture.poses, emb, fcfg, train_cfg,
+                                          on_epoch=lambda e, n: say("training", 0.05 + 0.8 * e / max(n, 1)))
         field_model = field_model.to("cpu").eval()
     t1 = time.perf_counter()
+    say("graph", 0.85)
     with stages("graph", f"{len(capture)} poses"):
         full = build_graph(capture.poses, capture.steps, cfg.graph)
         full_connected = full.is_connected()
@@ -211,9 +219,15 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         "rig": {"heading_offsets_rad": rig_heading_offsets(capture)},
     }
     t3 = time.perf_counter()
+    floorplan = None
+    plan_yaml = find_nav2_map(capture.root) if capture.root is not None else None
+    if plan_yaml is not None:  # a Nav2 map next to the capture is the level's floor plan
+        floorplan = read_nav2_map(plan_yaml)
+    say("saving", 0.97)
     with stages("saving", str(out_dir)):
         out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,
-                          traversal=traversal)
+                          traversal=traversal, floorplan=floorplan)
+    say("saved", 1.0)
     t4 = time.perf_counter()
     timing = {"train_s": t1 - t0, "graph_s": t2 - t1, "save_s": t4 - t3, "total_s": t4 - t0,
               "stages_s": stages.seconds}

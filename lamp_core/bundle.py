@@ -8,6 +8,8 @@ renamed into place)::
     field.safetensors  the field's weights (safetensors, never pickle)
     graph.npz          sampled nodes (poses, score terms) and edges (u, v, length, polyline)
     traversal.npy      optional: downsampled traversed positions (display, fine-stage support)
+    floorplan.yaml     optional: the level's floor plan, a Nav2 map (with floorplan.pgm)
+    floorplan.pgm
     explicit.npy       evaluation part, only with ``lamp build --with-baseline``: capture
                        embeddings at the sampled nodes (the explicit baseline). Listed under
                        ``evaluation_files``, not ``files``: the service copies and loads only
@@ -33,17 +35,18 @@ from typing import Any
 
 import numpy as np
 
-from .capture import replace_dir
-from .errors import BundleError
+from .errors import BundleError, LampError
+from .fsio import replace_dir, staging_dir
 
 FORMAT = "lamp-bundle/1"
 REQUIRED_FILES = ("field.safetensors", "graph.npz")
-OPTIONAL_FILES = ("explicit.npy", "traversal.npy")
+OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "floorplan.yaml", "floorplan.pgm")
+FLOORPLAN_FILES = ("floorplan.yaml", "floorplan.pgm")
 """``explicit.npy`` here only in bundles written before it became an evaluation part."""
 EVALUATION_FILES = ("explicit.npy",)
 """Parts used by evaluation only (``evaluation_files`` in bundle.json); never served."""
 PART_ROLES = {"field.safetensors": "field", "graph.npz": "graph", "traversal.npy": "traversal",
-              "explicit.npy": "evaluation"}
+              "explicit.npy": "evaluation", "floorplan.yaml": "floorplan", "floorplan.pgm": "floorplan"}
 
 
 def sha256_file(path: Path) -> str:
@@ -55,9 +58,11 @@ def sha256_file(path: Path) -> str:
 
 
 def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, graph,
-                explicit: np.ndarray | None = None, traversal: np.ndarray | None = None) -> Path:
+                explicit: np.ndarray | None = None, traversal: np.ndarray | None = None,
+                floorplan=None) -> Path:
     """Write a bundle atomically. ``meta`` holds site, level, elevation, encoder, embedding_dim and
-    any summaries; format, field description, file hashes, map id and creation time are added."""
+    any summaries; format, field description, file hashes, map id and creation time are added.
+    ``floorplan`` (a :class:`lamp_core.floorplan.FloorPlan`) is stored as a Nav2 map."""
     from .field import save_field
 
     for key in ("site", "level", "encoder", "embedding_dim"):
@@ -73,6 +78,9 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
             np.save(tmp / "explicit.npy", np.asarray(explicit, dtype=np.float32))
         if traversal is not None:
             np.save(tmp / "traversal.npy", np.asarray(traversal, dtype=np.float32))
+        if floorplan is not None:
+            _write_floorplan(floorplan, tmp)
+            meta = {**meta, "floorplan": floorplan.to_meta()}
         served = [f for f in REQUIRED_FILES + OPTIONAL_FILES if f not in EVALUATION_FILES]
         files = {f: sha256_file(tmp / f) for f in served if (tmp / f).exists()}
         eval_files = {f: sha256_file(tmp / f) for f in EVALUATION_FILES if (tmp / f).exists()}
@@ -99,6 +107,36 @@ def part_sizes(root: Path, names: list[str]) -> dict[str, Any]:
     parts = {f: {"bytes": n, "role": PART_ROLES.get(f, "other")} for f, n in sizes.items()}
     served = sum(p["bytes"] for p in parts.values() if p["role"] != "evaluation")
     return {"sizes": sizes, "parts": parts, "served_bytes": served}
+
+
+def _write_floorplan(plan, directory: Path) -> None:
+    from .floorplan import write_nav2_map
+
+    write_nav2_map(plan, directory, yaml_name=FLOORPLAN_FILES[0], image_name=FLOORPLAN_FILES[1])
+
+
+def attach_floorplan(path: str | os.PathLike, plan) -> Path:
+    """Add (or replace) the floor plan of the bundle at ``path``, atomically: the bundle is
+    copied, the plan written as ``floorplan.yaml`` + ``floorplan.pgm`` and ``bundle.json``'s
+    hashes updated, then the copy renamed into place. Returns ``path``."""
+    root = Path(path)
+    meta = verify_bundle(root)
+    with staging_dir(root) as tmp:
+        names = ["bundle.json", *meta["files"], *[f for f in (meta.get("evaluation_files") or {})
+                                                  if (root / f).is_file()]]
+        for f in names:
+            shutil.copyfile(root / f, tmp / f)
+        _write_floorplan(plan, tmp)
+        files = dict(meta["files"])
+        files.update({f: sha256_file(tmp / f) for f in FLOORPLAN_FILES})
+        meta = {**meta, "files": files, "floorplan": plan.to_meta()}
+        meta.update(part_sizes(tmp, list(files) + [f for f in (meta.get("evaluation_files") or {})
+                                                   if (tmp / f).is_file()]))
+        with open(tmp / "bundle.json.tmp", "w") as fh:
+            json.dump(meta, fh, indent=2, default=_json_default)
+        os.replace(tmp / "bundle.json.tmp", tmp / "bundle.json")
+        replace_dir(tmp, root)
+    return root
 
 
 def _json_default(o):
@@ -196,4 +234,14 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
     explicit = np.load(exp_path, allow_pickle=False) if evaluation and "explicit.npy" in listed \
         and exp_path.is_file() else None
     traversal = np.load(root / "traversal.npy", allow_pickle=False) if "traversal.npy" in meta["files"] else None
-    return LampMap(meta, field, graph, explicit=explicit, traversal=traversal, path=root)
+    floorplan = None
+    if FLOORPLAN_FILES[0] in meta["files"]:
+        from .floorplan import read_nav2_map
+
+        try:
+            floorplan = read_nav2_map(root / FLOORPLAN_FILES[0])
+        except LampError as e:
+            raise BundleError(f"{root}: cannot read the floor plan: {e}") from None
+    lamp_map = LampMap(meta, field, graph, explicit=explicit, traversal=traversal, path=root)
+    lamp_map.floorplan = floorplan
+    return lamp_map

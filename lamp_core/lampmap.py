@@ -40,6 +40,8 @@ class LampMap:
         self.traversal = traversal
         """Downsampled positions of the full traversal ``[T, 3]`` (display only)."""
         self.path = path
+        self.floorplan = None
+        """The level's floor plan (:class:`lamp_core.floorplan.FloorPlan`, a Nav2 map) or None."""
         self.site: str = meta["site"]
         self.level: str = meta["level"]
         self.elevation: float = float(meta.get("elevation", 0.0))

@@ -93,6 +93,7 @@ from scipy.sparse.csgraph import dijkstra
 from .capture import Capture, replace_dir, write_capture
 from .config import require, require_nonneg, require_positive
 from .errors import ConfigError, LampError
+from .floorplan import write_nav2_map
 from .geometry import camera_quat_from_yaw, make_poses, wrap_angle
 
 TRUTH_FORMAT = "lamp-sim-truth/1"
@@ -1041,6 +1042,23 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None,
     return cap, truth
 
 
+FLOORPLAN_RESOLUTION_M = 0.5
+"""Cell size (m) of the floor plan the simulator writes next to its capture."""
+
+
+def world_floorplan(cfg: SimConfig, resolution: float = FLOORPLAN_RESOLUTION_M):
+    """The site's floor plan as a Nav2 map would have it, from the simulator's own world (never
+    from the evaluation truth): buildings occupied, roads and open blocks free, a one-cell
+    unknown margin around the site. The layout is rebuilt from ``cfg.seed``'s streams, so
+    it is the world :func:`simulate` drove through."""
+    from .floorplan import plan_from_boxes
+
+    streams = _rng_streams(cfg.seed)
+    world = build_world(cfg, streams["layout"], streams["objects"])
+    plan = plan_from_boxes(world.bounds_min, world.bounds_max, world.boxes, resolution, margin_m=resolution)
+    return replace(plan, source={"format": "simulator", "preset": cfg.preset, "seed": cfg.seed})
+
+
 def write_sim(out_dir, preset: str = "tiny", seed: int = 0, cfg_overrides: dict[str, Any] | None = None,
               encoder=None) -> Path:
     """Simulate a preset and write the capture directory with ``truth.json`` inside (atomically).
@@ -1059,6 +1077,7 @@ def write_sim(out_dir, preset: str = "tiny", seed: int = 0, cfg_overrides: dict[
     try:
         tmp = write_capture(cap, tmp_parent / "capture")
         (tmp / "truth.json").write_text(json.dumps(truth, indent=1))
+        write_nav2_map(world_floorplan(cfg), tmp)  # map.yaml + map.pgm, as a real site's Nav2 map
         replace_dir(tmp, out)
     finally:
         shutil.rmtree(tmp_parent, ignore_errors=True)

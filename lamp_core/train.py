@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from dataclasses import field as dc_field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -211,8 +211,8 @@ def _evaluate(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, batch:
 
 
 def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfig, train_cfg: TrainConfig,
-                *, pos_offset: np.ndarray | None = None, pos_scale: np.ndarray | None = None
-                ) -> tuple[LanguageField, TrainReport]:
+                *, pos_offset: np.ndarray | None = None, pos_scale: np.ndarray | None = None,
+                on_epoch: Callable[[int, int], None] | None = None) -> tuple[LanguageField, TrainReport]:
     """Fit a field to ``poses [N, 7]`` (T_world_camera, xyzw) and ``embeddings [N, d]``.
 
     Embeddings are L2-normalised here. ``pos_offset``/``pos_scale`` default to
@@ -309,6 +309,8 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
             best_epoch = epoch
         if bar is not None:
             bar.update(1)
+        if on_epoch is not None:
+            on_epoch(epoch, train_cfg.epochs)  # (epochs done, epochs planned)
         if timed_out:
             stop_reason = "max_seconds"
             break

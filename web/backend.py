@@ -64,7 +64,17 @@ class ViewerBackendExtras(Protocol):
         ...
 
 
-OPTIONAL_METHODS = ("node_similarities", "heatmap", "traversal_points")
+@runtime_checkable
+class ViewerBackendProgress(Protocol):
+    """Optional: the service's start-up progress, polled by the viewer until it is ready."""
+
+    def progress(self) -> dict | None:
+        """Start-up state ``{"state", "stage", "progress" (0-1 or None), "detail"}`` (what
+        ``/readyz`` reports); the viewer shows it while the service builds its demo site."""
+        ...
+
+
+OPTIONAL_METHODS = ("node_similarities", "heatmap", "traversal_points", "progress")
 
 
 def optional_method(backend: Any, name: str) -> Callable | None:

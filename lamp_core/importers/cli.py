@@ -107,6 +107,9 @@ def add_import_subparser(subparsers) -> argparse.ArgumentParser:
                         "(default by bag version)")
     _common(p)
     imp.set_defaults(func=run_import)
+    from .nav2map import add_nav2_parser
+
+    add_nav2_parser(fmts)  # not a pose dataset: its own arguments and handler
     return imp
 
 

@@ -158,7 +158,11 @@ def test_config_validation():
         ViewerConfig(heatmap_resolution_m=-1.0)
     with pytest.raises(ConfigError, match="start_yaw_deg"):
         ViewerConfig(start_yaw_deg=float("nan"))
-    assert ViewerConfig().live_keep == 5
+    with pytest.raises(ConfigError, match="heatmap_mask"):
+        ViewerConfig(heatmap_mask="buildings")
+    with pytest.raises(ConfigError, match="heatmap_opacity"):
+        ViewerConfig(heatmap_opacity=0.0)
+    assert ViewerConfig().live_keep == 50  # the fleet list keeps the last 50 queries by default
 
 
 def test_backend_protocol(backend):
@@ -185,3 +189,27 @@ def test_web_imports_neither_app_nor_torch():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        cwd=Path(__file__).resolve().parents[2])
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_fit_camera_sees_every_point_from_above_or_straight_down():
+    from web.scene import fit_camera
+
+    pts = np.array([[-10.0, -3.0, 0.0], [12.0, 8.0, 0.0], [0.0, 0.0, 2.0]])
+    for top in (False, True):
+        pos, look = fit_camera(pts, 0.9, 16 / 9, top_down=top)
+        axis = (look - pos) / np.linalg.norm(look - pos)
+        rel = pts - pos
+        ang = np.arccos((rel @ axis) / np.linalg.norm(rel, axis=1))
+        assert np.all(ang < 0.45) and pos[2] > 10
+        if top:
+            assert axis[2] < -0.999
+
+
+def test_traversed_grid_marks_cells_near_the_path():
+    from web.scene import densify_polylines, traversed_grid
+
+    pts = densify_polylines([np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])], 0.5)
+    assert len(pts) == 21 and np.allclose(pts[-1], [10, 0, 0])
+    grid, origin = traversed_grid(pts[:, :2], np.array([0.0, 0.0]), np.array([10.0, 0.0]), 0.5, 1.0)
+    assert origin == (-1.0, -1.0) and grid.shape == (4, 24)
+    assert (grid[1:3, 2:22] == 0).all() and grid[0, 0] == grid[3, 23] == -1  # corners are > 1 m away

@@ -55,6 +55,7 @@ class FakeMap:
     encoder_id: str = "fake:test"
     simulated: bool = True
     mu: np.ndarray = field(default=None)  # [K, d] unit rows
+    floorplan: object = None  # lamp_core.floorplan.FloorPlan or None
 
     def bounds(self):
         pts = self.graph.poses[:, :3]
@@ -244,3 +245,35 @@ class MinimalBackend:
         self.inner = inner
         self.list_sites, self.get_map = inner.list_sites, inner.get_map
         self.query, self.subscribe = inner.query, inner.subscribe
+
+
+class HeadlessClient:
+    """A browser stand-in for Python-only tests: opens viser's websocket (its subprotocol) and
+    sends one camera message, so the server makes a real ``ClientHandle`` — and the viewer a
+    session with its own GUI and scene. Incoming messages are read and dropped."""
+
+    def __init__(self, url: str) -> None:
+        import msgspec
+        import viser
+        from viser._messages import ViewerCameraMessage
+        from websockets.sync.client import connect
+
+        self.ws = connect(url.replace("http://", "ws://"), subprotocols=[f"viser-v{viser.__version__}"],
+                          max_size=None, open_timeout=10)
+        cam = ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, -30.0, 30.0), fov=0.9, near=0.01,
+                                  far=1000.0, image_height=800, image_width=1280, look_at=(0.0, 0.0, 0.0),
+                                  up_direction=(0.0, 0.0, 1.0))
+        self.ws.send(msgspec.msgpack.encode(cam.as_serializable_dict()))
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+
+    def _drain(self) -> None:
+        try:
+            for _ in self.ws:
+                pass
+        except Exception:  # noqa: BLE001 - closed
+            pass
+
+    def close(self) -> None:
+        self.ws.close()
+        self._reader.join(timeout=5)
