@@ -36,7 +36,6 @@ from scipy.spatial import cKDTree
 
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
-from .geometry import wrap_angle
 from .planner import Planner
 
 
@@ -237,11 +236,12 @@ class GridConfig:
 def frustum_pairs(positions: np.ndarray, yaws: np.ndarray, origin: np.ndarray, shape: tuple[int, int],
                   cfg: GridConfig, boxes: np.ndarray | None = None):
     """Yield ``(camera [P], cell [P])`` index arrays, chunk by chunk, of every cell inside a
-    camera's splat frustum: the cell centre is within ``cfg.range_m`` of the camera in the
-    floor plane, its bearing within ``hfov/2`` of the camera's heading ``yaws [N]``, and (with
-    ``boxes [B, 4]`` and ``cfg.occlusion``) the segment camera -> centre crosses no box
-    interior. Cells are ``iy * nx + ix`` of a grid of ``shape = (ny, nx)`` cells of side
-    ``cfg.cell_m`` whose corner is ``origin [2]``."""
+    camera's splat frustum: the cell centre ``v`` (relative to the camera, floor plane) has
+    ``|v| <= cfg.range_m`` and ``v · u >= |v| cos(hfov/2)`` (``u`` the unit heading of ``yaws
+    [N]``: the bearing is within half the field of view), and (with ``boxes [B, 4]`` and
+    ``cfg.occlusion``) the segment camera -> centre crosses no box interior
+    (:func:`lamp_core.sim.segments_hit_boxes`). Cells are ``iy * nx + ix`` of a grid of
+    ``shape = (ny, nx)`` cells of side ``cfg.cell_m`` whose corner is ``origin [2]``."""
     from .sim import segments_hit_boxes
 
     ny, nx = shape
@@ -252,7 +252,7 @@ def frustum_pairs(positions: np.ndarray, yaws: np.ndarray, origin: np.ndarray, s
     oy, ox = np.mgrid[-w:w + 1, -w:w + 1]
     keep = np.hypot(ox, oy) * c <= cfg.range_m + 1.5 * c  # window offsets that can be in range
     ox, oy = ox[keep], oy[keep]  # [W]
-    half = math.radians(cfg.hfov_deg) / 2
+    cos_half = math.cos(math.radians(cfg.hfov_deg) / 2)
     boxes = None if boxes is None or not cfg.occlusion else np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     step = max(1, 2_000_000 // len(ox))  # cameras per chunk: about 2M candidate cells
     for a in range(0, len(pos), step):
@@ -263,17 +263,25 @@ def frustum_pairs(positions: np.ndarray, yaws: np.ndarray, origin: np.ndarray, s
         ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
         cx = origin[0] + (ix + 0.5) * c - p[:, :1]
         cy = origin[1] + (iy + 0.5) * c - p[:, 1:]
-        ok &= np.hypot(cx, cy) <= cfg.range_m
-        ok &= np.abs(wrap_angle(np.arctan2(cy, cx) - yw[:, None])) <= half
+        dist = np.sqrt(cx * cx + cy * cy)
+        ok &= dist <= cfg.range_m
+        ok &= cx * np.cos(yw)[:, None] + cy * np.sin(yw)[:, None] >= dist * cos_half
         cam, k = np.nonzero(ok)
         cell = iy[cam, k] * nx + ix[cam, k]
         if boxes is not None and len(boxes) and len(cam):
             lo, hi = p.min(0) - cfg.range_m, p.max(0) + cfg.range_m
             near = boxes[(boxes[:, 2] > lo[0]) & (boxes[:, 0] < hi[0]) & (boxes[:, 3] > lo[1]) & (boxes[:, 1] < hi[1])]
             if len(near):
-                centre = origin + (np.stack([cell % nx, cell // nx], 1) + 0.5) * c
-                vis = ~segments_hit_boxes(p[cam], centre, near)
-                cam, cell = cam[vis], cell[vis]
+                P = p[cam]  # [P, 2]
+                Q = origin + (np.stack([cell % nx, cell // nx], 1) + 0.5) * c  # [P, 2] cell centres
+                smin, smax = np.minimum(P, Q), np.maximum(P, Q)
+                hidden = np.zeros(len(cam), dtype=bool)
+                for b in near:  # exact test only where the segment's bounding box meets the building
+                    j = np.flatnonzero(~hidden & (smin[:, 0] <= b[2]) & (smax[:, 0] >= b[0])
+                                       & (smin[:, 1] <= b[3]) & (smax[:, 1] >= b[1]))
+                    if len(j):
+                        hidden[j[segments_hit_boxes(P[j], Q[j], b[None])]] = True
+                cam, cell = cam[~hidden], cell[~hidden]
         yield cam + a, cell
 
 

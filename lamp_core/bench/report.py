@@ -231,6 +231,68 @@ GROUP_TITLES = {
 }
 
 
+def paired_difference(doc: dict, key_a: str, key_b: str, sub: str = "all", n: int = 2000,
+                      seed: int = 0) -> dict[str, Any] | None:
+    """SR(a) - SR(b) over the same asked queries (rows align: every variant asks the same
+    queries in the same order), with a paired bootstrap 95% interval (queries resampled
+    within each seed)."""
+    ra, rb = doc["results"].get(key_a, {}).get("per_seed", {}), doc["results"].get(key_b, {}).get("per_seed", {})
+    keep = {"all": None, "easy": "large", "hard": "small"}[sub]
+    diffs = []
+    for s in sorted(set(ra) & set(rb), key=int):
+        a = [r for r in ra[s]["rows"] if keep is None or r["size_class"] == keep]
+        b = [r for r in rb[s]["rows"] if keep is None or r["size_class"] == keep]
+        if len(a) != len(b) or not a:
+            return None
+        diffs.append(np.array([float(x["success"]) - float(y["success"]) for x, y in zip(a, b)]))
+    if not diffs:
+        return None
+    pooled = np.concatenate(diffs)
+    ci = bootstrap_ci(diffs, n, seed)
+    return {"diff": float(pooled.mean()), "ci": list(ci) if ci else None, "n": int(len(pooled))}
+
+
+CLAIMS = (
+    # (claim, row a, row b, the paper's SR easy a - b)
+    ("implicit beats the memory-matched sparse node map", "Implicit (LAMP)",
+     "Node sparse (memory-matched, LAMP nodes)", 0.67 - 0.41),
+    ("implicit beats the memory-matched sparse grid", "Implicit (LAMP)", "Grid sparse (memory-matched)", 0.67 - 0.08),
+    ("the dense grid beats implicit (at ~1000x the memory)", "Grid dense (0.5 m)", "Implicit (LAMP)", 0.83 - 0.67),
+    ("implicit is on a par with the dense node map", "Implicit (LAMP)", "Node dense (every capture pose)", 0.67 - 0.67),
+    ("LAMP's score (all three) beats random nodes for the implicit map", "all three", "RN", 0.51 - 0.48),
+)
+
+
+def claims_table(doc: dict) -> list[str]:
+    """The paper's comparative claims, measured here as paired SR differences (easy objects,
+    as the paper's headline numbers)."""
+    names: dict[str, str] = {}
+    for v in doc["variants"]:
+        if v["kind"] == "implicit" or v["group"] != "samplers":
+            names.setdefault(v["name"], v["key"])
+    lines = ["| claim | paper: SR easy difference | measured: SR easy difference (95% CI) | measured: SR all "
+             "difference (95% CI) | agrees? |", "|---|---|---|---|---|"]
+    for claim, a, b, paper in CLAIMS:
+        if a not in names or b not in names:
+            continue
+        de, da = (paired_difference(doc, names[a], names[b], sub) for sub in ("easy", "all"))
+        if de is None or da is None:
+            continue
+
+        def cell(d):
+            return f"{d['diff']:+.2f} [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]" if d["ci"] else f"{d['diff']:+.2f}"
+
+        lo, hi = de["ci"] or (de["diff"], de["diff"])
+        if abs(paper) < 0.05:
+            verdict = "yes" if lo <= 0 <= hi else "no"
+        elif paper > 0:
+            verdict = "yes" if lo > 0 else ("no" if hi < 0 else "not resolved")
+        else:
+            verdict = "yes" if hi < 0 else ("no" if lo > 0 else "not resolved")
+        lines.append(f"| {claim} | {paper:+.2f} | {cell(de)} | {cell(da)} | {verdict} |")
+    return lines
+
+
 def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
     mi = doc["machine"]
     seeds = ", ".join(str(s) for s in doc["seeds"])
@@ -264,6 +326,13 @@ def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
         if g in ("main", "samplers") or not any(v["group"] == g for v in doc["variants"]):
             continue
         md += ["", f"## {GROUP_TITLES.get(g, g)}", ""] + ablation_table(doc, agg, g)
+    claims = claims_table(doc)
+    if len(claims) > 2:
+        md += ["", "## The paper's claims, measured here", "",
+               "Paired differences of success rate over the same queries (a − b). \"agrees\": the 95% "
+               "interval of the easy-object difference (the paper's headline subset) excludes 0 on the paper's "
+               "side, or contains 0 where the paper's difference is under 0.05 (no difference); \"not "
+               "resolved\": the interval contains 0.", ""] + claims
     md += ["", "## Absent targets (queries for things that are not on the site)", "",
            "AUC: the method's best score (or its confidence) as a detector of present against absent "
            "targets (0.5 = no separation). `found` / `confidence` appear when the method's answer has them.", ""]

@@ -37,8 +37,12 @@ def brute_force_cells(p, yaw, origin, shape, cfg, boxes) -> set[int]:
     cells = (iy * nx + ix).ravel()
     centre = np.stack([origin[0] + (ix.ravel() + 0.5) * cfg.cell_m, origin[1] + (iy.ravel() + 0.5) * cfg.cell_m], 1)
     d = centre - p[:2]
-    ok = np.hypot(d[:, 0], d[:, 1]) <= cfg.range_m
-    ok &= np.abs(wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - yaw)) <= math.radians(cfg.hfov_deg) / 2
+    r = np.linalg.norm(d, axis=1)
+    ok = r <= cfg.range_m
+    ok &= d @ np.array([math.cos(yaw), math.sin(yaw)]) >= r * math.cos(math.radians(cfg.hfov_deg) / 2)
+    # (the same as |bearing - yaw| <= hfov/2, away from the boundary's rounding)
+    wide = np.abs(wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - yaw)) <= math.radians(cfg.hfov_deg) / 2 + 1e-9
+    assert not (ok & ~wide).any()
     idx = np.flatnonzero(ok)
     vis = ~segments_hit_boxes(np.repeat(p[None, :2], len(idx), 0), centre[idx], boxes)
     return set(cells[idx[vis]].tolist())

@@ -128,6 +128,19 @@ def test_report_writer_produces_every_table(tmp_path):
     assert aggregate(doc).keys() == agg.keys()
 
 
+def test_paired_difference_over_the_same_queries():
+    from lamp_core.bench.report import claims_table, paired_difference
+
+    doc = _fixture_doc()
+    a, b = doc["variants"][0]["key"], doc["variants"][4]["key"]
+    d = paired_difference(doc, a, b, "all", n=300)
+    want = np.mean([float(x["success"]) - float(y["success"]) for s in ("1", "2")
+                    for x, y in zip(doc["results"][a]["per_seed"][s]["rows"], doc["results"][b]["per_seed"][s]["rows"])])
+    assert d["diff"] == pytest.approx(want) and d["n"] == 16 and d["ci"][0] <= d["diff"] <= d["ci"][1]
+    lines = claims_table(doc)
+    assert len(lines) == 2 + 5 and all(ln.rstrip().endswith(("yes |", "no |", "not resolved |")) for ln in lines[2:])
+
+
 def test_auc_and_bootstrap():
     assert auc([2, 3], [0, 1]) == 1.0 and auc([0, 1], [2, 3]) == 0.0 and auc([1], [1]) == 0.5
     lo, hi = bootstrap_ci([np.array([1, 0] * 50), np.array([1] * 100)], 500)
