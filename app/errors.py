@@ -68,6 +68,10 @@ _TYPES = [
     ProblemType("BAD_POSE", 422, "Bad pose",
                 "A pose is malformed, has non-finite numbers or a zero quaternion, or is not in the "
                 "`map` frame."),
+    ProblemType("START_OFF_MAP", 422, "Start off the map",
+                "The start is farther than `options.max_start_distance_m` (default "
+                "`LAMP_MAX_START_DISTANCE_M`, 25 m) from every graph node of its level: check the frame "
+                "and the level."),
     ProblemType("BAD_GOAL", 422, "Bad goal",
                 "The goal needs exactly one of `text`, `embedding` or `image`, with finite values."),
     ProblemType("EMPTY_TEXT", 422, "Empty goal text", "`goal.text` is empty or only whitespace."),
@@ -135,6 +139,11 @@ class ApiError(StarletteHTTPException):
         self.code = code
         self.title = title or (pt.title if pt else code.replace("_", " ").capitalize())
         self.errors = errors or []
+
+
+def not_ready(detail: str = "maps are still loading; retry shortly", retry_after: int = 5) -> ApiError:
+    """503 ``NOT_READY`` with ``Retry-After``: the one place that says maps are still loading."""
+    return ApiError("NOT_READY", detail, headers={"Retry-After": str(retry_after)})
 
 
 def api_error_from_lamp(e: LampError) -> ApiError:

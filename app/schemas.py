@@ -5,13 +5,14 @@ in the site's ``map`` frame (REP 103/105: right-handed, z up, metres). Quaternio
 always objects, never bare arrays. Every pose in a response carries ``level_name`` and
 ``yaw`` (rad, counter-clockwise from +x).
 
-Which body frame a pose's orientation describes is part of its name:
+Which body frame a pose's orientation describes is part of its name (``lamp_core.query``):
 
-* ``pose`` of goals, candidates, graph nodes and fine-path poses: the **camera** pose
-  ``T_map_camera`` with OpenCV optical axes (z forward, x right, y down), as stored in the map;
-* ``base_pose`` of the goal and ``pose`` of coarse-path waypoints: a REP 103 **base_link**
-  orientation (x forward, z up) with the same heading — what Nav2 ``NavigateToPose`` /
-  ``NavigateThroughPoses`` expect.
+* ``pose`` everywhere in a query answer: a REP 103 **base_link** pose (x forward, z up) at the
+  level's ground height (its elevation) — what Nav2 ``NavigateToPose`` /
+  ``NavigateThroughPoses`` expect; ``nav_path`` is a ready ``nav_msgs/Path``;
+* ``camera_pose``: the **camera** pose ``T_map_camera`` with OpenCV optical axes (z forward,
+  x right, y down), as stored in the map. (Graph nodes of ``/v1/sites/.../nodes`` are camera
+  poses under ``pose``, as before.)
 """
 
 from __future__ import annotations
@@ -84,11 +85,27 @@ class StartPose(_Strict):
         return self
 
 
+class Time(BaseModel):
+    """``builtin_interfaces/Time``."""
+
+    sec: int
+    nanosec: int = Field(ge=0, le=999_999_999)
+
+
+class Header(_Strict):
+    """``std_msgs/Header`` of a ``PoseStamped`` start (``frame_id`` must be ``map``)."""
+
+    frame_id: str = Field(description="Must be 'map' (REP 105).")
+    stamp: Time | None = None
+
+
 class Start(_Strict):
     """Where the robot is, in the ``map`` frame: ``pose`` (``position`` + ``orientation`` or
-    ``yaw``), or ``position`` + ``yaw`` directly."""
+    ``yaw``), ``position`` + ``yaw`` directly, or a ``geometry_msgs/PoseStamped``
+    (``header`` + ``pose``)."""
 
     level_name: str | None = Field(None, description="Level (floor) of the start; optional on one-level sites.")
+    header: Header | None = Field(None, description="PoseStamped header; `header.frame_id` must be 'map'.")
     frame_id: str = Field("map", description="Must be 'map' (REP 105): poses in 'odom' drift.")
     pose: StartPose | None = None
     position: Point | None = None
@@ -101,6 +118,8 @@ class Start(_Strict):
     def _one_form(self) -> "Start":
         if self.pose is not None and (self.position is not None or self.yaw is not None):
             raise ValueError("give either 'pose' or 'position' + 'yaw', not both")
+        if self.header is not None and self.pose is None:
+            raise ValueError("a PoseStamped start ('header') needs 'pose'")
         if self.pose is None:
             if self.position is None:
                 raise ValueError("missing 'pose' (or 'position' + 'yaw')")
@@ -123,12 +142,14 @@ class QueryOptions(_Strict):
     candidate_separation_m: float | None = Field(None, ge=0, le=1000,
                                                  description="Minimum distance (m) between top-k candidates.")
     seed: int | None = Field(None, ge=0, description="Seed of fine-stage sampling (queries are deterministic).")
+    found_threshold: float | None = Field(
+        None, ge=0, le=1, description="Confidence below which the answer says `found: false` (planner default).")
     return_node_scores: bool = Field(False, description="Include the cosine of every graph node (`node_scores`).")
-
-    def planner_kwargs(self) -> dict:
-        keys = ("fine", "lambda_dist", "n_candidates", "candidate_radius_m", "refine_steps",
-                "max_offset_from_visited_m", "candidate_separation_m", "seed")
-        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+    nav_path_spacing_m: float | None = Field(
+        None, gt=0, le=1000, description="Longest gap (m) between `nav_path` via-points (default 2).")
+    max_start_distance_m: float | None = Field(
+        None, gt=0, le=100_000, description="A start farther (m) from every graph node is refused with "
+                                            "START_OFF_MAP (default `LAMP_MAX_START_DISTANCE_M`, 25).")
 
 
 class QueryRequest(_Strict):
@@ -143,75 +164,113 @@ class QueryRequest(_Strict):
         description="Optional robot or client id (e.g. `amr-07`): shown in the operators' live fleet view; "
                     "never used as a metric label.")
 
+    def contract_dict(self) -> dict:
+        """``{goal, start, options}`` as ``lamp_core.query.run_query`` takes it."""
+        return self.model_dump(mode="json", exclude_none=True, include={"goal", "start", "options"})
+
 
 # ---------------------------------------------------------------------- query response
-class PoseOnLevel(BaseModel):
+# The answer is built by lamp_core.query.answer (one owner for CLI, HTTP and viewer); these
+# models document and validate it (extra="forbid": a field the models do not declare fails).
+class PoseOnLevel(_Strict):
+    """A base_link pose on a level (coarse-path waypoints)."""
+
     level_name: str
-    pose: Pose
+    pose: Pose = Field(description="REP 103 base_link pose at the level's ground height (elevation).")
     yaw: float = Field(description="Heading (rad, CCW from +x).")
 
 
-class GoalOut(BaseModel):
-    level_name: str
-    pose: Pose = Field(description="Camera pose T_map_camera (OpenCV optical axes) that looks at the goal.")
-    base_pose: Pose = Field(description="Same position, REP 103 base_link orientation (heading `yaw`).")
-    yaw: float
+class PlacedPose(PoseOnLevel):
+    """A place the robot can drive to, with the camera pose the map scored there."""
+
+    camera_pose: Pose = Field(description="Camera pose T_map_camera (OpenCV optical axes: z forward, y down).")
+
+
+class StartOut(PoseOnLevel):
+    node_id: int = Field(description="Graph node the route starts from.")
+    distance_to_graph_m: float = Field(description="Distance (m, floor plane) from the start to the nearest node.")
+
+
+class GoalOut(PlacedPose):
     score: float = Field(description="Cosine similarity of the field's mean direction to the goal.")
     kappa: float = Field(description="vMF concentration of the field at the goal (certainty).")
     mean_cosine: float | None = Field(None, description="Expected cosine A_d(kappa) under the vMF.")
     node_id: int = Field(description="Graph node the coarse stage chose.")
 
 
-class CandidateOut(BaseModel):
+class CandidateOut(PlacedPose):
     node_id: int
-    level_name: str
-    pose: Pose
-    yaw: float
     score: float
     kappa: float
 
 
-class PathNode(BaseModel):
+class PathNode(PlacedPose):
     node_id: int
-    level_name: str
-    pose: Pose
-    yaw: float
 
 
-class CoarsePath(BaseModel):
+class CoarsePath(_Strict):
     level_name: str
-    nodes: list[PathNode] = Field(description="Graph nodes of the A* route, start node first.")
+    nodes: list[PathNode] = Field(description="Graph nodes of the route (shortest path, Dijkstra), start node first.")
     waypoints: list[PoseOnLevel] = Field(
-        description="Traversed polyline from the start through the route (base_link headings along "
-                    "the path), ready for NavigateThroughPoses.")
+        description="Traversed polyline from the start through the route, base_link headings along the path.")
     length_m: float
 
 
-class FinePath(BaseModel):
+class FinePath(_Strict):
     level_name: str
-    poses: list[PoseOnLevel] = Field(description="Camera poses from the coarse goal node to the refined goal.")
+    poses: list[PlacedPose] = Field(description="From the coarse goal node to the refined goal.")
     length_m: float
 
 
-class Timing(BaseModel):
+class PoseStamped(_Strict):
+    """``geometry_msgs/PoseStamped``."""
+
+    header: Header
+    pose: Pose
+
+
+class NavPath(_Strict):
+    """``nav_msgs/Path`` (rosbridge JSON): via-points for Nav2 ``FollowPath`` / ``NavigateThroughPoses``."""
+
+    header: Header
+    poses: list[PoseStamped] = Field(description="base_link poses at most `nav_path_spacing_m` apart; the last is "
+                                                 "`goal.pose`.")
+
+
+class Leg(_Strict):
+    """The route on one level (one Nav2 ``NavigateThroughPoses`` per leg)."""
+
+    level_name: str
+    elevation_m: float
+    coarse_path: CoarsePath
+    fine_path: FinePath
+    nav_path: NavPath
+
+
+class Timing(_Strict):
     text_embed: float
     coarse: float
     fine: float
     total: float
 
 
-class QueryResponse(BaseModel):
+class QueryResponse(_Strict):
     query_id: str
     site_id: str
     level_name: str
-    frame_id: str = "map"
+    frame_id: Literal["map"] = "map"
+    found: bool = Field(description="The goal is judged present on this map (`confidence` >= the threshold).")
+    confidence: float | None = Field(None, description="0..1: how sure the service is that the goal is on this map.")
+    start: StartOut
     goal: GoalOut
     candidates: list[CandidateOut]
     coarse_path: CoarsePath
     fine_path: FinePath
+    nav_path: NavPath
+    legs: list[Leg] = Field(description="One leg per level, in driving order (one on a one-level route).")
     scores: dict[str, float]
     timing_ms: Timing
-    map_version: int
+    map_version: int | None = Field(description="Version of the served map (null from `lamp query` on a bundle).")
     encoder: str
     simulated: bool = Field(description="The map was built from a simulated sensor.")
     node_scores: list[float] | None = None

@@ -61,8 +61,7 @@ class ServiceViewerBackend:
 
     def query(self, request: dict) -> dict:
         try:
-            req = QueryRequest.model_validate(request)
-            return self.engine.query(req).model_dump(mode="json")
+            return self.engine.query(QueryRequest.model_validate(request))
         except ValidationError as e:
             errs = validation_errors([{**err, "loc": ("body", *err.get("loc", ()))} for err in e.errors()])
             detail = "; ".join(f"{x['pointer']}: {x['detail']}" for x in errs)

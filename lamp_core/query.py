@@ -1,0 +1,518 @@
+"""The query contract (DESIGN.md §6): one owner of goal resolution, start parsing and the
+answer, so that ``lamp query``, ``POST /v1/query`` and the viewer speak the same JSON.
+
+* :func:`resolve_goal` — ``{text | embedding | image}`` -> unit embedding ``[d]`` in the
+  map's space (length and dimension rules);
+* :func:`parse_start` — a start given as ``position`` + ``yaw``, a ``pose`` (quaternion in
+  ``base_link`` or camera convention, or ``yaw``), or ``geometry_msgs/PoseStamped``-shaped
+  ``{header: {frame_id, stamp?}, pose}``; anything not in the ``map`` frame is refused;
+* :func:`answer` — a :class:`~lamp_core.planner.QueryResult` as a plain JSON-ready dict;
+* :func:`run_query` — the three in order on one map (what every door calls).
+
+Frames in the answer: every ``pose`` is a robot pose — REP 103 ``base_link`` (x forward,
+z up) at the level's ground height (its elevation) with heading ``yaw``. Camera poses
+(``T_map_camera``, OpenCV optical axes) are under ``camera_pose``. Everything is in the
+``map`` frame (REP 105). ``nav_path`` is a ``nav_msgs/Path`` in rosbridge JSON (thinned to
+via-points) for Nav2 ``FollowPath`` or the ``poses`` of ``NavigateThroughPoses``.
+
+Errors are :class:`~lamp_core.errors.QueryError` with a stable ``code`` and the JSON
+pointer of the offending input; the service maps them to RFC 9457 problems.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+import math
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, QueryError
+from .geometry import (base_quat_from_yaw, camera_quat_from_yaw, canonicalize_quat, yaw_from_base_quat,
+                       yaw_from_camera_quat)
+
+FRAME_ID = "map"
+"""The only frame poses are given and answered in (REP 105)."""
+DEFAULT_MAX_TEXT_LENGTH = 1000
+"""Longest accepted goal text (characters); the service's ``LAMP_MAX_TEXT_LENGTH``."""
+DEFAULT_MAX_START_DISTANCE_M = 25.0
+"""A start farther than this (m, in the floor plane) from every graph node is off the map."""
+DEFAULT_NAV_PATH_SPACING_M = 2.0
+"""Longest gap (m) between consecutive via-points of ``nav_path``."""
+NAV_PATH_TOLERANCE_M = 0.25
+"""``nav_path`` stays within this distance (m) of the traversed route it thins."""
+MAX_IMAGE_PIXELS = 40_000_000
+QUAT_NORM_TOLERANCE = 0.05
+"""A start quaternion's norm may differ from 1 by this much (it is then normalised)."""
+
+ANSWER_OPTIONS = ("return_node_scores", "nav_path_spacing_m", "max_start_distance_m")
+"""Query options the contract handles itself; every other option goes to the planner."""
+
+
+# ---------------------------------------------------------------------- goal
+@dataclass(frozen=True)
+class GoalVector:
+    z: np.ndarray  # [d] float32, unit
+    kind: str  # "text" | "embedding" | "image"
+    embed_ms: float
+
+
+def check_text(text: Any, max_length: int = DEFAULT_MAX_TEXT_LENGTH, pointer: str = "/goal/text") -> str:
+    """The goal text stripped; EMPTY_TEXT / TEXT_TOO_LONG / BAD_GOAL otherwise."""
+    if not isinstance(text, str):
+        raise QueryError(f"{pointer} must be a string, got {type(text).__name__}", code="BAD_GOAL", pointer=pointer)
+    if not text.strip():
+        raise QueryError("the goal text is empty", code="EMPTY_TEXT", pointer=pointer)
+    if len(text) > max_length:
+        raise QueryError(f"the goal text has {len(text)} characters; the limit is {max_length}",
+                         code="TEXT_TOO_LONG", pointer=pointer)
+    return text.strip()
+
+
+def decode_image(data: str | bytes):
+    """A goal image (raw bytes, base64 text or a ``data:`` URL) -> RGB ``PIL.Image``."""
+    if isinstance(data, str):
+        if data.startswith("data:") and "," in data:
+            data = data.split(",", 1)[1]
+        try:
+            raw = base64.b64decode(data, validate=True)
+        except (binascii.Error, ValueError):
+            raise QueryError("goal.image is not valid base64", code="BAD_GOAL", pointer="/goal/image") from None
+    elif isinstance(data, (bytes, bytearray)):
+        raw = bytes(data)
+    else:
+        raise QueryError("goal.image must be base64 text", code="BAD_GOAL", pointer="/goal/image")
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(raw)) as im:
+            if im.width * im.height > MAX_IMAGE_PIXELS:
+                raise QueryError(f"goal.image is {im.width}x{im.height}: more than {MAX_IMAGE_PIXELS} pixels",
+                                 code="BAD_GOAL", pointer="/goal/image")
+            return im.convert("RGB")
+    except UnidentifiedImageError:  # its message names a Python object (an address): say it plainly
+        raise QueryError("goal.image is not a readable image (send PNG or JPEG)", code="BAD_GOAL",
+                         pointer="/goal/image") from None
+    except (OSError, Image.DecompressionBombError) as e:
+        raise QueryError(f"goal.image is not a readable image: {e}", code="BAD_GOAL", pointer="/goal/image") from None
+
+
+def resolve_goal(goal: Any, lamp_map, *, device: str = "cpu",
+                 embed_text: Callable[[str], np.ndarray] | None = None,
+                 max_text_length: int = DEFAULT_MAX_TEXT_LENGTH) -> GoalVector:
+    """``goal`` = exactly one of ``{"text"}``, ``{"embedding"}`` (any scale, the map's dimension)
+    or ``{"image"}`` (bytes or base64; maps whose encoder embeds images) -> unit ``[d]``.
+
+    ``embed_text(text) -> [d]`` embeds with the map's encoder (the service passes its cache).
+    """
+    if not isinstance(goal, Mapping):
+        raise QueryError("the goal must be an object with one of text, embedding or image", code="BAD_GOAL",
+                         pointer="/goal")
+    unknown = sorted(set(goal) - {"text", "embedding", "image"})
+    if unknown:
+        raise QueryError(f"unknown goal member(s) {unknown}", code="BAD_GOAL", pointer=f"/goal/{unknown[0]}")
+    given = [k for k in ("text", "embedding", "image") if goal.get(k) is not None]
+    if len(given) != 1:
+        raise QueryError(f"the goal needs exactly one of text, embedding or image; got {', '.join(given) or 'none'}",
+                         code="BAD_GOAL", pointer="/goal")
+    kind = given[0]
+    t0 = time.perf_counter()
+    if kind == "text":
+        text = check_text(goal["text"], max_text_length)
+        if embed_text is None:
+            from .encoders import get_encoder
+
+            z = get_encoder(lamp_map.encoder_id, device=device).embed_text([text])[0]
+        else:
+            z = embed_text(text)
+    elif kind == "embedding":
+        z = goal["embedding"]
+        if not isinstance(z, (list, tuple, np.ndarray)) or any(isinstance(v, (bool, str)) for v in z):
+            raise QueryError("goal.embedding must be a list of numbers", code="BAD_GOAL", pointer="/goal/embedding")
+    else:
+        from .encoders import get_encoder
+
+        enc = get_encoder(lamp_map.encoder_id, device=device)
+        if not callable(getattr(enc, "embed_images", None)):
+            raise QueryError(f"this map's encoder ({lamp_map.encoder_id}) embeds text only; send goal.text or "
+                             f"goal.embedding", code="GOAL_NOT_SUPPORTED", pointer="/goal/image")
+        z = enc.embed_images([decode_image(goal["image"])])[0]
+    z = lamp_map.planner.check_goal(np.asarray(z, dtype=np.float32))  # WRONG_DIMENSION / BAD_GOAL; unit
+    return GoalVector(z=z, kind=kind, embed_ms=(time.perf_counter() - t0) * 1e3)
+
+
+# ---------------------------------------------------------------------- start
+@dataclass(frozen=True)
+class StartPose:
+    """A parsed start: the planner's camera pose and the robot's heading."""
+
+    pose: np.ndarray  # [7] T_map_camera (OpenCV axes, level camera), the map's convention
+    yaw: float  # heading (rad, CCW from +x)
+    level_name: str | None
+
+
+def _number(v: Any, pointer: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise QueryError(f"{pointer} must be a number, got {v!r}", code="BAD_POSE", pointer=pointer)
+    if not math.isfinite(v):
+        raise QueryError(f"{pointer} is not finite ({v!r})", code="BAD_POSE", pointer=pointer)
+    return float(v)
+
+
+def _members(d: Any, pointer: str, allowed: set[str], required: tuple[str, ...] = ()) -> Mapping:
+    if not isinstance(d, Mapping):
+        raise QueryError(f"{pointer} must be an object", code="BAD_POSE", pointer=pointer)
+    extra = sorted(set(d) - allowed)
+    if extra:
+        raise QueryError(f"{pointer}/{extra[0]}: unknown member (allowed: {', '.join(sorted(allowed))})",
+                         code="BAD_POSE", pointer=f"{pointer}/{extra[0]}")
+    for k in required:
+        if d.get(k) is None:
+            raise QueryError(f"{pointer}/{k} is missing", code="BAD_POSE", pointer=f"{pointer}/{k}")
+    return d
+
+
+def _position(p: Any, pointer: str) -> np.ndarray:
+    p = _members(p, pointer, {"x", "y", "z"}, ("x", "y"))
+    return np.array([_number(p["x"], f"{pointer}/x"), _number(p["y"], f"{pointer}/y"),
+                     _number(p.get("z", 0.0), f"{pointer}/z")])
+
+
+def _check_frame(frame_id: Any, pointer: str) -> None:
+    if frame_id != FRAME_ID:
+        raise QueryError(f"start frame_id is {frame_id!r}; send the pose in the '{FRAME_ID}' frame "
+                         f"(REP 105: odom drifts; transform it with the robot's map -> odom estimate)",
+                         code="BAD_POSE", pointer=pointer)
+
+
+def parse_start(start: Any) -> StartPose:
+    """Parse a start in any accepted form (module docstring) into a :class:`StartPose`.
+
+    * ``{"position": {x, y, z?}, "yaw": rad}``;
+    * ``{"pose": {"position", "orientation": {x, y, z, w}}}`` (``orientation_frame``
+      ``"base_link"`` (default, REP 103) or ``"camera"`` (OpenCV optical)), or
+      ``{"pose": {"position", "yaw"}}``;
+    * ``geometry_msgs/PoseStamped``-shaped ``{"header": {"frame_id": "map", "stamp"?}, "pose": ...}``.
+
+    Optional everywhere: ``level_name``, ``frame_id`` (must be ``"map"``). The camera pose is
+    level (no pitch) with the start's heading, as the planner takes it.
+    """
+    s = _members(start, "/start", {"level_name", "frame_id", "header", "pose", "position", "yaw",
+                                   "orientation_frame"})
+    if s.get("frame_id") is not None:
+        _check_frame(s["frame_id"], "/start/frame_id")
+    if s.get("header") is not None:
+        h = _members(s["header"], "/start/header", {"frame_id", "stamp", "seq"}, ("frame_id",))
+        _check_frame(h["frame_id"], "/start/header/frame_id")
+        if s.get("pose") is None:
+            raise QueryError("a PoseStamped start needs 'pose' beside 'header'", code="BAD_POSE",
+                             pointer="/start/pose")
+    level = s.get("level_name")
+    if level is not None and not isinstance(level, str):
+        raise QueryError("/start/level_name must be a string", code="BAD_POSE", pointer="/start/level_name")
+    frame = s.get("orientation_frame", "base_link")
+    if frame not in ("base_link", "camera"):
+        raise QueryError(f"/start/orientation_frame is {frame!r}; use 'base_link' or 'camera'", code="BAD_POSE",
+                         pointer="/start/orientation_frame")
+    if s.get("pose") is not None:
+        if s.get("position") is not None or s.get("yaw") is not None:
+            raise QueryError("give either 'pose' or 'position' + 'yaw', not both", code="BAD_POSE", pointer="/start")
+        p = _members(s["pose"], "/start/pose", {"position", "orientation", "yaw"}, ("position",))
+        t = _position(p["position"], "/start/pose/position")
+        if (p.get("orientation") is None) == (p.get("yaw") is None):
+            raise QueryError("/start/pose needs exactly one of 'orientation' (quaternion) or 'yaw' (rad)",
+                             code="BAD_POSE", pointer="/start/pose")
+        if p.get("orientation") is not None:
+            o = _members(p["orientation"], "/start/pose/orientation", {"x", "y", "z", "w"}, ("x", "y", "z", "w"))
+            q = np.array([_number(o[k], f"/start/pose/orientation/{k}") for k in "xyzw"])
+            n = float(np.linalg.norm(q))
+            if n < 1e-9:
+                raise QueryError("start orientation is the zero quaternion", code="BAD_POSE",
+                                 pointer="/start/pose/orientation")
+            if abs(n - 1.0) > QUAT_NORM_TOLERANCE:
+                raise QueryError(f"start orientation is not a unit quaternion (norm {n:.4g}, expected 1)",
+                                 code="BAD_POSE", pointer="/start/pose/orientation")
+            q = canonicalize_quat(q / n)
+            yaw = float(yaw_from_base_quat(q) if frame == "base_link" else yaw_from_camera_quat(q))
+        else:
+            yaw = _number(p["yaw"], "/start/pose/yaw")
+    else:
+        if s.get("position") is None:
+            raise QueryError("the start needs 'pose' (or 'position' + 'yaw')", code="BAD_POSE", pointer="/start")
+        t = _position(s["position"], "/start/position")
+        if s.get("yaw") is None:
+            raise QueryError("'position' needs 'yaw' (rad); or send 'pose' with an orientation", code="BAD_POSE",
+                             pointer="/start/yaw")
+        yaw = _number(s["yaw"], "/start/yaw")
+    return StartPose(pose=np.concatenate([t, camera_quat_from_yaw(yaw)]), yaw=float(math.remainder(yaw, 2 * math.pi)),
+                     level_name=level)
+
+
+def start_distance(lamp_map, start: StartPose) -> float:
+    """Distance (m, in the floor plane) from the start to the nearest graph node."""
+    d = np.linalg.norm(np.asarray(lamp_map.graph.poses, dtype=np.float64)[:, :2] - start.pose[None, :2], axis=1)
+    return float(d.min()) if len(d) else math.inf
+
+
+def check_start_on_map(lamp_map, start: StartPose, max_distance_m: float = DEFAULT_MAX_START_DISTANCE_M) -> float:
+    """The start's distance to the graph; START_OFF_MAP when it exceeds ``max_distance_m``."""
+    d = start_distance(lamp_map, start)
+    if d > max_distance_m:
+        lo, hi = lamp_map.bounds()
+        raise QueryError(f"the start ({start.pose[0]:.2f}, {start.pose[1]:.2f}) is {d:.1f} m from the nearest graph "
+                         f"node of level {lamp_map.level!r} (limit {max_distance_m:g} m, options.max_start_distance_m); "
+                         f"the map spans x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f}",
+                         code="START_OFF_MAP", pointer="/start")
+    return d
+
+
+# ---------------------------------------------------------------------- answer pieces
+def ros_pose(position: np.ndarray, quat: np.ndarray) -> dict[str, Any]:
+    """``[3]`` + ``[4]`` xyzw -> ``geometry_msgs/Pose`` dict."""
+    p = [float(v) for v in position[:3]]
+    q = [float(v) for v in quat]
+    return {"position": {"x": p[0], "y": p[1], "z": p[2]},
+            "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
+
+
+def base_pose(position: np.ndarray, yaw: float, elevation: float) -> dict[str, Any]:
+    """A REP 103 ``base_link`` pose at ground height ``elevation`` with heading ``yaw``."""
+    return ros_pose(np.array([position[0], position[1], elevation]), base_quat_from_yaw(float(yaw)))
+
+
+def camera_yaw(camera_pose: np.ndarray) -> float:
+    return float(yaw_from_camera_quat(np.asarray(camera_pose, dtype=np.float64)[3:]))
+
+
+def placed(camera_pose: np.ndarray, level_name: str, elevation: float, yaw: float | None = None) -> dict[str, Any]:
+    """``{level_name, pose (base_link), camera_pose (optical), yaw}`` of one camera pose ``[7]``."""
+    c = np.asarray(camera_pose, dtype=np.float64)
+    yaw = camera_yaw(c) if yaw is None else float(yaw)
+    return {"level_name": level_name, "pose": base_pose(c[:3], yaw, elevation), "camera_pose": ros_pose(c[:3], c[3:]),
+            "yaw": yaw}
+
+
+def path_headings(points: np.ndarray, final_yaw: float | None = None) -> np.ndarray:
+    """Heading (rad) of travel at each of ``points [P, >=2]``: towards the next distinct point;
+    the last point (and trailing repeats) take ``final_yaw`` (default: the last heading)."""
+    P = len(points)
+    yaws = np.zeros(P)
+    nxt = None  # heading towards the next distinct point, scanning backwards
+    for i in range(P - 1, -1, -1):
+        if i + 1 < P and np.linalg.norm(points[i + 1, :2] - points[i, :2]) >= 1e-6:
+            d = points[i + 1, :2] - points[i, :2]
+            nxt = float(np.arctan2(d[1], d[0]))
+        yaws[i] = nxt if nxt is not None else (final_yaw if final_yaw is not None else 0.0)
+    if P and final_yaw is not None:
+        yaws[-1] = final_yaw
+    return yaws
+
+
+def simplify_polyline(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """Indices of the vertices kept by Ramer–Douglas–Peucker in the floor plane (the kept
+    polyline stays within ``tolerance`` of every dropped vertex); first and last always kept."""
+    P = len(points)
+    if P <= 2:
+        return np.arange(P)
+    keep = np.zeros(P, dtype=bool)
+    keep[[0, -1]] = True
+    stack = [(0, P - 1)]
+    xy = np.asarray(points, dtype=np.float64)[:, :2]
+    while stack:
+        a, b = stack.pop()
+        if b <= a + 1:
+            continue
+        seg = xy[b] - xy[a]
+        L = float(np.linalg.norm(seg))
+        rel = xy[a + 1:b] - xy[a]
+        if L < 1e-9:
+            d = np.linalg.norm(rel, axis=1)
+        else:
+            t = np.clip(rel @ seg / (L * L), 0.0, 1.0)
+            d = np.linalg.norm(rel - t[:, None] * seg, axis=1)
+        i = int(np.argmax(d))
+        if d[i] > tolerance:
+            m = a + 1 + i
+            keep[m] = True
+            stack += [(a, m), (m, b)]
+    return np.flatnonzero(keep)
+
+
+def via_points(points: np.ndarray, spacing_m: float, tolerance_m: float = NAV_PATH_TOLERANCE_M) -> np.ndarray:
+    """Thin a dense route ``[P, 3]`` to via-points: RDP within ``tolerance_m`` (no corner is
+    cut by more), then straight stretches split so no gap exceeds ``spacing_m``. The first
+    point (where the robot is) is dropped; the last is kept. ``[V, 3]``."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) == 0:
+        return pts.reshape(0, 3)
+    keep = [pts[0]]
+    for p in pts[1:]:  # drop repeats
+        if np.linalg.norm(p[:2] - keep[-1][:2]) > 1e-6:
+            keep.append(p)
+    pts = np.stack(keep)
+    if len(pts) == 1:
+        return pts
+    corners = pts[simplify_polyline(pts, tolerance_m)]
+    out = []
+    for a, b in zip(corners[:-1], corners[1:]):
+        n = max(1, int(math.ceil(np.linalg.norm(b[:2] - a[:2]) / spacing_m - 1e-9)))
+        for k in range(1, n + 1):
+            out.append(a + (b - a) * (k / n))
+    return np.stack(out)
+
+
+def ros_time(t: float) -> dict[str, int]:
+    """``builtin_interfaces/Time`` ``{sec, nanosec}`` of a POSIX time."""
+    sec = int(math.floor(t))
+    return {"sec": sec, "nanosec": min(int(round((t - sec) * 1e9)), 999_999_999)}
+
+
+def nav_path(route: np.ndarray, goal_position: np.ndarray, goal_yaw: float, elevation: float, *,
+             spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, stamp: dict[str, int] | None = None) -> dict[str, Any]:
+    """``nav_msgs/Path`` (rosbridge JSON) along ``route [P, 3]`` (start first) to the goal:
+    via-points at most ``spacing_m`` apart, base_link headings along the path, z at the level's
+    ``elevation``; the last pose is the goal's base pose."""
+    pts = np.concatenate([np.asarray(route, dtype=np.float64).reshape(-1, 3), np.asarray(goal_position)[None, :3]])
+    v = via_points(pts, spacing_m)  # [V, 3], the start itself dropped
+    heads = path_headings(np.concatenate([pts[:1], v]), final_yaw=goal_yaw)[1:]  # [V]
+    header = {"frame_id": FRAME_ID, "stamp": dict(stamp or ros_time(time.time()))}
+    poses = [{"header": dict(header), "pose": base_pose(p, h, elevation)} for p, h in zip(v, heads)]
+    return {"header": header, "poses": poses}
+
+
+# ---------------------------------------------------------------------- answer
+def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level_name: str | None = None,
+           map_version: int | None = None, query_id: str | None = None, timing_ms: Mapping[str, float] | None = None,
+           nav_path_spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, start_distance_m: float | None = None,
+           return_node_scores: bool = False, stamp: dict[str, int] | None = None) -> dict[str, Any]:
+    """The query answer (DESIGN.md §6) as a plain JSON-ready dict; see docs/api.md for every field."""
+    lv = level_name or lamp_map.level
+    elev = float(lamp_map.elevation)
+    poses = np.asarray(lamp_map.graph.poses, dtype=np.float64)  # [K, 7]
+    node_scores = np.asarray(res.node_scores, dtype=np.float64)  # [K]
+    kappa_nodes = lamp_map.node_embeddings()[1]  # [K]
+    goal_pose = np.asarray(res.goal_pose, dtype=np.float64)
+    goal_yaw = float(res.goal_yaw)
+    mc = getattr(res, "goal_mean_cosine", None)
+    goal = {**placed(goal_pose, lv, elev, goal_yaw), "score": float(res.goal_score), "kappa": float(res.goal_kappa),
+            "mean_cosine": float(mc) if mc is not None and math.isfinite(mc) else None,
+            "node_id": int(res.goal_node)}
+    candidates = [{"node_id": int(c.node), **placed(c.pose, lv, elev), "score": float(c.score),
+                   "kappa": float(c.kappa)} for c in res.candidates]
+    wp = np.asarray(res.coarse_waypoints, dtype=np.float64).reshape(-1, 3)  # [P, 3]
+    fine_poses = np.asarray(res.fine_poses, dtype=np.float64).reshape(-1, 7)  # [M, 7]
+    heads = path_headings(wp, final_yaw=camera_yaw(fine_poses[0]) if len(fine_poses) else goal_yaw)
+    coarse = {"level_name": lv,
+              "nodes": [{"node_id": int(i), **placed(poses[i], lv, elev)} for i in res.coarse_nodes],
+              "waypoints": [{"level_name": lv, "pose": base_pose(p, h, elev), "yaw": float(h)}
+                            for p, h in zip(wp, heads)],
+              "length_m": float(res.coarse_length_m)}
+    fine = {"level_name": lv, "poses": [placed(p, lv, elev) for p in fine_poses], "length_m": float(res.fine_length_m)}
+    route = np.concatenate([wp, fine_poses[:, :3]]) if len(fine_poses) else wp
+    path = nav_path(route, goal_pose[:3], goal_yaw, elev, spacing_m=nav_path_spacing_m, stamp=stamp)
+    path["poses"][-1]["pose"] = goal["pose"]  # exactly the goal's base pose
+    dist = start_distance(lamp_map, start) if start_distance_m is None else float(start_distance_m)
+    sorted_scores = np.sort(node_scores)[::-1]
+    best_node = float(node_scores[res.goal_node]) if len(node_scores) else 0.0
+    scores = {
+        "goal": float(res.goal_score),
+        "best_node": best_node,
+        "fine_gain": float(res.goal_score) - best_node,
+        "margin": float(sorted_scores[0] - sorted_scores[1]) if len(sorted_scores) > 1 else 0.0,
+        "node_mean": float(node_scores.mean()) if len(node_scores) else 0.0,
+        "goal_node_kappa": float(kappa_nodes[res.goal_node]),
+        "start_node_distance_m": float(np.linalg.norm(poses[res.start_node, :3] - start.pose[:3])),
+        "path_length_m": float(res.coarse_length_m) + float(res.fine_length_m),
+    }
+    scores = {k: (v if math.isfinite(v) else 0.0) for k, v in scores.items()}
+    confidence = getattr(res, "confidence", None)
+    return {
+        "query_id": query_id or uuid.uuid4().hex,
+        "site_id": site_id or lamp_map.site,
+        "level_name": lv,
+        "frame_id": FRAME_ID,
+        "found": bool(getattr(res, "found", True)),
+        "confidence": float(confidence) if confidence is not None else None,
+        "start": {"level_name": lv, "pose": base_pose(start.pose[:3], start.yaw, elev), "yaw": start.yaw,
+                  "node_id": int(res.start_node), "distance_to_graph_m": dist},
+        "goal": goal,
+        "candidates": candidates,
+        "coarse_path": coarse,
+        "fine_path": fine,
+        "nav_path": path,
+        "legs": [{"level_name": lv, "elevation_m": elev, "coarse_path": coarse, "fine_path": fine, "nav_path": path}],
+        "scores": scores,
+        "timing_ms": dict(timing_ms or {k: float(v) for k, v in res.timing_ms.items()}),
+        "map_version": map_version,
+        "encoder": lamp_map.encoder_id,
+        "simulated": bool(lamp_map.simulated),
+        "node_scores": [float(v) for v in node_scores] if return_node_scores else None,
+    }
+
+
+# ---------------------------------------------------------------------- one query
+Plan = Callable[..., Any]
+"""``plan(lamp_map, z [d], start_pose [7], **planner_options) -> QueryResult``."""
+
+
+def plan_on_map(lamp_map, z: np.ndarray, start_pose: np.ndarray, **planner_options):
+    """The one call into the map: the two-stage search (``LampMap.query``)."""
+    return lamp_map.query(z, start_pose, **planner_options)
+
+
+def _option(opts: Mapping, key: str, default: float, pointer: str) -> float:
+    v = opts.get(key)
+    if v is None:
+        return default
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise QueryError(f"options.{key} = {v!r}: must be a finite number > 0", code="BAD_OPTIONS", pointer=pointer)
+    return float(v)
+
+
+def run_query(lamp_map, request: Mapping[str, Any], *, level_name: str | None = None, site_id: str | None = None,
+              map_version: int | None = None, device: str = "cpu",
+              embed_text: Callable[[str], np.ndarray] | None = None,
+              max_text_length: int = DEFAULT_MAX_TEXT_LENGTH,
+              max_start_distance_m: float = DEFAULT_MAX_START_DISTANCE_M,
+              plan: Plan = plan_on_map) -> dict[str, Any]:
+    """Answer ``request`` (``{goal, start, options?}``, the body of ``POST /v1/query``; ``site_id``
+    is the caller's business) on one level's map; returns :func:`answer`'s dict.
+
+    ``max_start_distance_m`` is the default of ``options.max_start_distance_m``.
+    """
+    t0 = time.perf_counter()
+    opts = dict(request.get("options") or {})
+    lv = level_name or lamp_map.level
+    start = parse_start(request.get("start"))
+    if start.level_name is not None and start.level_name != lv:
+        raise QueryError(f"this map is level {lv!r}, the start is on {start.level_name!r}", code="UNKNOWN_LEVEL",
+                         pointer="/start/level_name")
+    spacing = _option(opts, "nav_path_spacing_m", DEFAULT_NAV_PATH_SPACING_M, "/options/nav_path_spacing_m")
+    limit = _option(opts, "max_start_distance_m", max_start_distance_m, "/options/max_start_distance_m")
+    dist = check_start_on_map(lamp_map, start, limit)
+    goal = resolve_goal(request.get("goal"), lamp_map, device=device, embed_text=embed_text,
+                        max_text_length=max_text_length)
+    planner_options = {k: v for k, v in opts.items() if k not in ANSWER_OPTIONS and v is not None}
+    try:
+        res = plan(lamp_map, goal.z, start.pose, **planner_options)
+    except ConfigError as e:
+        field = getattr(e, "pointer", None)
+        raise QueryError(str(e), code="BAD_OPTIONS", pointer=f"/options/{field}" if field else "/options") from None
+    timing = {"text_embed": goal.embed_ms if goal.kind == "text" else 0.0,
+              "coarse": float(res.timing_ms.get("coarse", 0.0)), "fine": float(res.timing_ms.get("fine", 0.0)),
+              "total": (time.perf_counter() - t0) * 1e3}
+    return answer(res, lamp_map, start, site_id=site_id, level_name=lv, map_version=map_version, timing_ms=timing,
+                  nav_path_spacing_m=spacing, start_distance_m=dist,
+                  return_node_scores=bool(opts.get("return_node_scores", False)))
+
+
+def default_start(lamp_map) -> dict[str, Any]:
+    """A start request at the map's first graph node (the CLI's default)."""
+    p = np.asarray(lamp_map.graph.poses[0], dtype=np.float64)
+    return {"position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}, "yaw": camera_yaw(p)}
