@@ -42,7 +42,9 @@ def cmd_sim(args) -> int:
     from .sim import write_sim
 
     out = write_sim(args.out, preset=args.preset, seed=args.seed)
-    print(json.dumps({"capture": str(out), "truth": str(Path(out) / "truth.json")}))
+    site = Path(out) / "site.yaml"  # a multi-level preset: one capture per level + the site file
+    print(json.dumps({"capture": str(out), "truth": str(Path(out) / "truth.json"),
+                      **({"site": str(site)} if site.is_file() else {})}))
     return 0
 
 
@@ -52,7 +54,14 @@ def cmd_build(args) -> int:
     from .build import BuildConfig, build_map
     from .capture import read_capture
     from .sampling import SamplingConfig
+    from .site import build_site, find_site_file
 
+    if not (Path(args.capture) / "capture.json").is_file() and find_site_file(args.capture):
+        site, reports = build_site(args.capture, args.out, preset=args.preset, progress=not args.quiet,
+                                   device=args.device, with_baseline=args.with_baseline)
+        print(json.dumps({"site": str(site), "levels": {lv: {"graph": r["graph"], "timing": r["timing"]}
+                                                         for lv, r in reports.items()}}, default=float))
+        return 0
     cap = read_capture(args.capture)
     preset = args.preset or cap.meta.get("preset") or "default"
     cfg = BuildConfig.preset(preset)
@@ -73,8 +82,11 @@ def cmd_build(args) -> int:
 def cmd_query(args) -> int:
     from .bundle import load_bundle
     from .query import default_start, run_query
+    from .site import find_site_file, load_site, run_site_query
 
-    m = load_bundle(args.bundle)
+    site_file = None if (Path(args.bundle) / "bundle.json").is_file() else find_site_file(args.bundle)
+    site = load_site(site_file, device=args.device) if site_file else None  # every level of a site
+    m = site.maps[site.check_level(args.level or site.levels[0])] if site else load_bundle(args.bundle)
     try:
         options = json.loads(args.options) if args.options else {}
     except json.JSONDecodeError as e:
@@ -86,7 +98,12 @@ def cmd_query(args) -> int:
         options["fine"] = False
 
     def one(goal: dict, start: dict | None, opts: dict) -> dict:
-        request = {"goal": goal, "start": start if start is not None else default_start(m), "options": opts}
+        start = start if start is not None else default_start(m)
+        if site is not None:
+            if "level_name" not in start:
+                start = {**start, "level_name": args.level or m.level}
+            return run_site_query(site, {"goal": goal, "start": start, "options": opts}, device=args.device)
+        request = {"goal": goal, "start": start, "options": opts}
         return run_query(m, request, device=args.device)
 
     if args.batch:
@@ -122,7 +139,10 @@ def cmd_query(args) -> int:
 def cmd_eval(args) -> int:
     from .bundle import load_bundle
     from .evaluate import EvalConfig, evaluate, format_table
+    from .site import find_site_file
 
+    if not (Path(args.bundle) / "bundle.json").is_file() and find_site_file(args.bundle):
+        return _eval_site(args)
     m = load_bundle(args.bundle)
     truth = json.loads(Path(args.truth).read_text())
     cfg = EvalConfig(queries_per_object=args.queries_per_object, starts=args.starts)
@@ -131,6 +151,20 @@ def cmd_eval(args) -> int:
         print(json.dumps(rep, indent=2, default=float))
     else:
         print(format_table(rep))
+    return 0
+
+
+def _eval_site(args) -> int:
+    """``lamp eval`` on a site of several levels: cross-level success (lamp_core.evaluate_site)."""
+    from .evaluate_site import SiteEvalConfig, evaluate_site, format_site_table
+    from .sim_building import read_site_truth
+    from .site import load_site
+
+    site = load_site(args.bundle)
+    site_truth, level_truths = read_site_truth(args.truth)
+    rep = evaluate_site(site, site_truth, level_truths,
+                        SiteEvalConfig(queries_per_object=args.queries_per_object, starts_per_level=args.starts))
+    print(json.dumps(rep, indent=2, default=float) if args.json else format_site_table(rep))
     return 0
 
 
@@ -146,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sim", help="simulate a site (simulated semantic camera) as a lamp-capture/1 directory")
-    s.add_argument("--preset", default="tiny", choices=["tiny", "small", "campus"])
+    s.add_argument("--preset", default="tiny", choices=["tiny", "small", "campus", "building"])
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_sim)
@@ -173,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--image", help="an image file as the goal (maps with an image encoder)")
     q.add_argument("--start", help="x,y,z[,yaw] in the map frame, or a JSON start as POST /v1/query takes it "
                                    "(e.g. a PoseStamped); default: the first graph node")
+    q.add_argument("--level", help="level of --start on a site of several levels (BUNDLE a site file or "
+                                   "directory holding site.yaml: the goal is searched on every level)")
     q.add_argument("--top-k", type=int, default=5)
     q.add_argument("--options", help="JSON object of query options, as in POST /v1/query "
                                      "(e.g. '{\"nav_path_spacing_m\": 1.0}')")
