@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -38,7 +39,7 @@ def cmd_bench_paper(args) -> int:
     if args.queries_per_object is not None:
         preset = replace(preset, queries_per_object=args.queries_per_object)
     out = Path(args.out or f"bench-{args.preset}")
-    cache = Path(args.cache) if args.cache else out / "cache"
+    cache = Path(args.cache or os.environ.get("LAMP_BENCH_CACHE") or Path.home() / ".cache" / "lamp" / "bench")
     t = time.perf_counter()
     doc = run_bench(preset, _seeds(args.seeds), cache=cache, progress=not args.quiet, threads=args.threads)
     doc["preset"] = args.preset
@@ -59,7 +60,8 @@ def add_bench_subparser(sub) -> None:
     p.add_argument("--preset", default="tiny", choices=sorted(BENCH_PRESETS))
     p.add_argument("--seeds", default="1,2,3", help="simulator seeds of the sites (seed 0 is for tuning)")
     p.add_argument("--out", default=None, help="output directory (default: bench-<preset>)")
-    p.add_argument("--cache", default=None, help="cache of sites and builds (default: <out>/cache)")
+    p.add_argument("--cache", default=None,
+                   help="cache of sites and builds (default: $LAMP_BENCH_CACHE or ~/.cache/lamp/bench)")
     p.add_argument("--groups", default=None, help=f"comma-separated subset of {','.join(GROUPS)}")
     p.add_argument("--starts", type=int, default=None, help="starts per present query (default: the preset's)")
     p.add_argument("--queries-per-object", type=int, default=None, help="phrasings per object (default: the preset's)")

@@ -461,7 +461,7 @@ def write_report(doc: dict[str, Any], out_dir: str | Path, plots: bool = True) -
         for i, p in enumerate(plot_topdown(doc, out / "topdown")):
             written[f"topdown_{i}"] = p
             names.append(p.name)
-    _atomic_write(out / "results.json", json.dumps(doc, indent=1, default=lambda o: o.tolist()))
+    _atomic_write(out / "results.json", json.dumps(doc, separators=(",", ":"), default=lambda o: o.tolist()))
     written["results"] = out / "results.json"
     _atomic_write(out / "report.md", render_markdown(doc, agg, names))
     written["report"] = out / "report.md"

@@ -396,7 +396,8 @@ def run_bench(preset: str | BenchPreset, seeds: list[int], *, cache: str | Path,
             t = time.perf_counter()
             rows, absent, figs = run.ask(method, key in fig_keys and key not in figures)
             info["queries_s"] = time.perf_counter() - t
-            info["resident_bytes"] = int(resident_nbytes(method.planner if v.kind == "implicit" else method))
+            info["resident_bytes"] = int(resident_nbytes(method.planner) if v.kind == "implicit"
+                                         else method.resident_nbytes())
             results[key]["per_seed"][str(seed)] = {**info, "rows": rows, "absent": absent}
             if figs:
                 figures[key] = {"seed": seed, "paths": figs}
