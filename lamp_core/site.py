@@ -667,6 +667,7 @@ class Site:
         self.levels = spec.level_names_by_elevation()
         self.encoder_id, self.dim = next(iter(encs)) if encs else ("", 0)
         self.joined = JoinedGraph(spec, {lv: m.graph for lv, m in maps.items()}, self.config)
+        self._door_poses: dict[tuple, np.ndarray] = {}
 
     @property
     def site_id(self) -> str:
@@ -699,11 +700,17 @@ class Site:
         return out
 
     def door_start_pose(self, level: str, pose: DoorPose) -> np.ndarray:
-        """A camera pose ``[7]`` at a door: the level's median camera height, facing the door's yaw."""
-        from .geometry import camera_quat_from_yaw
+        """A camera pose ``[7]`` at a door: the level's median camera height, facing the door's yaw
+        (cached: doors are few)."""
+        key = (level, pose.x, pose.y, pose.yaw)
+        hit = self._door_poses.get(key)
+        if hit is None:
+            from .geometry import camera_quat_from_yaw
 
-        z = float(np.median(self.maps[level].graph.poses[:, 2]))
-        return np.concatenate([[pose.x, pose.y, z], camera_quat_from_yaw(float(pose.yaw))])
+            z = float(np.median(self.maps[level].graph.poses[:, 2]))
+            hit = np.concatenate([[pose.x, pose.y, z], camera_quat_from_yaw(float(pose.yaw))])
+            self._door_poses[key] = hit
+        return hit.copy()
 
     def query(self, goal: np.ndarray, start_pose: np.ndarray, start_level: str | None = None, *,
               allow_stairs: bool | None = None, plan=None, **options) -> SiteQueryResult:
@@ -733,9 +740,12 @@ class Site:
         J = self.joined
         s_node = m0.planner.nearest_node(start[:3])
         s_glob = J.node(lv0, s_node)
-        dist, _ = J.shortest_paths(s_glob, allow)
+        dist, pred = J.shortest_paths(s_glob, allow)
+        # Arrivals: portals of the goal level entered by a ride (their predecessor is a portal of
+        # another level), not those merely walked to after arriving.
         arrivals = [J.portal_base + i for i, p in enumerate(J.portals)
-                    if p.level == goal_lv and np.isfinite(dist[J.portal_base + i])]
+                    if p.level == goal_lv and np.isfinite(dist[J.portal_base + i])
+                    and pred[J.portal_base + i] >= J.portal_base]
         if not arrivals:
             hint = "" if allow else " (stairs are not allowed: set allow_stairs to use them)"
             raise QueryError(f"the goal is on level {goal_lv!r} but no lift, ramp or stairs connects level "
