@@ -18,6 +18,8 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from fastapi.routing import APIRoute
+from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .db import make_engine, make_session_factory, run_migrations
@@ -166,7 +168,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             services.shutdown()
 
-    app = FastAPI(
+    # Swagger UI and ReDoc assets are served by the service itself (robot networks are often
+    # offline); operationIds are the route functions' names (list_sites, get_site, query, ...).
+    app = FastAPIOffline(
+        generate_unique_id_function=_operation_id,
         title="LAMP — implicit language map service",
         version=_version(),
         description=API_DESCRIPTION,
@@ -216,11 +221,35 @@ def _install_openapi(app: FastAPI) -> None:
             op = schema.get("paths", {}).get(path, {}).get("post")
             if op and "requestBody" in op:
                 op["requestBody"]["content"]["application/json"]["examples"] = examples
-        cache.update(key=key, schema=schema)
+        answer = _example_answer(services, example)
+        for path in ("/v1/query", "/query"):
+            op = schema.get("paths", {}).get(path, {}).get("post")
+            if op and answer is not None:
+                op["responses"]["200"]["content"]["application/json"]["example"] = answer
+        if answer is not None or example is None:
+            cache.update(key=key, schema=schema)
         app.openapi_schema = schema
         return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _operation_id(route: APIRoute) -> str:
+    """Readable operationIds for generated clients: the route function's name."""
+    return route.name
+
+
+def _example_answer(services, example: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The demo site's real answer to the documented example query (None until it is served)."""
+    if services is None or not example or not services.readiness.ready:
+        return None
+    from .schemas import QueryRequest
+
+    try:
+        return services.engine.query(QueryRequest.model_validate(example))
+    except Exception as e:  # noqa: BLE001 - the docs still load without a response example
+        log.warning("no response example for /docs: %s", e)
+        return None
 
 
 def _problem_responses_only(schema: dict[str, Any]) -> None:

@@ -1,0 +1,51 @@
+"""The API reference works offline and names things well: /docs and /redoc load their assets
+from the service itself, operationIds are readable, and the documented examples answer on the
+served demo site."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+_URL_ATTR = re.compile(r"""(?:src|href)\s*=\s*['"]?([^'"\s>]+)""", re.I)
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_docs_reference_no_external_host(tiny_client, page):
+    r = tiny_client.get(page)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    html = r.text
+    assert not re.search(r"https?://|(?<![:\w])//[\w.-]+\.\w", html), re.findall(r"https?://[^\s'\"]+", html)
+    refs = [u.strip("'\"") for u in _URL_ATTR.findall(html) if u.startswith("/")]
+    assert any(u.endswith(".js") for u in refs), refs
+    for u in refs:  # every asset the page needs is served here
+        assert tiny_client.get(u).status_code == 200, u
+    assert "/openapi.json" in html
+
+
+def test_operation_ids_are_readable(tiny_client):
+    spec = tiny_client.get("/openapi.json").json()
+    ids = [op["operationId"] for path in spec["paths"].values() for op in path.values()]
+    assert len(ids) == len(set(ids))
+    for i in ids:
+        assert re.fullmatch(r"[a-z][a-z0-9_]*", i) and "_v1_" not in i, i
+        assert not re.search(r"_(get|post|put|delete)$", i), i
+    assert {"query", "list_sites", "get_site"} <= set(ids)
+
+
+def test_documented_examples_answer_on_the_demo_site(tiny_client):
+    from app.schemas import QueryResponse
+
+    op = tiny_client.get("/openapi.json").json()["paths"]["/v1/query"]["post"]
+    examples = op["requestBody"]["content"]["application/json"]["examples"]
+    assert len(examples) >= 3
+    for name, ex in examples.items():
+        r = tiny_client.post("/v1/query", json=ex["value"])
+        assert r.status_code == 200, (name, r.text)
+        assert ex["value"]["site_id"] == "sim-tiny"
+    answer = op["responses"]["200"]["content"]["application/json"]["example"]
+    QueryResponse.model_validate(answer)
+    first = next(iter(examples.values()))["value"]
+    live = tiny_client.post("/v1/query", json=first).json()
+    assert answer["goal"]["node_id"] == live["goal"]["node_id"] and answer["site_id"] == live["site_id"]
