@@ -38,6 +38,8 @@ def cmd_bench_paper(args) -> int:
         preset = replace(preset, starts=args.starts)
     if args.queries_per_object is not None:
         preset = replace(preset, queries_per_object=args.queries_per_object)
+    if args.retrain_seeds is not None:
+        preset = replace(preset, retrain_seeds=args.retrain_seeds or None)
     out = Path(args.out or f"bench-{args.preset}")
     cache = Path(args.cache or os.environ.get("LAMP_BENCH_CACHE") or Path.home() / ".cache" / "lamp" / "bench")
     t = time.perf_counter()
@@ -65,6 +67,8 @@ def add_bench_subparser(sub) -> None:
     p.add_argument("--groups", default=None, help=f"comma-separated subset of {','.join(GROUPS)}")
     p.add_argument("--starts", type=int, default=None, help="starts per present query (default: the preset's)")
     p.add_argument("--queries-per-object", type=int, default=None, help="phrasings per object (default: the preset's)")
+    p.add_argument("--retrain-seeds", type=int, default=None,
+                   help="run the rows that retrain the field on the first N seeds only (0: all; default: the preset's)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (overrides LAMP_TORCH_THREADS; default: the cores available)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")

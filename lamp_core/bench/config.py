@@ -78,6 +78,9 @@ class BenchPreset:
     """Bootstrap resamples of the 95% intervals."""
     groups: tuple[str, ...] = GROUPS
     """Tables to run."""
+    retrain_seeds: int | None = None
+    """Rows that retrain the field (prior, field size) run on the first this many seeds only
+    (None: every seed); the others reuse one training per seed."""
 
     def __post_init__(self) -> None:
         for f in ("queries_per_object", "starts", "absent_starts", "bootstrap"):
@@ -85,6 +88,8 @@ class BenchPreset:
             require(isinstance(v, int) and v >= 1, "BenchPreset", f, v, "must be an integer >= 1")
         require(all(g in GROUPS for g in self.groups), "BenchPreset", "groups", self.groups,
                 f"must be a subset of {GROUPS}")
+        require(self.retrain_seeds is None or (isinstance(self.retrain_seeds, int) and self.retrain_seeds >= 1),
+                "BenchPreset", "retrain_seeds", self.retrain_seeds, "must be None or an integer >= 1")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -94,7 +99,9 @@ BENCH_PRESETS: dict[str, BenchPreset] = {
     "tiny": BenchPreset(sim_preset="tiny", build_preset="tiny", starts=2, grid_sizes_m=(2.0,), figures=2,
                         bootstrap=500),
     "small": BenchPreset(sim_preset="small", build_preset="small", starts=3),
-    "campus": BenchPreset(sim_preset="campus", build_preset="campus", starts=3),
+    # Campus: 240 present + 40 absent queries per row and seed; the 5 retrained rows (prior,
+    # field size) on the first seed only, so that 3 seeds stay near an hour on 2 cores.
+    "campus": BenchPreset(sim_preset="campus", build_preset="campus", starts=3, retrain_seeds=1),
 }
 
 

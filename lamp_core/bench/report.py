@@ -177,15 +177,16 @@ def main_table(doc: dict, agg: dict) -> list[str]:
 
 
 def ablation_table(doc: dict, agg: dict, group: str) -> list[str]:
-    lines = ["| Variant | Memory (MB) | Time (ms) | SR all (95% CI) | SR easy | SR hard | SPL | GDist (m) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| Variant | Memory (MB) | Time (ms) | SR all (95% CI) | SR easy | SR hard | SPL | GDist (m) | seeds |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for v, k in _rows(doc, group):
         a = agg.get(k)
         if a is None:
             continue
         lines.append(f"| {v['name']} ({_size(v, a)}) | {_mb(a.get('bytes_at_rest'))} | {_time(a)} | "
                      f"{_f(a['all']['success_rate'])} {_ci(a)} | {_f(a['easy']['success_rate'])} | "
-                     f"{_f(a['hard']['success_rate'])} | {_f(a['all']['spl'])} | {_f(a['all']['gdist_m'])} |")
+                     f"{_f(a['hard']['success_rate'])} | {_f(a['all']['spl'])} | {_f(a['all']['gdist_m'])} | "
+                     f"{len(a['seeds'])} |")
     return lines
 
 
@@ -257,7 +258,7 @@ CLAIMS = (
     ("implicit beats the memory-matched sparse node map", "Implicit (LAMP)",
      "Node sparse (memory-matched, LAMP nodes)", 0.67 - 0.41),
     ("implicit beats the memory-matched sparse grid", "Implicit (LAMP)", "Grid sparse (memory-matched)", 0.67 - 0.08),
-    ("the dense grid beats implicit (at ~1000x the memory)", "Grid dense (0.5 m)", "Implicit (LAMP)", 0.83 - 0.67),
+    ("the dense grid beats implicit (at many times its memory)", "Grid dense (0.5 m)", "Implicit (LAMP)", 0.83 - 0.67),
     ("implicit is on a par with the dense node map", "Implicit (LAMP)", "Node dense (every capture pose)", 0.67 - 0.67),
     ("LAMP's score (all three) beats random nodes for the implicit map", "all three", "RN", 0.51 - 0.48),
 )

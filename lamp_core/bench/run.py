@@ -382,10 +382,12 @@ def run_bench(preset: str | BenchPreset, seeds: list[int], *, cache: str | Path,
     figures: dict[str, Any] = {}
     seeds_info: dict[str, Any] = {}
     fig_keys = {variant_key(v, base_build) for v in variants if v.group == "main"}
-    for seed in tqdm(seeds, desc="seeds", disable=not progress):
+    for si, seed in enumerate(tqdm(seeds, desc="seeds", disable=not progress)):
         t_seed = time.perf_counter()
         run = SeedRun(preset, int(seed), cache, progress)
-        stage = tqdm(order, desc=f"seed {seed}: variants", disable=not progress, leave=False)
+        todo = [k for k in order if preset.retrain_seeds is None or si < preset.retrain_seeds
+                or not json.loads(k)["build"]]
+        stage = tqdm(todo, desc=f"seed {seed}: variants", disable=not progress, leave=False)
         for key in stage:
             v = variants[keys.index(key)]
             stage.set_postfix_str(f"{v.kind}: {v.name}"[:48])
