@@ -2,7 +2,8 @@
 #   docker build -t lamp .
 #   docker run -p 127.0.0.1:8000:8000 -p 127.0.0.1:8080:8080 -v lamp-data:/data lamp
 # On first start with an empty /data the simulated demo site (LAMP_DEMO_PRESET, default
-# "small") is built in the background (minutes); /readyz answers 503 until it is served,
+# "small") is built in the background (build time as measured: README); /readyz answers 503
+# until it is served,
 # and the volume keeps it for the next start. The demo sensor is simulated.
 FROM python:3.11-slim
 

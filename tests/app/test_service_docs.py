@@ -49,3 +49,40 @@ def test_documented_examples_answer_on_the_demo_site(tiny_client):
     first = next(iter(examples.values()))["value"]
     live = tiny_client.post("/v1/query", json=first).json()
     assert answer["goal"]["node_id"] == live["goal"]["node_id"] and answer["site_id"] == live["site_id"]
+
+
+def test_api_doc_names_every_answer_field():
+    """docs/api.md documents every field of the query answer (its response models)."""
+    from pathlib import Path
+
+    from pydantic import BaseModel
+
+    from app.schemas import QueryResponse
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "api.md").read_text()
+    seen: set[type] = set()
+
+    def fields(model: type[BaseModel]):
+        if model in seen:
+            return
+        seen.add(model)
+        for name, info in model.model_fields.items():
+            yield name
+            for t in _models_in(info.annotation):
+                yield from fields(t)
+
+    import re
+
+    named = {w for span in re.findall(r"`([^`]+)`", doc) for w in re.findall(r"[A-Za-z_][A-Za-z0-9_]*", span)}
+    missing = sorted(set(fields(QueryResponse)) - named)
+    assert not missing, missing
+
+
+def _models_in(annotation) -> list[type]:
+    from typing import get_args
+
+    from pydantic import BaseModel
+
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for a in get_args(annotation) for m in _models_in(a)]
