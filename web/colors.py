@@ -98,8 +98,9 @@ FLOOR_FREE_COLOR = (236, 236, 230)
 """Free cells of the floor plan (off-white)."""
 FLOOR_OCCUPIED_COLOR = (112, 116, 128)
 """Occupied cells of the floor plan (buildings, walls: slate)."""
-FLOOR_UNKNOWN_RGBA = (0, 0, 0, 0)
-"""Unknown cells of the floor plan: not drawn."""
+FLOOR_UNKNOWN_COLOR = (243, 243, 241)
+"""Unknown cells of the floor plan (and around the traversed area): light grey. The plane is
+opaque, so the (partly transparent) heatmap above it always blends with it."""
 TRAVERSED_AREA_COLOR = (222, 226, 236)
 """The traversed area, drawn when a level has no floor plan (pale blue-grey)."""
 SELECTED_COLOR = (255, 196, 0)

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import colors as C
 from .convert import camera_pose_of, path_points, xyzw_to_wxyz
-from .scene import (block_downsample_plan, heatmap_layout, path_segments, plan_layout, plan_rgba,
+from .scene import (block_downsample_plan, grid_step, heatmap_layout, path_segments, plan_layout, plan_rgb,
                     traversed_grid, upsample_factor)
 
 FRUSTUM_FOV = 0.9  # rad, vertical
@@ -82,22 +82,43 @@ class FloorLayer:
         self.kind: str | None = None
         """``"floor plan"``, ``"traversed area"`` or None."""
         self.image: np.ndarray | None = None
-        """The RGBA texture last sent ``[H, W, 4]`` (row 0 at the plane's -y edge)."""
+        """The RGB texture last sent ``[H, W, 3]`` (opaque; row 0 at the plane's -y edge)."""
         self.layout: tuple[np.ndarray, float, float, float] | None = None
         """``(centre_xy [2] world, width, height, yaw)`` of the plane."""
+        self.plan: Any = None
+        """The occupancy grid drawn (a FloorPlan: the level's, or the traversed area as one)."""
+        self.free_color: tuple[int, int, int] = C.FLOOR_FREE_COLOR
 
     def draw_plan(self, plan: Any, frame: SceneFrame, z: float, max_side: int, visible: bool = True) -> None:
         grid, f = block_downsample_plan(plan.grid, max_side)
-        self._draw(plan_rgba(grid, C.FLOOR_FREE_COLOR, C.FLOOR_OCCUPIED_COLOR, C.FLOOR_UNKNOWN_RGBA),
+        self.plan, self.free_color = plan, C.FLOOR_FREE_COLOR
+        self._draw(plan_rgb(grid, C.FLOOR_FREE_COLOR, C.FLOOR_OCCUPIED_COLOR, C.FLOOR_UNKNOWN_COLOR),
                    plan_layout(plan, f), frame, z, "floor plan", visible)
 
     def draw_traversed(self, points_xy: np.ndarray, lo: np.ndarray, hi: np.ndarray, frame: SceneFrame, z: float,
                        resolution: float, radius: float, visible: bool = True) -> None:
+        from lamp_core.floorplan import FloorPlan
+
         grid, origin = traversed_grid(points_xy, lo, hi, resolution, radius)
         h, w = grid.shape
         centre = np.array(origin) + np.array([w, h]) * resolution / 2
-        self._draw(plan_rgba(grid, C.TRAVERSED_AREA_COLOR, C.FLOOR_OCCUPIED_COLOR, C.FLOOR_UNKNOWN_RGBA),
+        self.plan = FloorPlan(grid=grid, resolution=resolution, origin=(origin[0], origin[1], 0.0),
+                              source={"format": "traversal"})
+        self.free_color = C.TRAVERSED_AREA_COLOR
+        self._draw(plan_rgb(grid, C.TRAVERSED_AREA_COLOR, C.FLOOR_OCCUPIED_COLOR, C.FLOOR_UNKNOWN_COLOR),
                    (centre, w * resolution, h * resolution, 0.0), frame, z, "traversed area", visible)
+
+    def colors_at(self, xy: np.ndarray) -> np.ndarray:
+        """Floor colour ``[N, 3]`` uint8 at world points ``xy [N, 2]`` (unknown outside the plan)."""
+        out = np.empty((len(xy), 3), dtype=np.uint8)
+        out[:] = C.FLOOR_UNKNOWN_COLOR
+        if self.plan is None:
+            return out
+        row, col, inside = self.plan.world_to_cell(xy)
+        g = np.where(inside, self.plan.grid[row, col], -1)
+        out[g == 0] = self.free_color
+        out[g >= 65] = C.FLOOR_OCCUPIED_COLOR
+        return out
 
     def _draw(self, img: np.ndarray, layout, frame: SceneFrame, z: float, kind: str, visible: bool) -> None:
         centre, w, h, yaw = layout
@@ -113,7 +134,7 @@ class FloorLayer:
 
     def clear(self) -> None:
         _remove(self.plane)
-        self.plane = self.image = self.layout = self.kind = None
+        self.plane = self.image = self.layout = self.kind = self.plan = None
 
 
 class LevelLayer:
@@ -158,26 +179,37 @@ class LevelLayer:
 
 
 class HeatmapLayer:
-    """The similarity heatmap: viridis over the cells of its mask, transparent elsewhere."""
+    """The similarity heatmap: viridis over the cells of its mask, blended with the floor under
+    it by ``opacity``; the floor's own colours elsewhere. One opaque texture: two stacked
+    planes with transparent pixels hide each other in WebGL (depth writes), this never does."""
 
     def __init__(self, scene) -> None:
         self.scene = scene
         self.image: Any = None
-        self.rgba: np.ndarray | None = None
-        """The RGBA texture last sent ``[H*u, W*u, 4]``."""
+        self.rgb: np.ndarray | None = None
+        """The RGB texture last sent ``[H*u, W*u, 3]`` (row 0 at ``ys[0]``)."""
+        self.upsample = 1
+        """Texture pixels per heatmap cell side (``np.repeat`` factor)."""
 
     def draw(self, frame: SceneFrame, xs: np.ndarray, ys: np.ndarray, sims: np.ndarray, mask: np.ndarray,
-             lo: float, hi: float, z: float, opacity: float, *, max_side: int, max_upsample: int,
-             visible: bool) -> None:
-        masked = np.where(mask, sims, np.nan)  # [H, W]
-        up = upsample_factor(masked.shape, max_side, max_upsample)
-        img = C.heatmap_image(masked, lo, hi, up)  # [H*u, W*u, 4], alpha 0 outside the mask
-        img[..., 3] = (img[..., 3].astype(np.float64) * float(opacity)).round().astype(np.uint8)
+             lo: float, hi: float, z: float, opacity: float, under: Callable[[np.ndarray], np.ndarray], *,
+             max_side: int, max_upsample: int, visible: bool) -> None:
+        """``under(xy [N, 2]) -> [N, 3]`` uint8: the floor's colour at world points."""
+        u = upsample_factor(sims.shape, max_side, max_upsample)
+        H, W = sims.shape
+        dx, dy = grid_step(xs), grid_step(ys)
+        px = xs[0] - dx / 2 + (np.arange(W * u) + 0.5) * dx / u  # texture pixel centres
+        py = ys[0] - dy / 2 + (np.arange(H * u) + 0.5) * dy / u
+        X, Y = np.meshgrid(px, py)
+        floor = under(np.stack([X.ravel(), Y.ravel()], 1)).reshape(H * u, W * u, 3).astype(np.float64)
+        vir = np.repeat(np.repeat(C.viridis(sims, lo, hi), u, 0), u, 1).astype(np.float64)  # [H*u, W*u, 3]
+        m = np.repeat(np.repeat(np.asarray(mask, bool), u, 0), u, 1)[..., None]
+        img = np.where(m, opacity * vir + (1.0 - opacity) * floor, floor).round().astype(np.uint8)
         centre, w, h = heatmap_layout(xs, ys, z)
         self.image = self.scene.add_image("/lamp/heatmap/image", img, w, h, format="png",
                                           position=frame.to_scene(centre), cast_shadow=False,
                                           receive_shadow=False, visible=visible)
-        self.rgba = img
+        self.rgb, self.upsample = img, u
 
     def set_visible(self, visible: bool) -> None:
         if self.image is not None:
@@ -185,7 +217,7 @@ class HeatmapLayer:
 
     def clear(self) -> None:
         _remove(self.image)
-        self.image = self.rgba = None
+        self.image = self.rgb = None
 
 
 class QueryLayer:

@@ -130,14 +130,14 @@ def block_downsample_plan(grid: np.ndarray, max_side: int) -> tuple[np.ndarray, 
     return out, f
 
 
-def plan_rgba(grid: np.ndarray, free_rgb, occupied_rgb, unknown_rgba) -> np.ndarray:
-    """``grid [H, W]`` -> RGBA ``[H, W, 4]`` uint8, row ``i`` = grid row ``i`` (viser's
+def plan_rgb(grid: np.ndarray, free_rgb, occupied_rgb, unknown_rgb) -> np.ndarray:
+    """``grid [H, W]`` -> RGB ``[H, W, 3]`` uint8, row ``i`` = grid row ``i`` (viser's
     ``add_image`` puts image row 0 at the plane's -y edge, as grid row 0 is at the origin)."""
     g = np.asarray(grid)
-    img = np.empty(g.shape + (4,), dtype=np.uint8)
-    img[...] = np.asarray(unknown_rgba, dtype=np.uint8)
-    img[g == 0] = (*free_rgb, 255)
-    img[g >= 65] = (*occupied_rgb, 255)
+    img = np.empty(g.shape + (3,), dtype=np.uint8)
+    img[...] = np.asarray(unknown_rgb, dtype=np.uint8)
+    img[g == 0] = free_rgb
+    img[g >= 65] = occupied_rgb
     return img
 
 
@@ -222,7 +222,10 @@ def fit_camera(points: np.ndarray, fov: float, aspect: float, *, top_down: bool 
     radius = max(float(np.linalg.norm(hi - lo)) / 2, min_radius)
     half = min(fov, 2 * math.atan(math.tan(fov / 2) * max(aspect, 1e-3))) / 2  # narrower of the two
     dist = 1.1 * radius / math.sin(max(half, 1e-3))
-    if top_down:
+    if top_down:  # the box's footprint fills the frame (a sphere around it would leave a wide margin)
+        t = math.tan(fov / 2)
+        span = np.maximum(hi - lo, 2 * min_radius)
+        dist = 1.08 * max(span[1] / 2 / t, span[0] / 2 / (t * max(aspect, 1e-3))) + span[2] / 2
         direction = np.array([0.0, -1e-3, 1.0])
     else:
         e = math.radians(elevation_deg)

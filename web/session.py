@@ -640,6 +640,7 @@ class ClientSession:
             hp = self.heatmap_panel
             self.layers.heatmap.draw(self.frame, hm["xs"], hm["ys"], hm["sims"], hm["mask"], lo, hi,
                                      self.frame.origin[2] - self.frame.lift, float(hp.opacity.value),
+                                     self.layers.floor.colors_at,
                                      max_side=self.config.heatmap_max_image_side,
                                      max_upsample=self.config.heatmap_max_upsample, visible=bool(hp.show.value))
             hp.info.content = (f"{hm['sims'].shape[1]}×{hm['sims'].shape[0]} cells of {hm['resolution']:.2f} m at "

@@ -74,9 +74,16 @@ def test_heatmap_mask_is_the_plans_free_cells_or_near_visited(planned):
     d, _ = cKDTree(s.visited_xy).query(np.stack([X.ravel(), Y.ravel()], 1))
     near = (d <= s.visit_radius()).reshape(X.shape)
     np.testing.assert_array_equal(hm["mask"], plan_free | near)
-    img = np.asarray(s.layers.heatmap.image.image)
-    up = img.shape[0] // hm["sims"].shape[0]
-    np.testing.assert_array_equal(img[::up, ::up, 3] > 0, hm["mask"])
+    from test_viewer import cell_samples
+
+    s.heatmap_panel.opacity.value = 1.0
+    cells, floor = cell_samples(s)
+    lo, hi = s.color_range
+    np.testing.assert_array_equal(cells[hm["mask"]], C.viridis(hm["sims"][hm["mask"]], lo, hi))
+    # Off the mask the texture shows the plan: the building block's slate, never a heatmap colour.
+    off = ~hm["mask"]
+    assert off.any() and (cells[off] == floor[off]).all()
+    assert (floor[off] == C.FLOOR_OCCUPIED_COLOR).all(-1).any()
     # "visited" ignores the plan.
     s.heatmap_panel.mask.value = "visited"
     np.testing.assert_array_equal(s.heatmap["mask"], near)

@@ -28,32 +28,34 @@ def big_map() -> FakeMap:
     return FakeMap("city", "L1", FakeGraph(poses, edges, polylines), traversal=None, mu=mu)
 
 
-def test_100k_nodes_build_and_recolour_in_place():
+def test_100k_nodes_build_and_recolour_in_place(connect):
     backend = FakeBackend([big_map()])
-    t0 = time.perf_counter()
     v = start_viewer(backend, port=0, config=ViewerConfig(heatmap_max_cells=10_000))
-    t_build = time.perf_counter() - t0
     try:
-        nodes = v.handle("nodes")
+        t0 = time.perf_counter()
+        s = connect(v)  # a browser opens it: its view is built (nodes, edges, traversed-area floor)
+        t_build = time.perf_counter() - t0
+        nodes = s.layers.level.nodes
         assert len(nodes.points) == N and nodes.precision == "float32"
-        assert len(v.handle("edges").points) == N - 1
+        assert len(s.layers.level.edges.points) == N - 1
         # float32 after recentring keeps millimetres on a site 3 km from the origin.
-        err = np.abs(v.to_world(np.asarray(nodes.points, np.float64)) - backend.get_map("city", "L1").graph.poses[:, :3])
+        err = np.abs(s.frame.to_world(np.asarray(nodes.points, np.float64)) -
+                     backend.get_map("city", "L1").graph.poses[:, :3])
         assert err.max() < 1e-3
-        assert t_build < 20.0, f"building a 100k-node level took {t_build:.1f} s"
+        assert s.layers.floor.kind == "traversed area"
+        assert t_build < 30.0, f"building a 100k-node level took {t_build:.1f} s"
 
         t0 = time.perf_counter()
-        resp = v.run_query("a bus stop")
+        resp = s.run_query("a bus stop")
         t_query = time.perf_counter() - t0
-        assert v.handle("nodes") is nodes  # same scene node: colours changed in place
+        assert s.layers.level.nodes is nodes  # same scene node: colours changed in place
         sims = np.asarray(resp["node_scores"])
         cols = np.asarray(nodes.colors)
         order = np.argsort(sims)
         assert np.all(np.diff(cols[order, 1].astype(int)) >= 0)
-        assert v.heatmap["sims"].size <= 10_000
+        assert s.heatmap["sims"].size <= 10_000
         assert t_query < 20.0, f"query + drawing on 100k nodes took {t_query:.1f} s"
 
-        # A second query only re-sends colours: time it against the first.
         t0 = time.perf_counter()
         nodes.colors = np.zeros((N, 3), np.uint8)
         t_colors = time.perf_counter() - t0

@@ -195,14 +195,19 @@ def test_fit_camera_sees_every_point_from_above_or_straight_down():
     from web.scene import fit_camera
 
     pts = np.array([[-10.0, -3.0, 0.0], [12.0, 8.0, 0.0], [0.0, 0.0, 2.0]])
-    for top in (False, True):
-        pos, look = fit_camera(pts, 0.9, 16 / 9, top_down=top)
-        axis = (look - pos) / np.linalg.norm(look - pos)
-        rel = pts - pos
-        ang = np.arccos((rel @ axis) / np.linalg.norm(rel, axis=1))
-        assert np.all(ang < 0.45) and pos[2] > 10
-        if top:
-            assert axis[2] < -0.999
+    fov, aspect = 0.9, 16 / 9
+    pos, look = fit_camera(pts, fov, aspect)
+    axis = (look - pos) / np.linalg.norm(look - pos)
+    rel = pts - pos
+    assert np.all(np.arccos((rel @ axis) / np.linalg.norm(rel, axis=1)) < fov / 2) and pos[2] > 10
+    pos, look = fit_camera(pts, fov, aspect, top_down=True)
+    axis = (look - pos) / np.linalg.norm(look - pos)
+    assert axis[2] < -0.999
+    rel = pts - pos
+    depth = -rel[:, 2]
+    t = np.tan(fov / 2)
+    assert np.all(np.abs(rel[:, 0]) / depth < t * aspect) and np.all(np.abs(rel[:, 1]) / depth < t)
+    assert max(np.abs(rel[:, 0] / depth).max() / (t * aspect), np.abs(rel[:, 1] / depth).max() / t) > 0.7  # fills it
 
 
 def test_traversed_grid_marks_cells_near_the_path():

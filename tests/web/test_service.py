@@ -97,17 +97,21 @@ def test_viewer_query_through_the_service(served, session):
         pts = s.frame.to_world(np.asarray(s.layers.query.coarse.points, np.float64))[:, 0]
         np.testing.assert_allclose(pts - [0, 0, s.frame.lift], coarse[:-1], atol=TOL)
     # The service's heatmap, drawn on the plan's free cells (not on the buildings).
+    from test_viewer import cell_samples
+
+    s.heatmap_panel.opacity.value = 1.0
     hm = s.heatmap
     img = np.asarray(s.layers.heatmap.image.image)
-    up = img.shape[0] // hm["sims"].shape[0]
-    assert img.shape[:2] == (hm["sims"].shape[0] * up, hm["sims"].shape[1] * up)
-    drawn = img[::up, ::up, 3] > 0
-    np.testing.assert_array_equal(drawn, hm["mask"])
+    up = s.layers.heatmap.upsample
+    assert img.shape == (hm["sims"].shape[0] * up, hm["sims"].shape[1] * up, 3)
     X, Y = np.meshgrid(hm["xs"], hm["ys"])
     on_buildings = ~s.lamp_map.floorplan.is_free(np.stack([X.ravel(), Y.ravel()], 1)).reshape(X.shape)
+    drawn = hm["mask"]
     assert on_buildings.any() and drawn[on_buildings].mean() < drawn[~on_buildings].mean()
+    cells, floor = cell_samples(s)
     lo, hi = s.color_range
-    np.testing.assert_array_equal(img[::up, ::up, :3][drawn], C.viridis(hm["sims"][drawn], lo, hi))
+    np.testing.assert_array_equal(cells[drawn], C.viridis(hm["sims"][drawn], lo, hi))
+    np.testing.assert_array_equal(cells[~drawn], floor[~drawn])
     assert "κ" in s.query_panel.result.content
 
 

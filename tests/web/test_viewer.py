@@ -101,8 +101,9 @@ def test_level_drawn_recentred_with_the_traversed_area_as_floor(session, backend
     assert floor.kind == "traversed area" and floor.plane is not None
     assert world_pos(s, floor.plane)[2] < m.elevation
     img = floor.image
-    drawn = img[..., 3] > 0
+    drawn = (img == C.TRAVERSED_AREA_COLOR).all(-1)
     assert 0.05 < drawn.mean() < 0.9  # a band around the loop, not the whole square
+    assert ((img == C.FLOOR_UNKNOWN_COLOR).all(-1) | drawn).all()
 
 
 def test_toggles_hide_floor_traversal_edges_heatmap(session):
@@ -196,8 +197,24 @@ def test_camera_fits_start_route_and_goal_after_a_search_and_top_down(session):
     assert not np.allclose(s.camera_target[0], pos)
 
 
+def cell_samples(s):
+    """One texture pixel per heatmap cell ``[H, W, 3]`` and the floor colour under it ``[H, W, 3]``."""
+    hm, layer = s.heatmap, s.layers.heatmap
+    u = layer.upsample
+    img = np.asarray(layer.image.image)
+    xs, ys = hm["xs"], hm["ys"]
+    dx, dy = xs[1] - xs[0], ys[1] - ys[0]
+    k = u // 2
+    px = xs[0] - dx / 2 + (np.arange(len(xs)) * u + k + 0.5) * dx / u
+    py = ys[0] - dy / 2 + (np.arange(len(ys)) * u + k + 0.5) * dy / u
+    X, Y = np.meshgrid(px, py)
+    floor = s.layers.floor.colors_at(np.stack([X.ravel(), Y.ravel()], 1)).reshape(X.shape + (3,))
+    return img[k::u, k::u], floor
+
+
 def test_heatmap_only_over_visited_space_with_adjustable_opacity(session, backend):
     s = session
+    s.heatmap_panel.opacity.value = 1.0
     s.run_query("a bench")
     site, level, text, height, res = backend.heatmap_calls[-1]
     assert (site, level, text) == ("campus", "L1", "a bench")
@@ -206,33 +223,38 @@ def test_heatmap_only_over_visited_space_with_adjustable_opacity(session, backen
     H, W = hm.sims.shape
     h = s.layers.heatmap.image
     img = np.asarray(h.image)
-    up = img.shape[0] // H
-    assert up >= 2 and img.shape == (H * up, W * up, 4)
+    up = s.layers.heatmap.upsample
+    assert up >= 2 and img.shape == (H * up, W * up, 3)  # opaque: it carries the floor's colours
     assert h.render_width == pytest.approx(W * res) and h.render_height == pytest.approx(H * res)
     np.testing.assert_allclose(world_pos(s, h)[:2], [(hm.xs[0] + hm.xs[-1]) / 2, (hm.ys[0] + hm.ys[-1]) / 2],
                                atol=TOL)
     # Drawn between the floor and the routes.
     assert world_pos(s, s.layers.floor.plane)[2] < world_pos(s, h)[2] < s.frame.origin[2]
-    # Opaque exactly on cells near the traversal (no floor plan here), transparent elsewhere.
+    # Viridis exactly on cells near the traversal (no floor plan here), the floor elsewhere.
     from scipy.spatial import cKDTree
 
     X, Y = np.meshgrid(hm.xs, hm.ys)
     d, _ = cKDTree(s.visited_xy).query(np.stack([X.ravel(), Y.ravel()], 1))
     near = (d <= s.visit_radius()).reshape(H, W)
-    cells = img[::up, ::up]
-    np.testing.assert_array_equal(cells[..., 3] > 0, near)
+    np.testing.assert_array_equal(s.heatmap["mask"], near)
     assert 0.1 < near.mean() < 0.9
     lo, hi = s.color_range  # the colour range is over the drawn cells only
-    np.testing.assert_array_equal(cells[near][:, :3], C.viridis(hm.sims[near], lo, hi))
-    assert cells[near][:, 3].max() == round(255 * s.config.heatmap_opacity)
-    # Opacity slider: same cells, new alpha, no new field evaluation.
+    cells, floor = cell_samples(s)
+    np.testing.assert_array_equal(cells[near], C.viridis(hm.sims[near], lo, hi))
+    np.testing.assert_array_equal(cells[~near], floor[~near])
+    # Opacity slider: the same cells blend with the floor; no new field evaluation.
     n = len(backend.heatmap_calls)
     s.heatmap_panel.opacity.value = 0.4
-    cells2 = np.asarray(s.layers.heatmap.image.image)[::up, ::up]
-    assert len(backend.heatmap_calls) == n and cells2[near][:, 3].max() == round(255 * 0.4)
+    cells, floor = cell_samples(s)
+    blend = (0.4 * C.viridis(hm.sims, lo, hi).astype(float) + 0.6 * floor.astype(float)).round()
+    assert len(backend.heatmap_calls) == n
+    np.testing.assert_array_equal(cells[near], blend[near])
+    np.testing.assert_array_equal(cells[~near], floor[~near])
     # "all" draws the bounding box.
     s.heatmap_panel.mask.value = "all"
-    assert (np.asarray(s.layers.heatmap.image.image)[::up, ::up, 3] > 0).all()
+    assert s.heatmap["mask"].all()
+    cells, floor = cell_samples(s)
+    np.testing.assert_array_equal(cells, blend)
     # The cell-size slider recomputes it.
     s.heatmap_panel.resolution.value = 2.0
     assert len(backend.heatmap_calls) == n + 1 and backend.heatmap_calls[-1][4] == pytest.approx(2.0)
