@@ -115,10 +115,6 @@ _LAMP_STATUS = {"BAD_CONFIG": 422, "BAD_CAPTURE": 422, "BAD_QUERY": 422, "LAMP_E
                 "BAD_ALIGNMENT": 422}
 
 
-def problem_type(code: str) -> ProblemType | None:
-    return PROBLEM_TYPES.get(code)
-
-
 def problem_by_slug(slug: str) -> ProblemType | None:
     return _BY_SLUG.get(slug)
 

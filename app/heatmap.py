@@ -6,12 +6,7 @@ import io
 
 import numpy as np
 
-from lamp_core.colormap import VIRIDIS_LUT, viridis
-
-
-def viridis_lut() -> np.ndarray:
-    """``[256, 3]`` uint8 viridis colours: the viewer's table, so PNG and 3-D view agree."""
-    return VIRIDIS_LUT.copy()
+from lamp_core.colormap import viridis
 
 
 def colorize(sims: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:

@@ -122,10 +122,6 @@ def rotation_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(d)
 
 
-def position_distance(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(np.asarray(p1)[..., :3] - np.asarray(p2)[..., :3], axis=-1)
-
-
 def polyline_length(points: np.ndarray) -> float:
     points = np.asarray(points, dtype=np.float64)
     if len(points) < 2:

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from .grid import FieldGrid, GridCache, GridConfig, GridSpec, grid_spec
 from .planner import Planner, PlannerConfig, QueryResult, camera_pitch
@@ -137,14 +136,4 @@ class LampMap:
         spec = self.grid_spec(height, resolution, max_cells, headings, max_bytes)
         sims = self.field_grid(spec).similarity(z)
         return Heatmap(xs=spec.xs, ys=spec.ys, sims=sims, height=spec.height, resolution=spec.resolution)
-
-    def summary(self) -> dict[str, Any]:
-        lo, hi = self.bounds()
-        return {
-            "site": self.site, "level": self.level, "elevation_m": self.elevation,
-            "encoder": self.encoder_id, "embedding_dim": self.dim,
-            "node_count": self.graph.num_nodes, "edge_count": self.graph.num_edges,
-            "bounds": {"min": lo.tolist(), "max": hi.tolist()},
-            "simulated": self.simulated, "map_id": self.map_id,
-        }
 

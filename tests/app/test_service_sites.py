@@ -85,7 +85,7 @@ def test_heatmap_json_matches_core(tiny_client):
 def test_heatmap_png(tiny_client):
     from PIL import Image
 
-    from app.heatmap import viridis_lut
+    from lamp_core.colormap import VIRIDIS_LUT as lut
 
     params = {"text": "a bench", "resolution": 3}
     d = tiny_client.get("/v1/sites/sim-tiny/levels/L1/heatmap", params=params).json()
@@ -94,7 +94,6 @@ def test_heatmap_png(tiny_client):
     img = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGB"))
     sims = np.array(d["sims"])
     assert img.shape == (*sims.shape, 3)
-    lut = viridis_lut()
     hi_y, hi_x = np.unravel_index(np.argmax(sims), sims.shape)
     lo_y, lo_x = np.unravel_index(np.argmin(sims), sims.shape)
     H = sims.shape[0]
@@ -111,17 +110,6 @@ def test_heatmap_errors(tiny_client, problem):
     problem(tiny_client.get(url, params={"text": " "}), 422, "EMPTY_TEXT")
     problem(tiny_client.get(url, params={"text": "a", "resolution": 0}), 400, "BAD_REQUEST")
     problem(tiny_client.get(url, params={"text": "a", "format": "gif"}), 400, "BAD_REQUEST")
-
-
-def test_viridis_lut():
-    from app import heatmap
-
-    lut = heatmap.viridis_lut()
-    assert lut.shape == (256, 3) and lut.dtype == np.uint8
-    assert tuple(lut[0]) == (68, 1, 84) and tuple(lut[-1]) == (253, 231, 37)
-    # Perceptually ordered: luminance increases monotonically along viridis.
-    lum = lut @ np.array([0.2126, 0.7152, 0.0722])
-    assert np.all(np.diff(lum) > -1.0)
 
 
 def test_openapi_examples_work_on_demo(tiny_client):
