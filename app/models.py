@@ -1,7 +1,11 @@
-"""Database models (SQLAlchemy 2.0, typed): sites, levels, nodes, edges.
+"""Database models (SQLAlchemy 2.0, typed): sites, levels, nodes, edges; shared map files.
 
-A level row records one imported map bundle (path and sha256 of the files on disk); its
-sampled graph is copied into ``nodes`` and ``edges`` so listings need no bundle load.
+A level row records one imported map bundle (its version and sha256); its sampled graph is
+copied into ``nodes`` and ``edges`` so listings need no bundle load. The bundle's files are
+stored in the database as content-addressed ``blobs`` (keyed by sha256) named per level in
+``level_files``, so every replica on the database can load a map it has never seen.
+``map_heads`` says which version of each (site, level) is current — or that it was deleted —
+and is what replicas poll (or are notified about) to follow swaps.
 Poses are ``T_world_camera`` with OpenCV camera axes; quaternions scalar last.
 """
 
@@ -10,8 +14,8 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, MetaData, String,
-                        UniqueConstraint)
+from sqlalchemy import (JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Index, Integer, LargeBinary,
+                        MetaData, String, UniqueConstraint)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 NAMING = {
@@ -72,6 +76,8 @@ class Level(Base):
                                                passive_deletes=True, order_by="Node.node_index")
     edges: Mapped[list["Edge"]] = relationship(back_populates="level", cascade="all, delete-orphan",
                                                passive_deletes=True, order_by="Edge.id")
+    files: Mapped[list["LevelFile"]] = relationship(back_populates="level", cascade="all, delete-orphan",
+                                                    passive_deletes=True, order_by="LevelFile.name")
 
 
 class Node(Base):
@@ -110,3 +116,44 @@ class Edge(Base):
     """Traversed positions from ``u`` to ``v``, endpoints included, ``[[x, y, z], ...]``."""
 
     level: Mapped[Level] = relationship(back_populates="edges")
+
+
+class Blob(Base):
+    """One file's bytes, content-addressed: the key is the sha256 of ``data``."""
+
+    __tablename__ = "blobs"
+
+    sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    size: Mapped[int] = mapped_column(BigInteger)
+    """Bytes in ``data``."""
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+    """The file (``bytea`` on PostgreSQL, ``BLOB`` on SQLite)."""
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class LevelFile(Base):
+    """A file of a level's current bundle: its name in the bundle directory and its blob."""
+
+    __tablename__ = "level_files"
+
+    level_pk: Mapped[int] = mapped_column(ForeignKey("levels.id", ondelete="CASCADE"), primary_key=True)
+    name: Mapped[str] = mapped_column(String(255), primary_key=True)
+    """File name inside the bundle (``bundle.json``, ``field.safetensors``, ...)."""
+    sha256: Mapped[str] = mapped_column(ForeignKey("blobs.sha256"), index=True)
+
+    level: Mapped[Level] = relationship(back_populates="files")
+
+
+class MapHead(Base):
+    """The current version of a (site, level) map, kept after a delete (``sha256`` NULL) so
+    versions never repeat and replicas can tell a delete from a snapshot that predates an import."""
+
+    __tablename__ = "map_heads"
+
+    site_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    level_name: Mapped[str] = mapped_column(String(128), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, default=0)
+    """Last version handed out (the served one, or the one that was deleted)."""
+    sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    """Digest of the current bundle; NULL when the level was deleted."""
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

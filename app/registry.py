@@ -4,6 +4,10 @@ Bundles are loaded (and their node embeddings computed) *outside* the lock; inst
 new version swaps one dict entry under the lock. A query takes a reference to the
 :class:`LoadedMap` it looked up and finishes on that object even if a replacement is
 installed meanwhile, so replacements never disturb queries in flight.
+
+Versions only move forward: :meth:`MapRegistry.install` refuses an entry older than the one
+served (or than a delete it has applied), so a replica that follows the database
+(``app.sharing.MapSync``) never answers with a version older than one it has served.
 """
 
 from __future__ import annotations
@@ -66,23 +70,43 @@ class MapRegistry:
         self._lock = threading.Lock()
         self._listeners: list[Callable[[str, str, LoadedMap | None], None]] = []
         self._failed: dict[tuple[str, str], str] = {}
+        self._floor: dict[tuple[str, str], int] = {}
+        """Per level, the oldest version that may still be installed (the newest served, or one
+        past a delete)."""
 
     # ------------------------------------------------------------------ writes
     def install(self, entry: LoadedMap) -> LoadedMap | None:
-        """Make ``entry`` the served map of its level; returns the entry it replaced."""
+        """Make ``entry`` the served map of its level; returns the entry it replaced.
+
+        An entry not newer than the served one (or than an applied delete) is refused: the
+        served entry stays and is returned as is.
+        """
         key = (entry.site_id, entry.level_name)
         with self._lock:
             old = self._maps.get(key)
+            if (old is not None and entry.version <= old.version) or entry.version < self._floor.get(key, 0):
+                log.debug("not installing %s/%s v%d (serving v%s)", entry.site_id, entry.level_name,
+                          entry.version, old.version if old else "-")
+                return old
             self._maps[key] = entry
+            self._floor[key] = entry.version
             self._failed.pop(key, None)
         log.info("serving %s/%s version %d", entry.site_id, entry.level_name, entry.version)
         self._notify(entry.site_id, entry.level_name, entry)
         return old
 
-    def remove(self, site_id: str, level_name: str) -> LoadedMap | None:
+    def remove(self, site_id: str, level_name: str, version: int | None = None) -> LoadedMap | None:
+        """Stop serving a level. ``version``: the deleted version (the database's tombstone); a
+        served entry newer than it stays."""
+        key = (site_id, level_name)
         with self._lock:
-            old = self._maps.pop((site_id, level_name), None)
-            self._failed.pop((site_id, level_name), None)
+            cur = self._maps.get(key)
+            if version is not None:
+                if cur is not None and cur.version > version:
+                    return None
+                self._floor[key] = max(self._floor.get(key, 0), version + 1)
+            old = self._maps.pop(key, None)
+            self._failed.pop(key, None)
         if old is not None:
             log.info("unloaded %s/%s", site_id, level_name)
             self._notify(site_id, level_name, None)
@@ -111,6 +135,16 @@ class MapRegistry:
                 log.exception("registry listener failed")
 
     # ------------------------------------------------------------------ reads
+    def peek(self, site_id: str, level_name: str) -> LoadedMap | None:
+        """The served entry of a level, or None (never raises)."""
+        with self._lock:
+            return self._maps.get((site_id, level_name))
+
+    def versions(self) -> list[dict[str, Any]]:
+        """``[{site_id, level_name, version, sha256}]`` of what this replica serves."""
+        return [{"site_id": e.site_id, "level_name": e.level_name, "version": e.version, "sha256": e.sha256}
+                for e in self.entries()]
+
     def get(self, site_id: str, level_name: str) -> LoadedMap:
         with self._lock:
             entry = self._maps.get((site_id, level_name))

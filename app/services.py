@@ -16,8 +16,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from .engine import QueryEngine
 from .live import LiveFeed
 from .metrics import Metrics
+from .db import exclusive
 from .registry import MapRegistry
 from .settings import Settings
+from .sharing import MapSync
 from .store import MapStore
 from .viewer_backend import ServiceViewerBackend
 
@@ -66,6 +68,8 @@ class Services:
     viewer: Any = None
     viewer_error: str | None = None
     load_failures: list[str] = field(default_factory=list)
+    sync: MapSync | None = None
+    """Follows swaps made by other replicas on the same database (``app.sharing``)."""
     _thread: threading.Thread | None = None
     _torch_threads_before: int | None = None
     torch_threads: dict[str, Any] | None = None
@@ -79,7 +83,8 @@ class Services:
         store = MapStore(settings, sessions, registry, metrics)
         engine = QueryEngine(settings, registry, metrics, LiveFeed(), is_ready=lambda: readiness.ready)
         return cls(settings=settings, db=db, sessions=sessions, metrics=metrics, registry=registry, store=store,
-                   engine=engine, backend=ServiceViewerBackend(registry, engine), readiness=readiness)
+                   engine=engine, backend=ServiceViewerBackend(registry, engine), readiness=readiness,
+                   sync=MapSync(store, db, settings.sync_interval_s, listen=settings.listen))
 
     # ------------------------------------------------------------------ start-up
     def start_background(self) -> None:
@@ -94,14 +99,23 @@ class Services:
             self.load_failures = failed
             preset = self.settings.demo_preset
             if ok == 0 and not failed and preset != "none" and not self.store.has_any_level():
-                rd.set("building_demo", f"building the simulated '{preset}' demo site (simulated sensor); "
-                                        f"this can take minutes on first start")
-                self._import_demo(preset)
+                # Replicas starting together on one database: one builds, the others wait and load.
+                with exclusive(self.db, "demo", on_wait=lambda: rd.set(
+                        "waiting_for_demo", "another replica is building the demo site; waiting to load it")):
+                    if self.store.has_any_level():
+                        ok, failed = self.store.load_all()
+                        self.load_failures = failed
+                    else:
+                        rd.set("building_demo", f"building the simulated '{preset}' demo site (simulated "
+                                                f"sensor); this can take minutes on first start")
+                        self._import_demo(preset)
             elif preset != "none":
                 self._remember_demo_example(preset)
             self._apply_torch_threads()
             rd.set("loading", "loading the text encoders of the loaded maps")
             self.warm_encoders()
+            if self.sync is not None:
+                self.sync.start()
             rd.set("ready", f"{len(self.registry)} map(s) loaded" +
                    (f"; {len(failed)} failed to load" if failed else ""))
             self.metrics.ready.set(1)
@@ -191,6 +205,8 @@ class Services:
             except Exception:  # noqa: BLE001
                 log.exception("viewer did not stop cleanly")
         self.engine.feed.stop()
+        if self.sync is not None:
+            self.sync.stop()
         self.db.dispose()
         if self._torch_threads_before is not None:  # process-global: restore it
             import torch

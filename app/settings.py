@@ -39,6 +39,14 @@ class Settings(BaseSettings):
     database_url: str | None = None
     """SQLAlchemy URL; default ``sqlite:///<data_dir>/lamp.db``. PostgreSQL:
     ``postgresql+psycopg://user:pass@host/db``."""
+    sync_interval_s: float = Field(2.0, ge=0.05, le=3600)
+    """Longest time between two checks of the database for maps replaced or deleted by another
+    replica (seconds). On PostgreSQL a ``LISTEN/NOTIFY`` connection usually brings a swap sooner;
+    this is the bound when notifications are lost. A replica serves the new version within
+    about this interval plus the time to load the bundle."""
+    listen: bool = True
+    """On PostgreSQL, hold a ``LISTEN`` connection so swaps by other replicas arrive at once
+    (polling every ``LAMP_SYNC_INTERVAL_S`` continues as the fallback)."""
     admin_keys: str = ""
     """Comma-separated Bearer keys for ``/v1/admin`` (empty: admin writes are refused)."""
     host: str = "127.0.0.1"

@@ -33,8 +33,9 @@ from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from lamp_core.errors import BundleError
+from lamp_core.fsio import remove_dir
 
-from .db import session_scope
+from .db import insert_ignore, session_scope
 from .errors import ApiError
 from .models import Edge, Level, Node, Site
 from .registry import LoadedMap, MapRegistry, load_map
@@ -86,21 +87,40 @@ class MapStore:
     def load_all(self) -> tuple[int, list[str]]:
         """Load every level of the database into the registry; returns (loaded, failures)."""
         with self.sessions() as s:
-            rows = s.execute(select(Site.site_id, Level.level_name, Level.version, Level.sha256,
-                                    Level.bundle_path).join(Level.site)).all()
+            rows = s.execute(select(Site.site_id, Level.level_name).join(Level.site)).all()
         ok, failed = 0, []
-        for site_id, level_name, version, sha, path in rows:
+        for site_id, level_name in rows:
             try:
-                lamp_map = load_map(Path(path), self.settings.device)
+                ok += self.load_level(site_id, level_name) is not None
             except Exception as e:  # noqa: BLE001 - one broken bundle must not stop the others
-                log.error("cannot load %s/%s v%d from %s: %s", site_id, level_name, version, path, e)
                 failed.append(f"{site_id}/{level_name}: {e}")
-                self.registry.mark_failed(site_id, level_name, f"{type(e).__name__}: {e}")
-                continue
-            self.registry.install(LoadedMap(site_id, level_name, version, sha, Path(path), lamp_map))
-            ok += 1
         self._update_gauge()
         return ok, failed
+
+    def load_level(self, site_id: str, level_name: str) -> LoadedMap | None:
+        """Serve the database's current version of a level: from this replica's verified copy,
+        else written out from the database's blobs (hashes checked, ``app.sharing``). Returns
+        the served entry (None when the level is gone); a failure is recorded (queries get
+        MAP_UNAVAILABLE unless an older version is still served) and raised."""
+        from .sharing import materialize
+
+        try:
+            with self.sessions() as s:
+                got = materialize(s, site_id, level_name, self.maps_dir)
+            if got is None:
+                return None
+            rec, path = got
+            lamp_map = load_map(path, self.settings.device)
+        except Exception as e:
+            log.error("cannot load %s/%s: %s", site_id, level_name, e)
+            self.registry.mark_failed(site_id, level_name, f"{type(e).__name__}: {e}")
+            raise
+        entry = LoadedMap(site_id, level_name, rec.version, rec.sha256, path, lamp_map)
+        self.registry.install(entry)
+        if path.parent == self.maps_dir / site_id / level_name:
+            self._prune_versions(path.parent, keep={rec.version, rec.version - 1})
+        self._update_gauge()
+        return self.registry.peek(site_id, level_name)
 
     def _update_gauge(self) -> None:
         if self.metrics is not None:
@@ -179,40 +199,52 @@ class MapStore:
             raise ApiError("RANDOM_WEIGHTS_REFUSED",
                            f"bundle {b_site}/{b_level} was built with random (test-only) encoder weights; "
                            f"set LAMP_ALLOW_RANDOM_WEIGHTS=1 to import it anyway")
+        from .sharing import claim_version, drop_unused_blobs, name_files, set_head, write_blobs
+
+        dest = None
+        # One transaction from the version claim to the head update: the map is in the database
+        # whole or not at all, and imports of one level (from any replica) run one at a time.
         with self._write_lock:
-            with self.sessions() as s:
-                existing = s.scalar(select(Level).join(Level.site)
-                                    .where(Site.site_id == b_site, Level.level_name == b_level))
-                old_version = existing.version if existing is not None else 0
-            if existing is not None and mode == "create":
-                raise ApiError("MAP_EXISTS", f"{b_site}/{b_level} already has a map (version {old_version}); "
-                                             f"replace it with PUT /v1/admin/maps/{b_site}/{b_level}")
-            version = old_version + 1
-            dest = self.maps_dir / b_site / b_level / f"v{version}"
-            _copy_bundle(src, meta, dest)
             try:
-                meta = verify_bundle(dest)
-                try:
-                    lamp_map = load_map(dest, self.settings.device)
-                except BundleError:
-                    raise
-                except Exception as e:  # noqa: BLE001 - a bundle that does not load is a bad bundle
-                    raise BundleError(f"{b_site}/{b_level}: the bundle does not load: {e}") from e
-                digest = _bundle_sha256(meta)
-                level = self._write_rows(b_site, b_level, version, dest, digest, meta, lamp_map)
+                with session_scope(self.sessions) as s:
+                    last = claim_version(s, b_site, b_level)
+                    existing = s.scalar(select(Level).join(Level.site)
+                                        .where(Site.site_id == b_site, Level.level_name == b_level))
+                    if existing is not None and mode == "create":
+                        raise ApiError("MAP_EXISTS", f"{b_site}/{b_level} already has a map (version "
+                                                     f"{existing.version}); replace it with "
+                                                     f"PUT /v1/admin/maps/{b_site}/{b_level}")
+                    created = existing is None
+                    version = max(last, existing.version if existing is not None else 0) + 1
+                    dest = self.maps_dir / b_site / b_level / f"v{version}"
+                    _copy_bundle(src, meta, dest)
+                    meta = verify_bundle(dest)
+                    digests = write_blobs(s, dest, meta)
+                    try:
+                        lamp_map = load_map(dest, self.settings.device)
+                    except BundleError:
+                        raise
+                    except Exception as e:  # noqa: BLE001 - a bundle that does not load is a bad bundle
+                        raise BundleError(f"{b_site}/{b_level}: the bundle does not load: {e}") from e
+                    digest = _bundle_sha256(meta)
+                    level = self._write_rows(s, b_site, b_level, version, dest, digest, meta, lamp_map)
+                    name_files(s, level.id, digests)
+                    set_head(s, b_site, b_level, version, digest)
+                    drop_unused_blobs(s)
             except BaseException:
-                shutil.rmtree(dest, ignore_errors=True)
+                if dest is not None:
+                    remove_dir(dest)
                 raise
             self.registry.install(LoadedMap(b_site, b_level, version, digest, dest, lamp_map))
             self._update_gauge()
             self._prune_versions(dest.parent, keep={version, version - 1})
         if self.metrics is not None:
-            self.metrics.imports_total.labels(outcome="created" if version == 1 else "replaced").inc()
+            self.metrics.imports_total.labels(outcome="created" if created else "replaced").inc()
         log.info("imported %s/%s version %d (%d nodes) from %s", b_site, b_level, version,
                  level.node_count, src)
-        return ImportResult(site_id=b_site, level=level, created=version == 1)
+        return ImportResult(site_id=b_site, level=level, created=created)
 
-    def _write_rows(self, site_id: str, level_name: str, version: int, path: Path, digest: str,
+    def _write_rows(self, s: Session, site_id: str, level_name: str, version: int, path: Path, digest: str,
                     meta: dict, lamp_map) -> Level:
         from lamp_core.geometry import yaw_from_camera_quat
 
@@ -225,70 +257,72 @@ class MapStore:
         edges = np.asarray(g.edges, dtype=np.int64).reshape(-1, 2)
         lengths = np.asarray(g.lengths, dtype=np.float64).reshape(-1)
         now = _now()
-        with session_scope(self.sessions) as s:
-            site = s.scalar(select(Site).where(Site.site_id == site_id))
-            if site is None:
-                site = Site(site_id=site_id, created_at=now)
-                s.add(site)
-                s.flush()
-            level = s.scalar(select(Level).where(Level.site_pk == site.id, Level.level_name == level_name))
-            if level is None:
-                level = Level(site_pk=site.id, level_name=level_name, created_at=now)
-                s.add(level)
-            level.elevation = float(lamp_map.elevation)
-            level.bundle_path = str(path)
-            level.sha256 = digest
-            level.encoder_id = str(lamp_map.encoder_id)
-            level.dimension = int(lamp_map.dim)
-            level.version = version
-            level.map_id = str(meta.get("map_id", ""))[:64]
-            level.updated_at = now
-            level.simulated = bool(lamp_map.simulated)
-            level.node_count = int(len(poses))
-            level.edge_count = int(len(edges))
-            level.bounds = {"min": [float(v) for v in lo], "max": [float(v) for v in hi]}
-            s.flush()
-            s.execute(delete(Node).where(Node.level_pk == level.id))
-            s.execute(delete(Edge).where(Edge.level_pk == level.id))
-            if len(poses):
-                s.execute(insert(Node), [
-                    {"level_pk": level.id, "node_index": i, "tx": p[0], "ty": p[1], "tz": p[2], "qx": p[3],
-                     "qy": p[4], "qz": p[5], "qw": p[6], "yaw": float(yaws[i]),
-                     "scores": {k: float(v[i]) for k, v in scores.items()}}
-                    for i, p in enumerate(poses.tolist())])
-            if len(edges):
-                s.execute(insert(Edge), [
-                    {"level_pk": level.id, "u": int(u), "v": int(v), "length_m": float(lengths[j]),
-                     "polyline": np.asarray(g.polylines[j], dtype=np.float64).round(4).tolist()}
-                    for j, (u, v) in enumerate(edges.tolist())])
+        insert_ignore(s, Site, [{"site_id": site_id, "created_at": now}])  # another replica may add it too
+        site = s.scalar(select(Site).where(Site.site_id == site_id))
+        level = s.scalar(select(Level).where(Level.site_pk == site.id, Level.level_name == level_name))
+        if level is None:
+            level = Level(site_pk=site.id, level_name=level_name, created_at=now)
+            s.add(level)
+        level.elevation = float(lamp_map.elevation)
+        level.bundle_path = str(path)
+        level.sha256 = digest
+        level.encoder_id = str(lamp_map.encoder_id)
+        level.dimension = int(lamp_map.dim)
+        level.version = version
+        level.map_id = str(meta.get("map_id", ""))[:64]
+        level.updated_at = now
+        level.simulated = bool(lamp_map.simulated)
+        level.node_count = int(len(poses))
+        level.edge_count = int(len(edges))
+        level.bounds = {"min": [float(v) for v in lo], "max": [float(v) for v in hi]}
+        s.flush()
+        s.execute(delete(Node).where(Node.level_pk == level.id))
+        s.execute(delete(Edge).where(Edge.level_pk == level.id))
+        if len(poses):
+            s.execute(insert(Node), [
+                {"level_pk": level.id, "node_index": i, "tx": p[0], "ty": p[1], "tz": p[2], "qx": p[3],
+                 "qy": p[4], "qz": p[5], "qw": p[6], "yaw": float(yaws[i]),
+                 "scores": {k: float(v[i]) for k, v in scores.items()}}
+                for i, p in enumerate(poses.tolist())])
+        if len(edges):
+            s.execute(insert(Edge), [
+                {"level_pk": level.id, "u": int(u), "v": int(v), "length_m": float(lengths[j]),
+                 "polyline": np.asarray(g.polylines[j], dtype=np.float64).round(4).tolist()}
+                for j, (u, v) in enumerate(edges.tolist())])
         return level
 
     def delete(self, site_id: str, level_name: str) -> Level:
+        from .sharing import claim_version, drop_unused_blobs, set_head
+
         with self._write_lock:
             with session_scope(self.sessions) as s:
+                version = claim_version(s, site_id, level_name)
                 level = s.scalar(select(Level).join(Level.site)
                                  .where(Site.site_id == site_id, Level.level_name == level_name))
                 if level is None:
                     raise ApiError("UNKNOWN_MAP", f"no map is imported for {site_id}/{level_name}")
                 site = level.site
-                self.registry.remove(site_id, level_name)
                 s.delete(level)
                 s.flush()
                 remaining = s.scalar(select(func.count()).select_from(Level).where(Level.site_pk == site.id))
                 if not remaining:
                     s.delete(site)
+                set_head(s, site_id, level_name, max(version, level.version), None)
+                drop_unused_blobs(s)
+            self.registry.remove(site_id, level_name, version=max(version, level.version))
             self._update_gauge()
             shutil.rmtree(self.maps_dir / site_id / level_name, ignore_errors=True)
         log.info("deleted %s/%s", site_id, level_name)
         return level
 
     def _prune_versions(self, level_dir: Path, keep: set[int]) -> None:
+        """Remove local copies older than ``keep`` (a newer one may be an import in progress)."""
         for d in level_dir.glob("v*"):
             try:
                 n = int(d.name[1:])
             except ValueError:
                 continue
-            if n not in keep:
+            if n < min(keep):
                 shutil.rmtree(d, ignore_errors=True)
 
 

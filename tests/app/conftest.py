@@ -15,6 +15,8 @@ from pathlib import Path
 import pytest
 
 ADMIN_KEY = "test-admin-key-0123456789"
+PG_URL = __import__("os").environ.get("LAMP_TEST_DATABASE_URL", "").strip()
+"""Live PostgreSQL for tests marked ``postgres`` (read before ``_no_lamp_env`` clears LAMP_*)."""
 
 
 def _env_clean(monkeypatch) -> None:
@@ -236,3 +238,38 @@ def comparable_answer(d: dict, *, drop: tuple[str, ...] = ("query_id", "timing_m
 def comparable():
     """``comparable(answer, drop=...) -> dict``: see :func:`comparable_answer`."""
     return comparable_answer
+
+
+@pytest.fixture
+def pg_url():
+    """A fresh, empty database on the ``LAMP_TEST_DATABASE_URL`` server, dropped afterwards."""
+    if not PG_URL:
+        pytest.skip("LAMP_TEST_DATABASE_URL is not set: start a server with `eval \"$(bash scripts/pg.sh "
+                    "start)\"` (.ci/run does)")
+    import uuid
+
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    name = f"lamp_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        yield make_url(PG_URL).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+@pytest.fixture(scope="session")
+def app_client():
+    """``app_client(settings) -> TestClient``: a started app, ready (the caller exits it)."""
+    return start_client
+
+
+@pytest.fixture(scope="session")
+def seed_demo(tiny_cache):
+    """``seed_demo(data_dir) -> data_dir``, seeded with the built tiny demo cache."""
+    return lambda data_dir: seed_data_dir(tiny_cache, data_dir)

@@ -275,6 +275,14 @@ def test_broken_bundle_on_restart(tiny_cache, tmp_path, tiny_bundle, clone, auth
     with open(f"{stored}/graph.npz", "r+b") as fh:
         fh.seek(64)
         fh.write(b"garbage!")
+    # The database's copy is damaged too (else the replica re-fetches it from there and heals).
+    import hashlib
+    import sqlite3
+
+    raw = open(f"{stored}/bundle.json", "rb").read()
+    with sqlite3.connect(data / "lamp.db") as db:
+        assert db.execute("UPDATE blobs SET data = ? WHERE sha256 = ?",
+                          (raw.replace(b"fragile", b"fragilX"), hashlib.sha256(raw).hexdigest())).rowcount == 1
     c2 = served_app(tiny_cache, data)
     try:
         ready = c2.get("/readyz").json()

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from ...errors import ApiError
+from ...sharing import replica_report
 from ..deps import ServicesDep
 
 router = APIRouter(tags=["health"])
@@ -20,7 +21,8 @@ def healthz(services: ServicesDep) -> dict:
     rd = services.readiness
     return {"status": "ok", "ready": rd.ready, "state": rd.state, "detail": rd.detail,
             "maps_loaded": len(services.registry), "viewer": services.viewer is not None,
-            "torch_threads": services.torch_threads}
+            "torch_threads": services.torch_threads,
+            **replica_report(services.db, services.registry, services.sync)}
 
 
 @router.get("/readyz", summary="Readiness: maps loaded (503 with Retry-After until then)",
@@ -29,8 +31,11 @@ def readyz(services: ServicesDep) -> dict:
     rd = services.readiness
     if not rd.ready:
         raise ApiError("NOT_READY", f"{rd.state}: {rd.detail}", headers={"Retry-After": "5"})
+    # A lost database stops swaps and listings, not queries (maps are in memory): reported here,
+    # not a 503, so a database outage does not take every replica out of the load balancer.
     return {"status": "ready", "maps_loaded": len(services.registry),
-            "load_failures": services.load_failures}
+            "load_failures": services.load_failures,
+            **replica_report(services.db, services.registry, services.sync)}
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response,
