@@ -27,7 +27,7 @@ from .convert import camera_pose_of, path_points, pose_to_json
 from .layers import FloorLayer, HeatmapLayer, LevelLayer, LiveLayer, QueryLayer, SceneFrame
 from .site_layer import SiteLayer
 from .panels import (NONE, HeatmapPanel, LivePanel, MapPanel, QueryPanel, StatusPanel, entry_label,
-                     progress_of, set_options)
+                     set_options)
 from .scene import (count_polyline_segments, densify_polylines, downsample_grid, edge_segments, fit_camera,
                     heatmap_mask, level_extent, polyline_segments, ray_plane_z)
 

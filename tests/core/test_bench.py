@@ -69,7 +69,6 @@ def _fixture_doc() -> dict:
     base = BuildConfig.preset(preset.build_preset)
     variants = default_variants(preset)
     keys = [variant_key(v, base) for v in variants]
-    rng = np.random.default_rng(0)
     results = {}
     for i, k in enumerate(dict.fromkeys(keys)):
         per = {}

@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from lamp_core.bundle import load_bundle
 from lamp_core.encoders import get_encoder

@@ -11,7 +11,7 @@ from scipy.sparse.csgraph import dijkstra
 from lamp_core.errors import ConfigError, LampError
 from lamp_core.geometry import camera_quat_from_yaw, polyline_length
 from lamp_core.graph import GraphConfig, TopoGraph, build_graph
-from traversals import RIG, rig_capture
+from traversals import rig_capture
 from lamp_core.sampling import (METHODS, SamplingConfig, compute_scores, contract_graph, raw_field_terms,
                                 sample_graph, select_nodes, view_coverage)
 
