@@ -302,6 +302,10 @@ def observation_counts(positions, yaws, lo, hi, cfg: GridConfig, boxes=None) -> 
     return counts
 
 
+MAX_GRID_BUILD_BYTES = 8_000_000_000
+"""Largest float32 accumulator :meth:`GridMap.build` allocates (cells x dimension x 4 bytes)."""
+
+
 class GridMap:
     """Mean embeddings of the observed cells of a 2-D grid; queries pick the best cell."""
 
@@ -332,6 +336,11 @@ class GridMap:
         origin, shape = grid_shape(lo, hi, cfg.cell_m)
         n_cells = shape[0] * shape[1]
         emb = np.asarray(emb, dtype=np.float32)
+        need = n_cells * emb.shape[1] * 4
+        if need > MAX_GRID_BUILD_BYTES:
+            raise QueryError(f"a {shape[1]} x {shape[0]} grid of {cfg.cell_m:g} m cells needs {need / 1e9:.1f} GB "
+                             f"to build (limit {MAX_GRID_BUILD_BYTES / 1e9:.0f} GB): use a coarser cell_m",
+                             code="NO_BASELINE")
         sums = np.zeros((n_cells, emb.shape[1]), dtype=np.float32)
         counts = np.zeros(n_cells, dtype=np.int64)
         chunks = frustum_pairs(positions, yaws, origin, shape, cfg, boxes)

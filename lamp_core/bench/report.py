@@ -358,18 +358,20 @@ def plot_memory(doc: dict, agg: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    seen = set()
+    fig, ax = plt.subplots(figsize=(11, 5.5))
+    seen: set[str] = set()
+    names: list[str] = []
     for v in doc["variants"]:
         a = agg.get(v["key"])
         if a is None or v["key"] in seen or v["group"] not in ("main", "sizes", "field"):
             continue
-        seen.add(v["key"])
-        b, sr = a.get("bytes_at_rest", {}).get("mean"), a["all"]["success_rate"]
+        b, sr = (a.get("bytes_at_rest") or {}).get("mean"), a["all"]["success_rate"]
         if b is None or sr["mean"] is None:
             continue
+        seen.add(v["key"])
+        names.append(f"{len(names) + 1:>2}  {v['name']}")
         ax.errorbar(b / 1e6, sr["mean"], yerr=sr["std"] or 0, fmt="o", color=KIND_COLOURS[v["kind"]], capsize=3)
-        ax.annotate(v["name"], (b / 1e6, sr["mean"]), fontsize=7, xytext=(4, 3), textcoords="offset points")
+        ax.annotate(str(len(names)), (b / 1e6, sr["mean"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
     for k, c in KIND_COLOURS.items():
         ax.plot([], [], "o", color=c, label=k)
     ax.set_xscale("log")
@@ -380,7 +382,8 @@ def plot_memory(doc: dict, agg: dict, path: Path) -> None:
     ax.legend(loc="lower right")
     ax.set_title(f"success against memory — {doc['preset']}, seeds {', '.join(map(str, doc['seeds']))} "
                  "(simulated sensor)", fontsize=9)
-    fig.tight_layout()
+    fig.text(0.70, 0.95, "\n".join(names), fontsize=7, va="top", family="monospace")
+    fig.tight_layout(rect=(0, 0, 0.69, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
