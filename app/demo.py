@@ -89,14 +89,23 @@ def example_query(truth: dict | None, site: str, level: str) -> dict[str, Any]:
     return _example_from(truth, site, level)
 
 
+SIM_SHARE = 0.05
+"""Fraction of the demo build's progress given to simulating the site (training takes the rest)."""
+
+
 def build_demo(data_dir: Path, preset: str, seed: int = 0, *, device: str = "cpu",
-               progress: Callable[[str], None] | None = None) -> DemoSite:
-    """Simulate and build the demo site once; reuse the cached build when present."""
+               progress: Callable[[str], None] | None = None,
+               on_stage: Callable[[str, float], None] | None = None) -> DemoSite:
+    """Simulate and build the demo site once; reuse the cached build when present.
+
+    ``progress(message)`` hears what happens; ``on_stage(stage, fraction)`` the stage
+    (``simulating``, ``building L1: training``, ...) and the fraction of the whole build done."""
     from lamp_core.build import BuildConfig, build_map
     from lamp_core.capture import read_capture
     from lamp_core.sim import write_sim
 
     say = progress or (lambda msg: log.info("demo: %s", msg))
+    stage = on_stage or (lambda name, fraction: None)
     cache = demo_cache_dir(data_dir, preset, seed)
     cached = load_cached(cache)
     if cached is not None:
@@ -107,6 +116,7 @@ def build_demo(data_dir: Path, preset: str, seed: int = 0, *, device: str = "cpu
     try:
         t0 = time.perf_counter()
         say(f"simulating the '{preset}' site (simulated sensor, seed {seed}) in {cache}")
+        stage("simulating the site", 0.0)
         sim_out = Path(write_sim(work / "sim", preset=preset, seed=seed))
         captures = sorted({p.parent for p in sim_out.rglob("capture.json")}) or [sim_out]
         bundles, example, site_id = [], {}, None
@@ -117,7 +127,11 @@ def build_demo(data_dir: Path, preset: str, seed: int = 0, *, device: str = "cpu
             say(f"building level {cap.level} ({len(cap)} poses, {i + 1}/{len(captures)}); "
                 f"training the field takes a while for '{preset}'")
             t1 = time.perf_counter()
-            out, _report = build_map(cap, cfg, work / "bundles" / cap.level, progress=False, device=device)
+            def level_progress(name: str, f: float, i=i, n=len(captures), level=cap.level) -> None:
+                stage(f"building {level}: {name}", SIM_SHARE + (1 - SIM_SHARE) * (i + f) / n)
+
+            out, _report = build_map(cap, cfg, work / "bundles" / cap.level, progress=False, device=device,
+                                     on_progress=level_progress)
             say(f"level {cap.level} built in {time.perf_counter() - t1:.0f} s")
             bundles.append(Path(out).relative_to(work).as_posix())
             if not example:

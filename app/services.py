@@ -35,13 +35,29 @@ class Readiness:
         self.detail = "the service is starting"
         self.since = time.time()
         self.event = threading.Event()
+        self.stage: str | None = None
+        """What the demo build is doing now (``simulating``, ``training L1``, ...), or None."""
+        self.progress: float | None = None
+        """Fraction of the demo build done, in [0, 1] (None outside a build)."""
 
     def set(self, state: str, detail: str) -> None:
         with self._lock:
             self.state, self.detail, self.since = state, detail, time.time()
+            if state != "building_demo":
+                self.stage = self.progress = None
         if state in ("ready", "failed"):
             self.event.set()
         log.info("readiness: %s (%s)", state, detail)
+
+    def set_progress(self, stage: str, fraction: float) -> None:
+        """Demo build progress (``/readyz`` and the viewer report it)."""
+        with self._lock:
+            self.stage, self.progress = stage, round(min(max(float(fraction), 0.0), 1.0), 3)
+
+    def report(self) -> dict:
+        """``{"state", "detail", "stage", "progress"}`` as ``/readyz`` and the viewer show them."""
+        with self._lock:
+            return {"state": self.state, "detail": self.detail, "stage": self.stage, "progress": self.progress}
 
     @property
     def ready(self) -> bool:
@@ -83,7 +99,7 @@ class Services:
         store = MapStore(settings, sessions, registry, metrics)
         engine = QueryEngine(settings, registry, metrics, LiveFeed(), is_ready=lambda: readiness.ready)
         return cls(settings=settings, db=db, sessions=sessions, metrics=metrics, registry=registry, store=store,
-                   engine=engine, backend=ServiceViewerBackend(registry, engine), readiness=readiness,
+                   engine=engine, backend=ServiceViewerBackend(registry, engine, readiness), readiness=readiness,
                    sync=MapSync(store, db, settings.sync_interval_s, listen=settings.listen))
 
     # ------------------------------------------------------------------ start-up
@@ -93,6 +109,7 @@ class Services:
 
     def _warm_up(self) -> None:
         rd = self.readiness
+        self._start_viewer()  # first: operators watch the start-up (demo build progress) in it
         try:
             rd.set("loading", "loading maps from the database")
             ok, failed = self.store.load_all()
@@ -123,7 +140,6 @@ class Services:
             log.exception("start-up failed")
             rd.set("failed", f"start-up failed: {type(e).__name__}: {e}")
             return
-        self._start_viewer()
 
     def _apply_torch_threads(self) -> None:
         from lamp_core.threads import ThreadChoice, apply_threads, available_cores
@@ -159,7 +175,7 @@ class Services:
         from .demo import build_demo
 
         demo = build_demo(self.settings.resolved_data_dir, preset, self.settings.demo_seed,
-                          device=self.settings.device)
+                          device=self.settings.device, on_stage=self.readiness.set_progress)
         for b in demo.bundles:
             self.store.import_bundle(b, mode="replace", site_id=_meta(b)["site"], level_name=_meta(b)["level"])
         self.demo_example = demo.example or None
@@ -181,7 +197,10 @@ class Services:
             log.warning("%s; serving the API only", self.viewer_error)
             return
         try:
-            self.viewer = start_viewer(self.backend, self.settings.host, self.settings.viewer_port)
+            from web.config import ViewerConfig
+
+            self.viewer = start_viewer(self.backend, self.settings.host, self.settings.viewer_port,
+                                       config=ViewerConfig(live_keep=self.settings.viewer_live_keep))
         except Exception as e:  # noqa: BLE001
             self.viewer_error = f"viewer failed to start: {type(e).__name__}: {e}"
             log.warning("%s; serving the API only", self.viewer_error)

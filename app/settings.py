@@ -57,6 +57,8 @@ class Settings(BaseSettings):
     """Start the viser 3D viewer beside the API (when the ``web`` package is present)."""
     viewer_port: int = Field(8080, ge=0, le=65535)
     """Port of the viser viewer (0: any free port)."""
+    viewer_live_keep: int = Field(50, ge=1, le=1000)
+    """Fleet queries the viewer keeps in its shared live list (newest first)."""
     device: str = "cpu"
     """Torch device for fields and encoders: ``cpu``, ``cuda``, ``cuda:N`` or ``mps``."""
     torch_threads: int | None = Field(None, ge=0, le=1024)

@@ -291,6 +291,26 @@ class MapStore:
                 for j, (u, v) in enumerate(edges.tolist())])
         return level
 
+    def attach_floorplan(self, site_id: str, level_name: str, plan) -> ImportResult:
+        """Store ``plan`` (a :class:`lamp_core.floorplan.FloorPlan`) with the level: a copy of the
+        served bundle gets the plan (``floorplan.yaml`` + ``.pgm``) and is imported as the level's
+        next version, so it is versioned, verified and swapped like any map."""
+        from lamp_core.bundle import attach_floorplan, read_meta
+
+        try:
+            entry = self.registry.get(site_id, level_name)
+        except Exception:  # noqa: BLE001 - unknown, or imported but not loadable
+            raise ApiError("UNKNOWN_MAP", f"no loaded map for {site_id}/{level_name}: import its bundle first, "
+                                          f"then its floor plan") from None
+        tmp = self.new_tmp_dir()
+        try:
+            work = tmp / "bundle"
+            _copy_bundle(Path(entry.bundle_path), read_meta(entry.bundle_path), work)
+            attach_floorplan(work, plan)
+            return self.import_bundle(work, mode="replace", site_id=site_id, level_name=level_name)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
     def delete(self, site_id: str, level_name: str) -> Level:
         from .sharing import claim_version, drop_unused_blobs, set_head
 

@@ -90,3 +90,12 @@ def test_demo_build_reports_stages_with_a_rising_fraction(tmp_path):
     fractions = [f for _, f in seen]
     assert fractions == sorted(fractions)
     assert any("training" in s for s, _ in seen) and len({round(f, 2) for f in fractions}) > 5
+
+
+def test_viewer_live_keep_setting(make_settings):
+    from app.settings import SettingsError, load_settings
+
+    assert make_settings().viewer_live_keep == 50
+    assert load_settings(viewer_live_keep=7, viewer=False).viewer_live_keep == 7
+    with pytest.raises(SettingsError, match="LAMP_VIEWER_LIVE_KEEP=0"):
+        load_settings(viewer_live_keep=0)

@@ -136,6 +136,56 @@ async def replace_map(site_id: str, level_name: str, request: Request, response:
     return map_public(result.level, site_id, services)
 
 
+_FLOORPLAN_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {"type": "object", "properties": {
+            "yaml": {"type": "string", "format": "binary", "description": "Nav2 map.yaml (resolution, origin, "
+                                                                          "thresholds; its `image` is ignored)"},
+            "image": {"type": "string", "format": "binary", "description": "the occupancy image (PGM or PNG)"}},
+            "required": ["yaml", "image"]}}},
+    }
+}
+MAX_FLOORPLAN_PART = 64 << 20
+
+
+@router.put("/maps/{site_id}/{level_name}/floorplan", response_model=MapPublic,
+            summary="Store a floor plan (Nav2 map) with a level",
+            description="A ROS 2 Nav2 map (`map.yaml` + PGM/PNG occupancy image, read as Nav2's map_server "
+                        "does) becomes the level's floor plan: the viewer draws it under the map and the heatmap "
+                        "over its free cells. The level's bundle gets a new version holding it.",
+            openapi_extra=_FLOORPLAN_DOC, responses=problems(400, 404, 413, 415, 422))
+async def put_floorplan(site_id: str, level_name: str, request: Request, services: ServicesDep,
+                        _key: AdminDep) -> MapPublic:
+    from lamp_core.floorplan import read_nav2_map
+
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype != "multipart/form-data":
+        raise ApiError("UNSUPPORTED_MEDIA_TYPE", f"Content-Type {ctype or '(none)'!r} is not accepted; send "
+                                                 f"multipart/form-data with the fields 'yaml' and 'image'")
+    tmp = services.store.new_tmp_dir()
+    try:
+        form = await request.form(max_files=2, max_fields=4)
+        try:
+            for field in ("yaml", "image"):
+                part = form.get(field)
+                if part is None or isinstance(part, str):
+                    raise ApiError("BAD_REQUEST", f"the floor plan upload needs a '{field}' file field "
+                                                  f"(multipart/form-data: yaml = map.yaml, image = its PGM/PNG)",
+                                   status=400, errors=[{"pointer": f"/{field}", "detail": "missing"}])
+                data = await part.read(MAX_FLOORPLAN_PART + 1)
+                if len(data) > MAX_FLOORPLAN_PART:
+                    raise ApiError("PAYLOAD_TOO_LARGE", f"'{field}' is larger than {MAX_FLOORPLAN_PART} bytes")
+                (tmp / field).write_bytes(data)
+        finally:
+            await form.close()
+        plan = await run_in_threadpool(read_nav2_map, tmp / "yaml", tmp / "image")
+        result = await run_in_threadpool(services.store.attach_floorplan, site_id, level_name, plan)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return map_public(result.level, site_id, services)
+
+
 @router.delete("/maps/{site_id}/{level_name}", status_code=204, summary="Delete a level map",
                responses=problems(404))
 def delete_map(site_id: str, level_name: str, services: ServicesDep, _key: AdminDep) -> Response:

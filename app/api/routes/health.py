@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
 
-from ...errors import ApiError
+from ...errors import PROBLEM_JSON, problem_body
 from ...sharing import replica_report
 from ..deps import ServicesDep
+from .common import problems
 
 router = APIRouter(tags=["health"])
 
@@ -25,12 +27,18 @@ def healthz(services: ServicesDep) -> dict:
             **replica_report(services.db, services.registry, services.sync)}
 
 
-@router.get("/readyz", summary="Readiness: maps loaded (503 with Retry-After until then)",
-            responses={503: {"description": "Not ready (problem+json, code NOT_READY)"}})
-def readyz(services: ServicesDep) -> dict:
+@router.get("/readyz", summary="Readiness: maps loaded (503 with Retry-After, state, stage and progress until then)",
+            response_model=None, responses={503: {**problems(503)[503], "description": "Not ready (problem+json, code NOT_READY; "
+                                                                  "`Retry-After` header)"}})
+def readyz(request: Request, services: ServicesDep) -> dict | JSONResponse:
     rd = services.readiness
     if not rd.ready:
-        raise ApiError("NOT_READY", f"{rd.state}: {rd.detail}", headers={"Retry-After": "5"})
+        # problem+json plus the start-up state: `state`, and while the demo builds its `stage`
+        # (e.g. "building L1: training") and `progress` (fraction done, 0-1).
+        report = rd.report()
+        body = problem_body(request, code="NOT_READY", status=503, detail=f"{report['state']}: {report['detail']}")
+        body.update(state=report["state"], stage=report["stage"], progress=report["progress"])
+        return JSONResponse(body, status_code=503, headers={"Retry-After": "5"}, media_type=PROBLEM_JSON)
     # A lost database stops swaps and listings, not queries (maps are in memory): reported here,
     # not a 503, so a database outage does not take every replica out of the load balancer.
     return {"status": "ready", "maps_loaded": len(services.registry),
