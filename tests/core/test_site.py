@@ -191,3 +191,18 @@ def test_run_site_query_answer():
     ref = run_query(site.maps["L1"], same, site_id="test-site")
     assert len(one["legs"]) == 1 and one["transitions"] == []
     assert one["goal"]["pose"] == ref["goal"]["pose"] and one["coarse_path"] == ref["coarse_path"]
+
+
+def test_a_route_over_three_levels_has_a_leg_on_the_middle_one():
+    doc = site_doc(lift_levels=("L2", "L3"))  # the lift skips L1: stairs to L2, then the lift
+    site = make_site({"L3": [(6.0, 8.0, 7)]}, doc)
+    res = site.query(unit(7), start_at(10.0, 8.0), "L1", allow_stairs=True)
+    assert [lg.level for lg in res.legs] == ["L1", "L2", "L3"]
+    assert [(t.type, t.from_level, t.to_level) for t in res.transitions] == [("stairs", "L1", "L2"),
+                                                                           ("lift", "L2", "L3")]
+    middle = res.legs[1]
+    assert np.allclose(middle.waypoints[0, :2], [10.0, 10.0]) and np.allclose(middle.waypoints[-1, :2], [0.0, 0.0])
+    assert middle.length_m >= 20.0 - 1e-6  # walked from the stairs to the lift across L2
+    with pytest.raises(QueryError) as e:  # without stairs L1 has no way up
+        site.query(unit(7), start_at(10.0, 8.0), "L1")
+    assert e.value.code == "NO_VALID_ROUTE" and "allow_stairs" in str(e.value)
