@@ -411,18 +411,23 @@ def plot_topdown(doc: dict, path_prefix: Path) -> list[Path]:
         for i, (name, fig_data) in enumerate(methods):
             ax = axes[i // cols][i % cols]
             for x0, y0, x1, y1 in site["obstacles"]:
-                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.8"))
+                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.8", zorder=2))
             if len(trav):
                 ax.plot(trav[:, 0], trav[:, 1], "-", color="0.6", lw=0.5)
             p = next((d for d in fig_data["paths"] if d["text"] == text), None)
+            if p and p.get("map"):
+                mp = np.asarray(p["map"], dtype=float)
+                sc = ax.scatter(mp[:, 0], mp[:, 1], c=mp[:, 2], s=4, cmap="viridis", zorder=1)
+                fig.colorbar(sc, ax=ax, fraction=0.04, pad=0.01).ax.tick_params(labelsize=5)
             c = obj["center"]
             ax.add_patch(Circle(c, R, fill=False, ls="--", color="tab:green"))
-            ax.plot(*c, "*", color="tab:green", ms=12, label="true object")
+            ax.plot(*c, "*", color="tab:green", ms=12, label="true object", zorder=4)
             if p:
                 pts = np.asarray(p["path"])
-                ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:blue", lw=1.5, label="route")
-                ax.plot(*p["goal"], "X", color="tab:red" if not p["success"] else "tab:orange", ms=10, label="goal")
-            ax.plot(*site["start"], "o", color="k", ms=5, label="start")
+                ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:blue", lw=1.5, label="route", zorder=3)
+                ax.plot(*p["goal"], "X", color="tab:red" if not p["success"] else "tab:orange", ms=10, label="goal",
+                        zorder=4)
+            ax.plot(*site["start"], "o", color="k", ms=5, label="start", zorder=4)
             ax.set_title(f"{name}\n{'success' if p and p['success'] else 'failure'}", fontsize=8)
             ax.set_aspect("equal")
             b = site["bounds"]

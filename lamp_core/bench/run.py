@@ -295,7 +295,8 @@ class SeedRun:
                 rows.append(row)
                 if qi in fig_q and si == 0:
                     figs.append({"query": qi, "text": text, "object": obj["id"], "goal": a["goal"][:2].tolist(),
-                                 "path": np.asarray(a["path"])[:, :2].round(2).tolist(), "success": row["success"]})
+                                 "path": np.asarray(a["path"])[:, :2].round(2).tolist(), "success": row["success"],
+                                 "map": map_points(method, z)})
         for ai, ((entry, text), z) in enumerate(zip(self.absent, self.z_absent)):
             for si, sp in enumerate(self.start_poses[: self.preset.absent_starts]):
                 t = time.perf_counter()
@@ -304,6 +305,25 @@ class SeedRun:
                                "found": a["found"], "confidence": a["confidence"],
                                "ms": (time.perf_counter() - t) * 1e3})
         return rows, absent, figs
+
+
+def map_points(method, z: np.ndarray, most: int = 3000) -> list[list[float]]:
+    """``[[x, y, cosine], ...]`` of what a map stores, scored against goal ``z`` (the implicit
+    map: its nodes at their best coarse heading; node maps: their poses; grids: their cells),
+    at most ``most`` of them (a seeded random subset, the best 10% always kept) for the figures."""
+    zn = np.asarray(z, dtype=np.float32) / max(float(np.linalg.norm(z)), 1e-12)
+    if isinstance(method, GridMap):
+        xy, s = method.centres, method.emb @ zn
+    elif isinstance(method, NodeMap):
+        xy, s = method.poses[:, :2], method.emb @ zn
+    else:
+        xy, s = method.graph.poses[:, :2], method.node_similarities(zn)
+    idx = np.arange(len(s))
+    if len(idx) > most:
+        top = np.argsort(-s)[: most // 10]
+        rest = np.random.default_rng(0).choice(np.setdiff1d(idx, top), most - len(top), replace=False)
+        idx = np.sort(np.concatenate([top, rest]))
+    return np.concatenate([np.asarray(xy, dtype=np.float64)[idx].round(2), np.round(s[idx, None], 3)], 1).tolist()
 
 
 def answer_of(res) -> dict[str, Any]:

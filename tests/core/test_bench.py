@@ -85,7 +85,7 @@ def _fixture_doc() -> dict:
         results[k] = {"per_seed": per}
     main = [k for v, k in zip(variants, keys) if v.group == "main"]
     paths = [{"query": 0, "text": "q0", "object": "obj-0", "goal": [10.0, 10.0], "path": [[0, 0], [10, 10]],
-              "success": True}]
+              "success": True, "map": [[1.0, 2.0, 0.3], [5.0, 5.0, 0.6]]}]
     figures = {k: {"seed": 1, "paths": paths} for k in main}
     figures["_site"] = {"seed": 1, "obstacles": [[20, 20, 30, 30]], "traversal": [[0, 0], [50, 50]],
                         "nodes": [[0, 0]], "objects": [{"id": "obj-0", "name": "bench", "center": [12.0, 9.0]}],
