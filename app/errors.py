@@ -85,6 +85,11 @@ _TYPES = [
                 "The graph has no traversable route from the start to the goal."),
     ProblemType("BAD_BUNDLE", 422, "Bad map bundle",
                 "The bundle is malformed, fails its sha256 check, or does not match the target map."),
+    ProblemType("BAD_SITE", 422, "Bad site file",
+                "The site file (lamp-site/1) is malformed or does not fit the site's maps: the message names "
+                "the file, the entry and the field (unknown level, lift door off the map, duplicate id)."),
+    ProblemType("ENCODER_MISMATCH", 422, "Encoder mismatch",
+                "The levels of a site must share one encoder (and dimension) for one query to search them all."),
     ProblemType("BAD_FLOORPLAN", 422, "Bad floor plan",
                 "The Nav2 map (map.yaml + PGM/PNG image) cannot be read: a key is missing or invalid, "
                 "or the image is unreadable or too large."),

@@ -18,7 +18,7 @@ Which body frame a pose's orientation describes is part of its name (``lamp_core
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
@@ -243,8 +243,32 @@ class Leg(_Strict):
     level_name: str
     elevation_m: float
     coarse_path: CoarsePath
-    fine_path: FinePath
+    fine_path: FinePath | None = Field(description="The fine path: on the goal's level only (null on a leg "
+                                                   "that ends at a lift or stairs).")
     nav_path: NavPath
+    length_m: float | None = Field(None, description="Metres driven on this leg (coarse + fine).")
+
+
+class DoorPose(_Strict):
+    """Where the robot stands at a lift door or stair end (``base_link`` in ``map``)."""
+
+    x: float
+    y: float
+    yaw: float
+
+
+class Transition(_Strict):
+    """A ride between two legs: ``legs[i]`` ends at ``from_pose`` on ``from_level``, ``legs[i + 1]``
+    starts at ``to_pose`` on ``to_level`` (Open-RMF: the fleet adapter runs the lift session)."""
+
+    type: Literal["lift", "stairs", "ramp"]
+    id: str
+    from_level: str
+    to_level: str
+    cost_m: float = Field(description="Route cost of the ride in metres (a lift's seconds at the site's robot "
+                                      "speed; a stair's length).")
+    from_pose: DoorPose
+    to_pose: DoorPose
 
 
 class Timing(_Strict):
@@ -268,6 +292,11 @@ class QueryResponse(_Strict):
     fine_path: FinePath
     nav_path: NavPath
     legs: list[Leg] = Field(description="One leg per level, in driving order (one on a one-level route).")
+    transitions: list[Transition] = Field(default_factory=list, description="Between consecutive legs: "
+                                          "`transitions[i]` joins `legs[i]` to `legs[i + 1]` (empty on one level).")
+    level_scores: dict[str, float] | None = Field(None, description="On a site with a site file: the goal's best "
+                                                  "coarse score on every level (the best level holds the goal).")
+    site_version: int | None = Field(None, description="Version of the site file the route used (null without one).")
     scores: dict[str, float]
     timing_ms: Timing
     map_version: int | None = Field(description="Version of the served map (null from `lamp query` on a bundle).")
@@ -302,6 +331,10 @@ class SitePublic(BaseModel):
     site_id: str
     levels: list[LevelPublic]
     simulated: bool
+    site_version: int | None = Field(None, description="Version of the site's site file (null: none imported; "
+                                                       "queries then stay on their start level).")
+    transitions: list[dict[str, Any]] = Field(default_factory=list, description="Lifts, stairs and ramps of the "
+                                              "site file: `{type, id, levels, doors | ends, ...}`.")
 
 
 class SitesPublic(BaseModel):

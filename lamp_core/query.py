@@ -446,7 +446,11 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
         "coarse_path": coarse,
         "fine_path": fine,
         "nav_path": path,
-        "legs": [{"level_name": lv, "elevation_m": elev, "coarse_path": coarse, "fine_path": fine, "nav_path": path}],
+        "legs": [{"level_name": lv, "elevation_m": elev, "coarse_path": coarse, "fine_path": fine, "nav_path": path,
+                  "length_m": float(res.coarse_length_m) + float(res.fine_length_m)}],
+        "transitions": [],  # between legs of a route over several levels (lamp_core.site)
+        "level_scores": None,
+        "site_version": None,
         "scores": scores,
         "timing_ms": dict(timing_ms or {k: float(v) for k, v in res.timing_ms.items()}),
         "map_version": map_version,

@@ -879,7 +879,7 @@ def site_answer(site: Site, sres: SiteQueryResult, start, *, goal_start=None, si
                  nav_path_spacing_m=spacing, start_distance_m=start_distance_m if len(sres.legs) == 1 else None,
                  return_node_scores=return_node_scores, stamp=stamp)
     last = out["legs"][0]
-    last["length_m"] = float(sres.legs[-1].length_m) + float(sres.result.fine_length_m)
+    last["length_m"] = float(sres.legs[-1].length_m) + float(sres.result.fine_length_m)  # from the arrival door
     legs = []
     for k, leg in enumerate(sres.legs[:-1]):
         legs.append(_leg_dict(site, leg, float(sres.transitions[k].from_pose.yaw), stamp, spacing))
