@@ -2,6 +2,7 @@
 #
 #   docker compose up --build                       # SQLite in the volume (default)
 #   docker compose --profile postgres up --build lamp-postgres   # PostgreSQL variant
+#   docker compose --profile postgres --profile replicas up --build --scale lamp-replica=3   # N replicas
 #
 # Set LAMP_ADMIN_KEYS (comma-separated, >= 16 characters each) to enable /v1/admin.
 # Ports are published on 127.0.0.1 only; put a TLS proxy in front for remote clients.
@@ -42,6 +43,23 @@ services:
       - "127.0.0.1:8081:8080"
     volumes:
       - lamp-pg-data:/data
+    depends_on:
+      postgres:
+        condition: service_healthy
+
+  # Scaled replicas on the same PostgreSQL (docs/scale-out.md): maps come from the database,
+  # so each container keeps its data dir in its own writable layer; host ports are picked by
+  # Docker (`docker compose port --index N lamp-replica 8000`). Put a load balancer in front.
+  #   docker compose --profile postgres --profile replicas up --build --scale lamp-replica=3
+  lamp-replica:
+    <<: *lamp
+    profiles: ["replicas"]
+    environment:
+      <<: *lamp-env
+      LAMP_DATABASE_URL: postgresql+psycopg://lamp:${POSTGRES_PASSWORD:-lamp}@postgres:5432/lamp
+      LAMP_VIEWER: "0"
+    ports:
+      - "127.0.0.1::8000"
     depends_on:
       postgres:
         condition: service_healthy

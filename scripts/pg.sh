@@ -27,7 +27,11 @@ case "$cmd" in
     PORT="${PG_PORT:-$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}"
     rm -rf "$DIR"
     mkdir -p "$DIR"
-    [[ "$(id -u)" == "0" ]] && chown postgres:postgres "$DIR"
+    if [[ "$(id -u)" == "0" ]]; then
+      chown postgres:postgres "$DIR"
+      runuser -u postgres -- test -w "$DIR" \
+        || { echo "pg.sh: the postgres user cannot reach $DIR (a parent directory is private?): choose another DIR" >&2; exit 1; }
+    fi
     as_pg "$PG_BIN/initdb" -D "$DIR/data" -U postgres --auth=trust -E UTF8 --no-instructions >"$DIR/initdb.log" 2>&1 \
       || { cat "$DIR/initdb.log" >&2; exit 1; }
     # Small, fast and loopback only: no fsync (throwaway data), sockets in the data dir.
