@@ -33,6 +33,8 @@ class DemoSite:
     site_id: str
     bundles: list[Path]
     example: dict[str, Any]
+    site_file: Path | None = None
+    """The site file of a multi-level preset (``building``: lifts and stairs), imported after the maps."""
 
 
 def demo_cache_dir(data_dir: Path, preset: str, seed: int) -> Path:
@@ -71,7 +73,9 @@ def load_cached(cache: Path) -> DemoSite | None:
         bundles = [cache / b for b in info["bundles"]]
         if not bundles or not all((b / "bundle.json").is_file() for b in bundles):
             return None
-        return DemoSite(site_id=info["site_id"], bundles=bundles, example=info.get("example", {}))
+        site_file = cache / "sim" / "site.yaml"
+        return DemoSite(site_id=info["site_id"], bundles=bundles, example=info.get("example", {}),
+                        site_file=site_file if site_file.is_file() else None)
     except (json.JSONDecodeError, KeyError, TypeError):
         return None
 

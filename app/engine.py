@@ -49,6 +49,8 @@ class QueryEngine:
         self._cache_lock = threading.Lock()
         self._heatmap_slots = threading.BoundedSemaphore(settings.heatmap_concurrency)
         """At most ``LAMP_HEATMAP_CONCURRENCY`` heatmaps are computed at once; more get 503."""
+        self.sites = None
+        """``app.site_plans.SitePlans``: sites with a site file are answered across their levels."""
 
     # ------------------------------------------------------------------ lookup
     def resolve(self, site_id: str, level_name: str | None) -> LoadedMap:
@@ -153,6 +155,10 @@ class QueryEngine:
                                           f"{self.settings.max_top_k} (LAMP_MAX_TOP_K)",
                            errors=[{"pointer": "/options/top_k", "detail": f"at most {self.settings.max_top_k}"}])
         entry = self.resolve(req.site_id, req.start.level_name)
+        if self.sites is not None:  # a site file: search every level, route through lifts and stairs
+            across = self.sites.query(req.site_id, req.contract_dict(), self)
+            if across is not None:
+                return across
         lamp_map = entry.map
         return run_query(lamp_map, req.contract_dict(), level_name=entry.level_name, site_id=entry.site_id,
                          map_version=entry.version, device=self.settings.device,

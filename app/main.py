@@ -186,11 +186,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     install_error_handlers(app)
 
-    from .api.routes import admin, health, pages, query, sites
+    from .api.routes import admin, health, pages, query, site_files, sites
 
     app.include_router(query.router)
     app.include_router(sites.router)
     app.include_router(admin.router)
+    app.include_router(site_files.router)
     app.include_router(health.router)
     app.include_router(pages.router)
 

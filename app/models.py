@@ -157,3 +157,23 @@ class MapHead(Base):
     sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     """Digest of the current bundle; NULL when the level was deleted."""
     updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class SitePlan(Base):
+    """One version of a site's site file (``lamp-site/1``: levels, lifts, stairs), as imported.
+
+    Keyed by the site id (not the ``sites`` row) so versions never repeat, even across a delete
+    and re-import of the site's maps; the current plan is the highest version.
+    """
+
+    __tablename__ = "site_plans"
+
+    site_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+    document: Mapped[dict[str, Any]] = mapped_column(JSON)
+    """The validated site document (``lamp_core.site.SiteSpec.to_dict``, bundle paths left out)."""
+    sha256: Mapped[str] = mapped_column(String(64))
+    """sha256 of the document as imported (the uploaded text)."""
+    source: Mapped[str] = mapped_column(String(255), default="")
+    """File name the document came from (what errors named)."""
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -98,6 +98,9 @@ class Services:
         readiness = Readiness()
         store = MapStore(settings, sessions, registry, metrics)
         engine = QueryEngine(settings, registry, metrics, LiveFeed(), is_ready=lambda: readiness.ready)
+        from .site_plans import SitePlans
+
+        engine.sites = SitePlans(sessions, registry)
         return cls(settings=settings, db=db, sessions=sessions, metrics=metrics, registry=registry, store=store,
                    engine=engine, backend=ServiceViewerBackend(registry, engine, readiness), readiness=readiness,
                    sync=MapSync(store, db, settings.sync_interval_s, listen=settings.listen))
@@ -178,6 +181,8 @@ class Services:
                           device=self.settings.device, on_stage=self.readiness.set_progress)
         for b in demo.bundles:
             self.store.import_bundle(b, mode="replace", site_id=_meta(b)["site"], level_name=_meta(b)["level"])
+        if demo.site_file is not None:  # a multi-level demo (building): its lift and stairs
+            self.engine.sites.import_text(demo.site_id, demo.site_file.read_bytes(), str(demo.site_file))
         self.demo_example = demo.example or None
 
     def _remember_demo_example(self, preset: str) -> None:

@@ -17,7 +17,7 @@ from lamp_core.errors import ConfigError
 from lamp_core.query import DEFAULT_MAX_START_DISTANCE_M, DEFAULT_MAX_TEXT_LENGTH
 
 ENV_PREFIX = "LAMP_"
-DEMO_PRESETS = ("tiny", "small", "campus")
+DEMO_PRESETS = ("tiny", "small", "campus", "building")
 """Simulator presets the embedded demo can build (``none`` disables the demo)."""
 _DEVICE_RE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
 
@@ -68,7 +68,8 @@ class Settings(BaseSettings):
     build at start-up runs before this is applied, with torch's setting at start-up."""
     demo_preset: str = "small"
     """Simulated site built and served when the data dir holds no map: ``tiny``, ``small``,
-    ``campus`` or ``none``. The demo's sensor is simulated (see docs/api.md)."""
+    ``campus``, ``building`` (3 levels, a lift and stairs: queries search every level) or
+    ``none``. The demo's sensor is simulated (see docs/api.md)."""
     demo_seed: int = Field(0, ge=0)
     """Seed of the simulated demo site."""
     max_text_length: int = Field(DEFAULT_MAX_TEXT_LENGTH, ge=1, le=100_000)

@@ -41,7 +41,9 @@ def level_public(level: Level, site_id: str, services) -> LevelPublic:
 
 def site_public(site: Site, services) -> SitePublic:
     levels = [level_public(lv, site.site_id, services) for lv in site.levels]
-    return SitePublic(site_id=site.site_id, levels=levels, simulated=any(lv.simulated for lv in levels))
+    version, transitions = services.engine.sites.transitions(site.site_id)
+    return SitePublic(site_id=site.site_id, levels=levels, simulated=any(lv.simulated for lv in levels),
+                      site_version=version, transitions=transitions)
 
 
 def _site(session, site_id: str, services) -> Site:

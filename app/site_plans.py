@@ -1,0 +1,165 @@
+"""Site files in the service: import (validated against the served maps), versioned storage in
+the database (``site_plans``), and the joined multi-level :class:`lamp_core.site.Site` that
+``POST /v1/query`` routes on when a site has a site file.
+
+A site file may be imported once every level it declares is imported; it must declare every
+imported level of the site. Its lift doors and stair ends are checked against those maps
+(off the map -> ``BAD_SITE``), as is the one-encoder rule. The joined site is rebuilt lazily
+whenever the site file's version or any level's map version changes, so a replaced map is
+never routed on stale.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from lamp_core.errors import LampError
+from lamp_core.site import Site, SiteError, SiteSpec, parse_site, read_site_text, run_site_query
+
+from .db import session_scope
+from .errors import ApiError, api_error_from_lamp
+from .models import SitePlan
+from .registry import MapRegistry
+
+log = logging.getLogger("lamp.site_plans")
+
+MAX_SITE_FILE_BYTES = 1 << 20
+"""Largest accepted site file (1 MiB: a site file lists transitions, not maps)."""
+REFRESH_S = 5.0
+"""A cached site file is re-read from the database after this many seconds, so a replica sees a site
+file another replica imported (one indexed SELECT per site every few seconds)."""
+
+
+class SitePlans:
+    """Current site file of every site (cached), and the joined site built on the served maps."""
+
+    def __init__(self, sessions: sessionmaker[Session], registry: MapRegistry, refresh_s: float = REFRESH_S) -> None:
+        self.sessions = sessions
+        self.registry = registry
+        self.refresh_s = refresh_s
+        self._lock = threading.Lock()
+        self._plans: dict[str, tuple[float, tuple[int, SiteSpec] | None]] = {}
+        self._sites: dict[str, tuple[tuple, Site]] = {}
+
+    # ------------------------------------------------------------------ storage
+    def current(self, site_id: str) -> tuple[int, SiteSpec] | None:
+        """``(version, spec)`` of the site's current site file, or None (cached: refreshed on import and
+        every ``refresh_s`` seconds; the document is parsed again only when the version changed)."""
+        now = time.monotonic()
+        with self._lock:
+            cached = self._plans.get(site_id)
+        if cached is not None and now - cached[0] < self.refresh_s:
+            return cached[1]
+        with session_scope(self.sessions) as s:
+            version = s.scalar(select(func.max(SitePlan.version)).where(SitePlan.site_id == site_id))
+            if version is None:
+                hit = None
+            elif cached is not None and cached[1] is not None and cached[1][0] == version:
+                hit = cached[1]
+            else:
+                row = s.get(SitePlan, (site_id, version))
+                hit = (version, parse_site(row.document, f"site_plans {site_id} v{version}"))
+        with self._lock:
+            self._plans[site_id] = (now, hit)
+        return hit
+
+    def forget(self, site_id: str | None = None) -> None:
+        """Drop cached plans (all, or one site's), e.g. after another replica imported one."""
+        with self._lock:
+            if site_id is None:
+                self._plans.clear()
+                self._sites.clear()
+            else:
+                self._plans.pop(site_id, None)
+                self._sites.pop(site_id, None)
+
+    def import_text(self, site_id: str, text: str | bytes, source: str = "site file") -> dict[str, Any]:
+        """Validate a site file against the site's served maps and store it as the next version."""
+        raw = text.encode() if isinstance(text, str) else bytes(text)
+        if len(raw) > MAX_SITE_FILE_BYTES:
+            raise ApiError("PAYLOAD_TOO_LARGE", f"the site file has {len(raw)} bytes; the limit is "
+                                                f"{MAX_SITE_FILE_BYTES}")
+        try:
+            body = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ApiError("BAD_SITE", f"{source}: not UTF-8 (byte {e.start})",
+                           errors=[{"pointer": "", "detail": "not UTF-8"}]) from None
+        try:
+            spec = read_site_text(body, source)
+            if spec.site != site_id:
+                raise SiteError(f"is {spec.site!r} but the file is imported for site {site_id!r}", file=source,
+                                field="site")
+            entries = self.registry.levels(site_id)
+            if not entries:
+                raise ApiError("UNKNOWN_SITE", f"no site {site_id!r} is loaded: import its level maps first "
+                                               f"(PUT /v1/admin/maps/{site_id}/<level>)")
+            missing = [lv for lv in spec.levels if lv not in entries]
+            if missing:
+                raise SiteError(f"level {missing[0]!r} has no imported map (imported: {', '.join(sorted(entries))})",
+                                file=source, entry=f"levels.{missing[0]}")
+            undeclared = sorted(set(entries) - set(spec.levels))
+            if undeclared:
+                raise SiteError(f"the site has an imported level {undeclared[0]!r} that the file does not declare",
+                                file=source, entry="levels", field=undeclared[0])
+            Site(spec, {lv: entries[lv].map for lv in spec.levels})  # doors on the maps, one encoder
+        except LampError as e:
+            raise api_error_from_lamp(e) from None
+        doc = spec.to_dict(with_bundles=False)
+        with session_scope(self.sessions) as s:
+            last = s.scalar(select(func.max(SitePlan.version)).where(SitePlan.site_id == site_id)) or 0
+            row = SitePlan(site_id=site_id, version=last + 1, document=doc,
+                           sha256=hashlib.sha256(raw).hexdigest(), source=source[:255])
+            s.add(row)
+            version = last + 1
+        self.forget(site_id)
+        log.info("site file of %s imported as version %d (%d lifts, %d stairs)", site_id, version,
+                 len(spec.lifts), len(spec.stairs))
+        return {"site_id": site_id, "site_version": version, "levels": spec.level_names_by_elevation(),
+                "transitions": spec.transitions()}
+
+    # ------------------------------------------------------------------ serving
+    def site(self, site_id: str) -> tuple[Site, int, dict[str, int]] | None:
+        """The joined site on the served maps: ``(site, site file version, {level: map version})``,
+        or None when the site has no site file."""
+        plan = self.current(site_id)
+        if plan is None:
+            return None
+        version, spec = plan
+        entries = {lv: self.registry.get(site_id, lv) for lv in spec.levels}  # UNKNOWN_LEVEL / MAP_UNAVAILABLE
+        key = (version, tuple(sorted((lv, e.version, id(e.map)) for lv, e in entries.items())))
+        with self._lock:
+            hit = self._sites.get(site_id)
+            if hit is not None and hit[0] == key:
+                return hit[1], version, {lv: e.version for lv, e in entries.items()}
+        try:
+            site = Site(spec, {lv: e.map for lv, e in entries.items()})
+        except LampError as e:  # a replaced map no longer fits the stored site file
+            raise ApiError("MAP_UNAVAILABLE", f"the site file v{version} of {site_id!r} does not fit the served "
+                                              f"maps ({e}); re-import the site file", status=503,
+                           headers={"Retry-After": "30"}) from None
+        with self._lock:
+            self._sites[site_id] = (key, site)
+        return site, version, {lv: e.version for lv, e in entries.items()}
+
+    def query(self, site_id: str, request: dict, engine) -> dict[str, Any] | None:
+        """Answer ``request`` across the site (None when the site has no site file)."""
+        got = self.site(site_id)
+        if got is None:
+            return None
+        site, version, map_versions = got
+        s = engine.settings
+        return run_site_query(site, request, site_version=version, map_versions=map_versions, device=s.device,
+                              embed_text=lambda text: engine.embed_text(site.encoder_id, text),
+                              max_text_length=s.max_text_length, max_start_distance_m=s.max_start_distance_m,
+                              plan=engine.plan)
+
+    def transitions(self, site_id: str) -> tuple[int | None, list[dict[str, Any]]]:
+        plan = self.current(site_id)
+        return (None, []) if plan is None else (plan[0], plan[1].transitions())
