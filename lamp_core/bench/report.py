@@ -74,10 +74,11 @@ def _absent_stats(rows: list[dict], absent: list[dict]) -> dict[str, Any]:
     ns = np.array([a["score"] for a in absent], float)
     out = {"score_present": float(ps.mean()) if len(ps) else None,
            "score_absent": float(ns.mean()) if len(ns) else None, "auc": auc(ps, ns),
-           "found_present": None, "rejected_absent": None, "auc_confidence": None}
+           "found_present": None, "rejected_absent": None, "auc_confidence": None, "sr_found": None}
     if rows and all(r.get("found") is not None for r in rows) and absent and all(a.get("found") is not None for a in absent):
         out["found_present"] = float(np.mean([r["found"] for r in rows]))
         out["rejected_absent"] = float(np.mean([not a["found"] for a in absent]))
+        out["sr_found"] = float(np.mean([bool(r["success"]) and bool(r["found"]) for r in rows]))
     if rows and all(r.get("confidence") is not None for r in rows) and absent and \
             all(a.get("confidence") is not None for a in absent):
         out["auc_confidence"] = auc([r["confidence"] for r in rows], [a["confidence"] for a in absent])
@@ -211,7 +212,8 @@ def selection_table(doc: dict, agg: dict) -> list[str]:
 
 def absent_table(doc: dict, agg: dict) -> list[str]:
     lines = ["| Method | mean best score, present | mean best score, absent | AUC (score) | AUC (confidence) | "
-             "found on present | rejected on absent |", "|---|---|---|---|---|---|---|"]
+             "found on present | rejected on absent | SR, 'not found' counted as failure |",
+             "|---|---|---|---|---|---|---|---|"]
     seen = set()
     for v in doc["variants"]:
         if v["group"] != "main" or v["key"] in seen or v["key"] not in agg:
@@ -219,7 +221,8 @@ def absent_table(doc: dict, agg: dict) -> list[str]:
         seen.add(v["key"])
         ab = agg[v["key"]]["absent"]
         lines.append(f"| {v['name']} | {_f(ab['score_present'], 3)} | {_f(ab['score_absent'], 3)} | {_f(ab['auc'])} | "
-                     f"{_f(ab['auc_confidence'])} | {_f(ab['found_present'])} | {_f(ab['rejected_absent'])} |")
+                     f"{_f(ab['auc_confidence'])} | {_f(ab['found_present'])} | {_f(ab['rejected_absent'])} | "
+                     f"{_f(ab['sr_found'])} |")
     return lines
 
 
