@@ -200,9 +200,12 @@ def set_options(dropdown: Any, options: list[str], value: str | None) -> None:
 
 
 def progress_of(info: Any) -> tuple[str | None, float | None, str]:
-    """``(stage, fraction, detail)`` of a backend ``progress()`` dict (None when ready)."""
+    """``(stage, fraction, detail)`` of a backend ``progress()`` dict: ``(None, None, "")`` when
+    ready (or unknown); ``fraction`` None while starting without a build in progress."""
     if not isinstance(info, dict) or info.get("state") in (None, "ready"):
         return None, None, ""
     frac = info.get("progress")
-    frac = float(frac) if isinstance(frac, (int, float)) else 0.0
+    if info.get("state") == "building_demo" and not isinstance(frac, (int, float)):
+        frac = 0.0
+    frac = float(frac) if isinstance(frac, (int, float)) else None
     return str(info.get("stage") or info.get("state")), frac, str(info.get("detail") or "")

@@ -166,7 +166,8 @@ class ClientSession:
             self.sites = sites
             ids = [str(s["site_id"]) for s in sites]
             if not ids:
-                self.status.set("No maps are loaded yet." if self.viewer.progress_info()[1] is not None else
+                stage, _, detail = self.viewer.progress_info()
+                self.status.set(f"Starting ({stage}): {detail}" if stage is not None else
                                 "No maps are loaded. Import a map bundle, then press *Reload sites*.")
                 self._sync_dropdowns()
                 return sites
@@ -750,3 +751,5 @@ class ClientSession:
     def show_progress(self) -> None:
         stage, frac, detail = self.viewer.progress_info()
         self.status.show_progress(stage, frac, detail)
+        if stage is not None and not self.sites:
+            self.status.set(f"Starting ({stage}): {detail}")

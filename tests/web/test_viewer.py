@@ -582,6 +582,9 @@ def test_no_sites_then_progress_then_reload(backend, connect):
         v.set_progress({"state": "building_demo", "stage": "training L1", "progress": 0.4, "detail": "simulated"})
         assert s.status.progress.visible and s.status.progress.value == pytest.approx(40.0)
         assert "training L1" in s.status.progress_text.content and "40%" in s.status.progress_text.content
+        assert "Starting (training L1)" in s.status.status.content
+        v.set_progress({"state": "loading", "detail": "loading maps from the database", "progress": None})
+        assert not s.status.progress.visible and "loading maps" in s.status.status.content  # no bar, just the state
         v.set_progress({"state": "ready"})
         assert not s.status.progress.visible
         empty.maps = backend.maps
