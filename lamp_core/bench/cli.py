@@ -23,7 +23,7 @@ def _seeds(s: str) -> list[int]:
 
 
 def cmd_bench_paper(args) -> int:
-    from .config import BENCH_PRESETS, GROUPS
+    from .config import BENCH_PRESETS, GROUPS, default_variants, load_variants
     from .report import write_report
     from .run import run_bench
 
@@ -40,10 +40,14 @@ def cmd_bench_paper(args) -> int:
         preset = replace(preset, queries_per_object=args.queries_per_object)
     if args.retrain_seeds is not None:
         preset = replace(preset, retrain_seeds=args.retrain_seeds or None)
+    variants = default_variants(preset)
+    if args.extra_variants:
+        variants += load_variants(args.extra_variants)
     out = Path(args.out or f"bench-{args.preset}")
     cache = Path(args.cache or os.environ.get("LAMP_BENCH_CACHE") or Path.home() / ".cache" / "lamp" / "bench")
     t = time.perf_counter()
-    doc = run_bench(preset, _seeds(args.seeds), cache=cache, progress=not args.quiet, threads=args.threads)
+    doc = run_bench(preset, _seeds(args.seeds), cache=cache, variants=variants, progress=not args.quiet,
+                    threads=args.threads)
     doc["preset"] = args.preset
     written = write_report(doc, out, plots=not args.no_plots)
     print(json.dumps({"report": str(written["report"]), "results": str(written["results"]),
@@ -71,6 +75,8 @@ def add_bench_subparser(sub) -> None:
                    help="run the rows that retrain the field on the first N seeds only (0: all; default: the preset's)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (overrides LAMP_TORCH_THREADS; default: the cores available)")
+    p.add_argument("--extra-variants", default=None,
+                   help="JSON file: a list of extra rows, each {name, group, kind[, planner, build, sampling, baseline]}")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_bench_paper)

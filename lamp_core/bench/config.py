@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from ..config import require
@@ -153,6 +154,31 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
     ]
     out += [V(f"field preset {p}", "field", "implicit", build={"field_preset": p}) for p in FIELD_PRESETS]
     return [v for v in out if v.group in preset.groups]
+
+
+def load_variants(path: str | Path) -> list[Variant]:
+    """Rows from a JSON file holding a list of :class:`Variant` objects (``name``, ``group``,
+    ``kind`` and any of ``planner``, ``build``, ``sampling``, ``baseline``)."""
+    from ..errors import ConfigError
+
+    try:
+        items = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read variants: {e}", pointer="extra_variants") from None
+    if not isinstance(items, list):
+        raise ConfigError(f"{path}: expected a JSON list of variants", pointer="extra_variants")
+    out = []
+    for i, it in enumerate(items):
+        if not isinstance(it, dict):
+            raise ConfigError(f"{path}: entry {i} is not an object", pointer=f"extra_variants/{i}")
+        unknown = sorted(set(it) - set(Variant.__dataclass_fields__))
+        if unknown:
+            raise ConfigError(f"{path}: entry {i} has unknown field(s) {unknown}", pointer=f"extra_variants/{i}")
+        try:
+            out.append(Variant(**it))
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{path}: entry {i}: {e}", pointer=f"extra_variants/{i}") from None
+    return out
 
 
 def canonical(d: dict[str, Any]) -> str:

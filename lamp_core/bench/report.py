@@ -177,6 +177,18 @@ def main_table(doc: dict, agg: dict) -> list[str]:
     return lines
 
 
+def per_seed_table(doc: dict) -> list[str]:
+    """SR (all queries) of each main row on each seed."""
+    seeds = [str(x) for x in doc["seeds"]]
+    lines = ["| Method | " + " | ".join(f"seed {x}" for x in seeds) + " |", "|---|" + "---|" * len(seeds)]
+    for v, k in _rows(doc, "main"):
+        per = doc["results"].get(k, {}).get("per_seed", {})
+        cells = [f"{np.mean([r['success'] for r in per[x]['rows']]):.2f}" if x in per and per[x]["rows"] else "—"
+                 for x in seeds]
+        lines.append(f"| {v['name']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def ablation_table(doc: dict, agg: dict, group: str) -> list[str]:
     lines = ["| Variant | Memory (MB) | Time (ms) | SR all (95% CI) | SR easy | SR hard | SPL | GDist (m) | seeds |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -319,6 +331,8 @@ def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
           "every method).", "",
           "## Main comparison (the paper's table layout)", ""]
     md += main_table(doc, agg)
+    if len(doc["seeds"]) > 1:
+        md += ["", "Success rate (all queries) per seed:", ""] + per_seed_table(doc)
     md += ["", "The paper's figures (city 1.6 km × 1.8 km, success within 20 m), for reference:", "",
            "| Method | Memory | Time (s) | SR easy | SPL easy | GDist easy | SR hard | SPL hard | GDist hard |",
            "|---|---|---|---|---|---|---|---|---|"]

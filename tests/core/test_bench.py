@@ -105,7 +105,7 @@ def test_report_writer_produces_every_table(tmp_path):
     doc = _fixture_doc()
     written = write_report(doc, tmp_path)
     md = (tmp_path / "report.md").read_text()
-    for title in ["## Main comparison", "## Node selection", "## Absent targets", "## Stages",
+    for title in ["## Main comparison", "per seed:", "## Node selection", "## Absent targets", "## Stages",
                   *(f"## {GROUP_TITLES[g]}" for g in GROUPS if g not in ("main", "samplers"))]:
         assert title in md, title
     for v in doc["variants"]:
@@ -138,6 +138,22 @@ def test_paired_difference_over_the_same_queries():
     assert d["diff"] == pytest.approx(want) and d["n"] == 16 and d["ci"][0] <= d["diff"] <= d["ci"][1]
     lines = claims_table(doc)
     assert len(lines) == 2 + 5 and all(ln.rstrip().endswith(("yes |", "no |", "not resolved |")) for ln in lines[2:])
+
+
+def test_extra_variants_from_a_file(tmp_path):
+    from lamp_core.bench.config import load_variants
+    from lamp_core.errors import ConfigError
+
+    f = tmp_path / "v.json"
+    f.write_text(json.dumps([{"name": "λ 2", "group": "fine", "kind": "implicit", "planner": {"lambda_dist": 2.0}}]))
+    (v,) = load_variants(f)
+    assert v.planner == {"lambda_dist": 2.0} and v.group == "fine"
+    f.write_text(json.dumps([{"name": "x", "group": "nope", "kind": "implicit"}]))
+    with pytest.raises(ConfigError, match="entry 0"):
+        load_variants(f)
+    f.write_text(json.dumps([{"name": "x", "group": "fine", "kind": "implicit", "colour": 1}]))
+    with pytest.raises(ConfigError, match="unknown field"):
+        load_variants(f)
 
 
 def test_auc_and_bootstrap():
