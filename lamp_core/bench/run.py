@@ -290,18 +290,18 @@ class SeedRun:
                 ms = (time.perf_counter() - t) * 1e3
                 a = answer_of(res)
                 row = self.scorer.score(obj, si, a["goal"][:2], a["length"])
-                row.update(query=qi, text=text, score=a["score"], found=a["found"], confidence=a["confidence"],
+                row.update(query=qi, score=a["score"], found=a["found"], confidence=a["confidence"],
                            ms=ms)
                 rows.append(row)
                 if qi in fig_q and si == 0:
                     figs.append({"query": qi, "text": text, "object": obj["id"], "goal": a["goal"][:2].tolist(),
                                  "path": np.asarray(a["path"])[:, :2].round(2).tolist(), "success": row["success"],
                                  "map": map_points(method, z)})
-        for ai, ((entry, text), z) in enumerate(zip(self.absent, self.z_absent)):
+        for ai, z in enumerate(self.z_absent):
             for si, sp in enumerate(self.start_poses[: self.preset.absent_starts]):
                 t = time.perf_counter()
                 a = answer_of(method.query(z, sp))
-                absent.append({"absent": ai, "name": entry["name"], "text": text, "start": si, "score": a["score"],
+                absent.append({"absent": ai, "start": si, "score": a["score"],
                                "found": a["found"], "confidence": a["confidence"],
                                "ms": (time.perf_counter() - t) * 1e3})
         return rows, absent, figs
@@ -430,6 +430,8 @@ def run_bench(preset: str | BenchPreset, seeds: list[int], *, cache: str | Path,
         seeds_info[str(seed)] = {"timing": run.timing, "builds": list(run.builds.values()),
                                  "capture_poses": len(run.capture), "full_graph_nodes": run.full.num_nodes,
                                  "present_queries": len(run.present) * len(run.start_poses),
+                                 "queries": [{"object": o["id"], "text": q} for o, q in run.present],
+                                 "absent": [{"name": a["name"], "text": q} for a, q in run.absent],
                                  "absent_queries": len(run.absent) * min(preset.absent_starts, len(run.start_poses))}
         if str(seeds[0]) == str(seed):
             figures["_site"] = site_figure_context(run)
