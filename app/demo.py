@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
+
+from lamp_core.fsio import replace_dir, staging_dir
 
 log = logging.getLogger("lamp.demo")
 
@@ -115,9 +114,7 @@ def build_demo(data_dir: Path, preset: str, seed: int = 0, *, device: str = "cpu
     if cached is not None:
         say(f"reusing the cached '{preset}' demo site in {cache}")
         return cached
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{cache.name}.", dir=cache.parent))
-    try:
+    with staging_dir(cache) as work:  # locked while building: crash clean-up leaves it alone
         t0 = time.perf_counter()
         say(f"simulating the '{preset}' site (simulated sensor, seed {seed}) in {cache}")
         stage("simulating the site", 0.0)
@@ -144,11 +141,6 @@ def build_demo(data_dir: Path, preset: str, seed: int = 0, *, device: str = "cpu
                 example = _example_from(truth, cap.site, cap.level)
         write_marker(work, preset=preset, seed=seed, site_id=site_id, bundles=bundles, example=example,
                      build_seconds=time.perf_counter() - t0)
-        if cache.exists():
-            shutil.rmtree(cache)
-        os.replace(work, cache)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
+        replace_dir(work, cache)
     say(f"'{preset}' demo site built in {time.perf_counter() - t0:.0f} s")
     return load_cached(cache)  # type: ignore[return-value]

@@ -208,13 +208,29 @@ async def lamp_error_handler(request: Request, exc: LampError) -> JSONResponse:
     return await api_error_handler(request, api_error_from_lamp(exc))
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route serves at the request's path (a 405's ``Allow``, RFC 9110 15.5.6):
+    Starlette names only the methods of the first route whose path matched."""
+    from starlette.routing import Match
+
+    router = getattr(request.app, "router", None)
+    methods = []
+    for method in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"):
+        scope = {**request.scope, "method": method}
+        if any(route.matches(scope)[0] == Match.FULL for route in getattr(router, "routes", [])):
+            methods.append(method)
+    return methods
+
+
 async def http_exception_handler(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    headers = dict(getattr(exc, "headers", None) or {})
+    if exc.status_code == 405 and (allow := allowed_methods(request)):
+        headers["Allow"] = ", ".join(allow)
     code = {400: "BAD_REQUEST", 401: "UNAUTHORIZED", 403: "FORBIDDEN", 404: "NOT_FOUND",
             405: "METHOD_NOT_ALLOWED", 413: "PAYLOAD_TOO_LARGE", 415: "UNSUPPORTED_MEDIA_TYPE",
             503: "NOT_READY"}.get(exc.status_code, "BAD_REQUEST" if exc.status_code < 500 else "INTERNAL")
     detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
-    return problem_response(request, code=code, status=exc.status_code, detail=detail,
-                            headers=getattr(exc, "headers", None))
+    return problem_response(request, code=code, status=exc.status_code, detail=detail, headers=headers or None)
 
 
 def pointer_from_loc(loc: tuple | list) -> str:
@@ -248,7 +264,15 @@ async def validation_error_handler(request: Request, exc: RequestValidationError
                                 detail=f"malformed JSON body: {ctx.get('error', err.get('msg'))}",
                                 errors=[{"pointer": "", "detail": "not valid JSON"}])
     errors = validation_errors(raw)
-    if errors and all(e["pointer"].startswith("/start") for e in errors):
+    codes = {e.get("type") for e in raw}
+    if len(codes) == 1 and (pt := PROBLEM_TYPES.get(codes.pop() or "")) is not None:
+        # A model's own check (PydanticCustomError typed with a problem code, e.g. BAD_GOAL).
+        return problem_response(request, code=pt.code, status=pt.status, detail="; ".join(
+            f"{e['pointer'] or '/'}: {e['detail']}" for e in errors), errors=errors)
+    # One rule for missing members: a required member that is absent (``start`` as much as
+    # ``goal``) is a schema violation, 400; a start that is present but malformed is BAD_POSE.
+    start_missing = any(e.get("type") == "missing" and tuple(e.get("loc", ())) == ("body", "start") for e in raw)
+    if errors and not start_missing and all(e["pointer"].startswith("/start") for e in errors):
         # A start pose of the wrong shape is a BAD_POSE, whatever pydantic calls it.
         return problem_response(request, code="BAD_POSE", status=422,
                                 detail="malformed start pose: " + "; ".join(
@@ -258,6 +282,43 @@ async def validation_error_handler(request: Request, exc: RequestValidationError
         detail += f"; and {len(errors) - 5} more"
     return problem_response(request, code="BAD_REQUEST", status=400, detail=f"invalid request: {detail}",
                             errors=errors)
+
+
+class UnhandledErrorMiddleware:
+    """Turns any exception that escapes a route into a handled ``500`` problem response.
+
+    Starlette's own last-resort handler (``ServerErrorMiddleware``) sends the 500 and then
+    re-raises, and the server closes the connection after it without ``Connection: close``, so a
+    pooling client's next request on that connection is reset. Here the exception ends with the
+    response: the connection stays usable. An exception after the response started (nothing
+    can be sent any more) is logged and the connection closed by the server, as it must be.
+    """
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_tracked(message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_tracked)
+        except Exception as exc:  # noqa: BLE001 - the last resort: every error becomes a response
+            request = Request(scope)
+            if started:
+                log.error("error after the response started on %s %s (request %s)", request.method,
+                          request.url.path, (scope.get("state") or {}).get("request_id"), exc_info=exc)
+                raise
+            response = await unhandled_error_handler(request, exc)
+            await response(scope, receive, send)
 
 
 async def unhandled_error_handler(request: Request, exc: Exception) -> JSONResponse:

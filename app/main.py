@@ -23,7 +23,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .db import make_engine, make_session_factory, run_migrations
-from .errors import ApiError, install_error_handlers, problem_body
+from .errors import ApiError, UnhandledErrorMiddleware, install_error_handlers, problem_body
 from .services import Services
 from .settings import Settings, load_settings
 
@@ -160,6 +160,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         db = make_engine(settings.sqlalchemy_url)
         run_migrations(db)
         services = Services.create(settings, db, make_session_factory(db))
+        services.store.recover()  # leftovers of earlier crashes (logged, counted in /metrics)
         app.state.services = services
         services.start_background()
         log.info("LAMP service up on http://%s:%d (data dir %s)", settings.host, settings.port, data_dir)
@@ -195,6 +196,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(pages.router)
 
+    app.add_middleware(UnhandledErrorMiddleware)  # innermost: errors become responses, keep-alive holds
     app.add_middleware(BodyLimitMiddleware, max_body=settings.max_body_bytes, max_upload=settings.max_upload_bytes)
     app.add_middleware(RequestIdMiddleware)
 

@@ -26,6 +26,15 @@ class Metrics:
                                       registry=self.registry)
         self.imports_total = Counter("lamp_map_imports_total", "Admin map imports by outcome.", ["outcome"],
                                      registry=self.registry)
+        self.leftovers_removed = Counter(
+            "lamp_crash_leftovers_removed_total",
+            "Leftovers of earlier crashes removed at start-up ('upload': data/tmp/upload-*, 'staging': "
+            "staging or swapped-out directories and temp files).", ["kind"], registry=self.registry)
+        self.leftover_bytes_removed = Counter(
+            "lamp_crash_leftover_bytes_removed_total", "Bytes of the leftovers removed at start-up.",
+            registry=self.registry)
+        for kind in ("upload", "staging"):
+            self.leftovers_removed.labels(kind=kind)
         self.ready = Gauge("lamp_ready", "1 when the service is ready to answer queries.",
                            registry=self.registry)
         for s in STAGES:

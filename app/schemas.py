@@ -21,6 +21,7 @@ from datetime import datetime, timezone
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic_core import PydanticCustomError
 
 
 def _as_utc(v: datetime) -> datetime:
@@ -44,6 +45,20 @@ class Point(_Strict):
     z: float = 0.0
 
 
+MAX_COORDINATE_M = 1e7
+"""Largest |coordinate| (m) a request may give (10 000 km): beyond it squares of distances lose
+all precision; real starts are also refused far sooner (START_OFF_MAP)."""
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M, allow_inf_nan=False)]
+
+
+class StartPoint(Point):
+    """A start position (m) in the map frame, each coordinate within +-1e7 m."""
+
+    x: Coordinate
+    y: Coordinate
+    z: Coordinate = 0.0
+
+
 class Quaternion(_Strict):
     """A unit Hamilton quaternion (``geometry_msgs/Quaternion``, scalar ``w`` last)."""
 
@@ -61,20 +76,50 @@ class Pose(_Strict):
 
 
 # ---------------------------------------------------------------------- query request
+def _well_formed_text(v: str | None) -> str | None:
+    """Goal text must be valid Unicode (a lone surrogate such as ``"\\udc00"`` is not text) and not blank."""
+    if v is not None:
+        try:
+            v.encode("utf-8")
+        except UnicodeEncodeError as e:
+            raise PydanticCustomError("BAD_GOAL", "text has a lone surrogate at character {pos}: send valid "
+                                                  "Unicode (UTF-8)", {"pos": e.start}) from None
+        if not v.strip():
+            raise PydanticCustomError("EMPTY_TEXT", "the goal text is empty or only whitespace")
+    return v
+
+
+def _one_goal_schema(schema: dict) -> None:
+    schema["oneOf"] = [{"required": [k], "properties": {k: {"type": t}}}
+                       for k, t in (("text", "string"), ("embedding", "array"), ("image", "string"))]
+
+
 class Goal(_Strict):
     """What to look for: exactly one of ``text``, ``embedding`` or ``image``."""
 
-    text: str | None = Field(None, description="Natural-language goal, embedded with the map's encoder.")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_one_goal_schema)
+
+    text: Annotated[str | None, AfterValidator(_well_formed_text)] = Field(
+        None, description="Natural-language goal, embedded with the map's encoder (non-blank, valid Unicode).",
+        json_schema_extra={"pattern": r"\S"})
     embedding: list[float] | None = Field(
         None, description="A goal embedding of the map's dimension (normalised by the service).")
     image: str | None = Field(
         None, description="Base64 image (PNG/JPEG); only on maps whose encoder embeds images (open_clip).")
 
+    @model_validator(mode="after")
+    def _exactly_one(self) -> "Goal":
+        given = [k for k in ("text", "embedding", "image") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise PydanticCustomError("BAD_GOAL", "the goal needs exactly one of text, embedding or image; "
+                                                  "got {got}", {"got": ", ".join(given) or "none"})
+        return self
+
 
 class StartPose(_Strict):
     """A start pose: ``position`` with either ``orientation`` (quaternion) or ``yaw`` (rad)."""
 
-    position: Point
+    position: StartPoint
     orientation: Quaternion | None = None
     yaw: float | None = Field(None, description="Heading (rad, CCW from +x), instead of `orientation`.")
 
@@ -108,7 +153,7 @@ class Start(_Strict):
     header: Header | None = Field(None, description="PoseStamped header; `header.frame_id` must be 'map'.")
     frame_id: str = Field("map", description="Must be 'map' (REP 105): poses in 'odom' drift.")
     pose: StartPose | None = None
-    position: Point | None = None
+    position: StartPoint | None = None
     yaw: float | None = Field(None, description="Heading (rad, CCW from +x), with `position`.")
     orientation_frame: Literal["base_link", "camera"] = Field(
         "base_link", description="Whether `pose.orientation` is a REP 103 body (x forward, z up) or an "
@@ -132,8 +177,9 @@ class QueryOptions(_Strict):
     """Planner options; omitted ones take the map's defaults (``PlannerConfig``)."""
 
     top_k: int = Field(5, ge=1, description="Number of candidate goals returned (distinct places).")
-    fine: bool = Field(True, description="Run the fine stage (pose refinement by Adam).")
-    lambda_dist: float | None = Field(None, ge=0, description="Distance penalty of the fine stage (paper: 5).")
+    fine: bool = Field(True, strict=True, description="Run the fine stage (pose refinement by Adam).")
+    lambda_dist: float | None = Field(None, ge=0, le=1000,
+                                      description="Distance penalty (per m) of the fine stage (paper: 5).")
     n_candidates: int | None = Field(None, ge=1, le=4096, description="Candidate poses of the fine stage.")
     candidate_radius_m: float | None = Field(None, gt=0, le=100, description="Radius of fine candidates (m).")
     refine_steps: int | None = Field(None, ge=0, le=500, description="Adam steps of the fine stage.")
@@ -141,12 +187,14 @@ class QueryOptions(_Strict):
         None, ge=0, le=100, description="How far (m) the refined goal may be from a visited position.")
     candidate_separation_m: float | None = Field(None, ge=0, le=1000,
                                                  description="Minimum distance (m) between top-k candidates.")
-    seed: int | None = Field(None, ge=0, description="Seed of fine-stage sampling (queries are deterministic).")
+    seed: int | None = Field(None, ge=0, le=2**32 - 1,
+                             description="Seed of fine-stage sampling (queries are deterministic).")
     found_threshold: float | None = Field(
         None, ge=0, le=1, description="Confidence below which the answer says `found: false` (planner default).")
-    return_node_scores: bool = Field(False, description="Include the cosine of every graph node (`node_scores`).")
+    return_node_scores: bool = Field(False, strict=True,
+                                     description="Include the cosine of every graph node (`node_scores`).")
     nav_path_spacing_m: float | None = Field(
-        None, gt=0, le=1000, description="Longest gap (m) between `nav_path` via-points (default 2).")
+        None, ge=0.05, le=1000, description="Longest gap (m) between `nav_path` via-points (default 2).")
     max_start_distance_m: float | None = Field(
         None, gt=0, le=100_000, description="A start farther (m) from every graph node is refused with "
                                             "START_OFF_MAP (default `LAMP_MAX_START_DISTANCE_M`, 25).")

@@ -20,7 +20,6 @@ import re
 import shutil
 import stat
 import tarfile
-import tempfile
 import threading
 import zipfile
 from dataclasses import dataclass
@@ -33,7 +32,7 @@ from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from lamp_core.errors import BundleError
-from lamp_core.fsio import remove_dir
+from lamp_core.fsio import find_leftovers, remove_dir, remove_leftovers, replace_dir, scratch_dir, staging_dir
 
 from .db import insert_ignore, session_scope
 from .errors import ApiError
@@ -46,6 +45,7 @@ log = logging.getLogger("lamp.store")
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 """Site ids and level names (they become directory names)."""
 MAX_ARCHIVE_MEMBERS = 1000
+UPLOAD_PREFIX = "upload-"
 
 
 @dataclass(frozen=True)
@@ -132,7 +132,7 @@ class MapStore:
         if "\x00" in raw:
             raise ApiError("PATH_NOT_ALLOWED", "path contains a NUL byte", errors=[{"pointer": "/path",
                                                                                    "detail": "NUL byte"}])
-        p = Path(raw).expanduser()
+        p = Path(raw)  # never expanded: '~' is the server user's home, and '~name' can raise
         if not p.is_absolute():
             p = self.data_dir / p
         try:
@@ -168,9 +168,27 @@ class MapStore:
                                           f"bundle.json); found {len(roots)}")
         return roots[0]
 
-    def new_tmp_dir(self) -> Path:
-        self.tmp_dir.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix="upload-", dir=self.tmp_dir))
+    def upload_dir(self):
+        """Context manager: a locked scratch directory ``<data_dir>/tmp/upload-*`` for one upload,
+        removed at the end (and by :meth:`recover` after a crash)."""
+        return scratch_dir(self.tmp_dir, UPLOAD_PREFIX)
+
+    def recover(self) -> list:
+        """Start-up: remove what crashed processes left in the data dir (upload scratch dirs,
+        staging and swapped-out directories of map copies and builds). Only leftovers that no
+        live process holds are removed; each is logged and counted in ``/metrics``."""
+        found = find_leftovers(self.data_dir, scratch=[(self.tmp_dir, UPLOAD_PREFIX)])
+        removed = remove_leftovers(found)
+        for item in removed:
+            kind = "upload" if item.path.parent == self.tmp_dir else "staging"
+            log.warning("removed a leftover of an earlier crash: %s (%d bytes)", item.path, item.bytes)
+            if self.metrics is not None:
+                self.metrics.leftovers_removed.labels(kind=kind).inc()
+                self.metrics.leftover_bytes_removed.inc(item.bytes)
+        if removed:
+            log.warning("crash recovery: removed %d leftover(s), %.1f MiB", len(removed),
+                        sum(i.bytes for i in removed) / 2**20)
+        return removed
 
     # ------------------------------------------------------------------ writes
     def import_bundle(self, src: Path, *, mode: str, site_id: str | None = None,
@@ -302,14 +320,11 @@ class MapStore:
         except Exception:  # noqa: BLE001 - unknown, or imported but not loadable
             raise ApiError("UNKNOWN_MAP", f"no loaded map for {site_id}/{level_name}: import its bundle first, "
                                           f"then its floor plan") from None
-        tmp = self.new_tmp_dir()
-        try:
+        with self.upload_dir() as tmp:
             work = tmp / "bundle"
             _copy_bundle(Path(entry.bundle_path), read_meta(entry.bundle_path), work)
             attach_floorplan(work, plan)
             return self.import_bundle(work, mode="replace", site_id=site_id, level_name=level_name)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
 
     def delete(self, site_id: str, level_name: str) -> Level:
         from .sharing import claim_version, drop_unused_blobs, set_head
@@ -331,7 +346,7 @@ class MapStore:
                 drop_unused_blobs(s)
             self.registry.remove(site_id, level_name, version=max(version, level.version))
             self._update_gauge()
-            shutil.rmtree(self.maps_dir / site_id / level_name, ignore_errors=True)
+            remove_dir(self.maps_dir / site_id / level_name)
         log.info("deleted %s/%s", site_id, level_name)
         return level
 
@@ -343,7 +358,7 @@ class MapStore:
             except ValueError:
                 continue
             if n < min(keep):
-                shutil.rmtree(d, ignore_errors=True)
+                remove_dir(d)
 
 
 # ---------------------------------------------------------------------- helpers
@@ -364,17 +379,10 @@ def _copy_bundle(src: Path, meta: dict, dest: Path) -> None:
             raise BundleError(f"{src}: missing file {name!r}")
         if not stat.S_ISREG(st.st_mode):
             raise BundleError(f"{src}: {name!r} is not a regular file (links are refused)")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
-    try:
+    with staging_dir(dest) as tmp:
         for name in names:
             shutil.copyfile(src / name, tmp / name, follow_symlinks=False)
-        if dest.exists():
-            shutil.rmtree(dest)
-        os.replace(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        replace_dir(tmp, dest)
 
 
 def _safe_member_path(dest: Path, name: str) -> Path:

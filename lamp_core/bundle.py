@@ -27,7 +27,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import uuid
 from datetime import datetime, timezone
 from pathlib import Path
@@ -70,8 +69,7 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
             raise BundleError(f"bundle metadata lacks {key!r}")
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with staging_dir(out) as tmp:
         save_field(field, tmp / "field.safetensors")
         graph.save(tmp / "graph.npz")
         if explicit is not None:
@@ -94,9 +92,6 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
             json.dump(full, fh, indent=2, default=_json_default)
         os.replace(tmp / "bundle.json.tmp", tmp / "bundle.json")
         replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

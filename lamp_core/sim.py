@@ -80,8 +80,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -90,10 +88,11 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from .capture import Capture, replace_dir, write_capture
+from .capture import Capture, write_capture
 from .config import require, require_nonneg, require_positive
 from .errors import ConfigError, LampError
 from .floorplan import write_nav2_map
+from .fsio import replace_dir, staging_dir
 from .geometry import camera_quat_from_yaw, make_poses, wrap_angle
 
 TRUTH_FORMAT = "lamp-sim-truth/1"
@@ -1072,15 +1071,11 @@ def write_sim(out_dir, preset: str = "tiny", seed: int = 0, cfg_overrides: dict[
     cfg = sim_config(preset, seed, **(cfg_overrides or {}))
     cap, truth = simulate(cfg, encoder)
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_parent = Path(tempfile.mkdtemp(prefix=f".{out.name}.sim-", dir=out.parent))
-    try:
+    with staging_dir(out) as tmp_parent:
         tmp = write_capture(cap, tmp_parent / "capture")
         (tmp / "truth.json").write_text(json.dumps(truth, indent=1))
         write_nav2_map(world_floorplan(cfg), tmp)  # map.yaml + map.pgm, as a real site's Nav2 map
         replace_dir(tmp, out)
-    finally:
-        shutil.rmtree(tmp_parent, ignore_errors=True)
     return out
 
 

@@ -91,7 +91,7 @@ def test_malformed_json_and_validation(empty_client, problem):
     body = problem(empty_client.post("/v1/query", json={**QUERY, "options": {"top_k": 0}}), 400, "BAD_REQUEST")
     assert body["errors"][0]["pointer"] == "/options/top_k"
     problem(empty_client.post("/v1/query", content=b"hello", headers={"content-type": "text/plain"}),
-            400, "BAD_REQUEST")
+            415, "UNSUPPORTED_MEDIA_TYPE")  # a query body must be declared as JSON
 
 
 @pytest.mark.parametrize("start,pointer", [

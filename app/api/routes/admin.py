@@ -10,7 +10,6 @@ as the raw body (``Content-Type: application/gzip``, ``application/x-tar``,
 from __future__ import annotations
 
 import json
-import shutil
 import tempfile
 from pathlib import Path
 
@@ -24,7 +23,7 @@ from ...errors import ApiError, validation_errors
 from ...models import Level, Site
 from ...schemas import MapImportPath, MapPublic, MapsPublic
 from ..deps import AdminDep, ServicesDep, SessionDep
-from .common import problems
+from .common import LevelName, SiteId, problems
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"], responses=problems(401, 403))
 
@@ -59,25 +58,29 @@ def map_public(level: Level, site_id: str, services) -> MapPublic:
                      created_at=level.created_at, updated_at=level.updated_at)
 
 
-async def _receive_bundle(request: Request, services) -> tuple[Path, Path | None]:
-    """Return ``(bundle_dir, tmp_dir_to_remove)`` from a JSON path, a multipart upload or a raw archive."""
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    store = services.store
-    if ctype == "application/json" or ctype.endswith("+json"):
-        raw = await request.body()
-        try:
-            body = MapImportPath.model_validate(json.loads(raw or b"null"))
-        except json.JSONDecodeError as e:
-            raise ApiError("BAD_REQUEST", f"malformed JSON body: {e}", status=400) from None
-        except ValidationError as e:
-            errs = validation_errors([{**x, "loc": ("body", *x.get("loc", ()))} for x in e.errors()])
-            raise ApiError("BAD_REQUEST", "invalid request: " + "; ".join(f"{x['pointer'] or '/'}: {x['detail']}"
-                                                                         for x in errs), status=400,
-                           errors=errs) from None
-        return store.resolve_server_path(body.path), None
-    tmp = store.new_tmp_dir()
+async def _read_import_path(request: Request, services) -> Path:
+    """The bundle directory named by a JSON body ``{"path": ...}`` (UTF-8 JSON, RFC 8259)."""
+    raw = await request.body()
     try:
-        spool = tempfile.SpooledTemporaryFile(max_size=8 << 20, dir=tmp)
+        body = MapImportPath.model_validate(json.loads(raw.decode("utf-8") if raw else "null"))
+    except UnicodeDecodeError as e:
+        raise ApiError("BAD_REQUEST", f"the JSON body is not valid UTF-8 (byte {e.start}): JSON must be "
+                                      f"UTF-8 encoded", status=400,
+                       errors=[{"pointer": "", "detail": "not UTF-8"}]) from None
+    except json.JSONDecodeError as e:
+        raise ApiError("BAD_REQUEST", f"malformed JSON body: {e}", status=400,
+                       errors=[{"pointer": "", "detail": "not valid JSON"}]) from None
+    except ValidationError as e:
+        errs = validation_errors([{**x, "loc": ("body", *x.get("loc", ()))} for x in e.errors()])
+        raise ApiError("BAD_REQUEST", "invalid request: " + "; ".join(f"{x['pointer'] or '/'}: {x['detail']}"
+                                                                     for x in errs), status=400,
+                       errors=errs) from None
+    return services.store.resolve_server_path(body.path)
+
+
+async def _receive_archive(request: Request, services, ctype: str, tmp: Path) -> Path:
+    """Spool a multipart or raw archive upload into ``tmp`` and extract it; returns the bundle dir."""
+    with tempfile.SpooledTemporaryFile(max_size=8 << 20, dir=tmp) as spool:
         if ctype == "multipart/form-data":
             form = await request.form(max_files=1, max_fields=10)
             upload = form.get("file")
@@ -87,32 +90,32 @@ async def _receive_bundle(request: Request, services) -> tuple[Path, Path | None
             while chunk := await upload.read(1 << 20):
                 spool.write(chunk)
             await form.close()
-        elif ctype in ARCHIVE_TYPES:
+        else:
             async for chunk in request.stream():
                 spool.write(chunk)
-        else:
-            raise ApiError("UNSUPPORTED_MEDIA_TYPE", f"Content-Type {ctype or '(none)'!r} is not accepted; send "
-                                                     f"application/json {{\"path\": ...}}, multipart/form-data "
-                                                     f"or an archive (application/gzip, application/zip)")
         spool.seek(0)
-        bundle = await run_in_threadpool(store.extract_archive, spool, tmp / "x")
-        spool.close()
-        return bundle, tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        return await run_in_threadpool(services.store.extract_archive, spool, tmp / "x")
 
 
 async def _import(request: Request, services, mode: str, site_id: str | None = None,
                   level_name: str | None = None):
-    bundle, tmp = await _receive_bundle(request, services)
-    try:
-        result = await run_in_threadpool(services.store.import_bundle, bundle, mode=mode, site_id=site_id,
-                                         level_name=level_name)
-    finally:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
-    return result
+    """Import from a JSON ``{"path"}`` body, a multipart upload or a raw archive. Uploads live in
+    a locked scratch dir (``data/tmp/upload-*``) that is removed afterwards, or at the next
+    start-up if the process dies meanwhile."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    store = services.store
+
+    def run(bundle: Path):
+        return run_in_threadpool(store.import_bundle, bundle, mode=mode, site_id=site_id, level_name=level_name)
+
+    if ctype == "application/json" or ctype.endswith("+json"):
+        return await run(await _read_import_path(request, services))
+    if ctype != "multipart/form-data" and ctype not in ARCHIVE_TYPES:
+        raise ApiError("UNSUPPORTED_MEDIA_TYPE", f"Content-Type {ctype or '(none)'!r} is not accepted; send "
+                                                 f"application/json {{\"path\": ...}}, multipart/form-data "
+                                                 f"or an archive (application/gzip, application/zip)")
+    with store.upload_dir() as tmp:
+        return await run(await _receive_archive(request, services, ctype, tmp))
 
 
 @router.post("/maps", response_model=MapPublic, status_code=201, summary="Import a level map",
@@ -128,7 +131,7 @@ async def import_map(request: Request, response: Response, services: ServicesDep
             description="Queries in flight finish on the old version; new queries see the new one "
                         "(`map_version` increments).",
             openapi_extra=_BODY_DOC, responses={**problems(400, 413, 415, 422), 201: {"model": MapPublic}})
-async def replace_map(site_id: str, level_name: str, request: Request, response: Response,
+async def replace_map(site_id: SiteId, level_name: LevelName, request: Request, response: Response,
                       services: ServicesDep, _key: AdminDep) -> MapPublic:
     result = await _import(request, services, "replace", site_id, level_name)
     if result.created:
@@ -155,7 +158,7 @@ MAX_FLOORPLAN_PART = 64 << 20
                         "does) becomes the level's floor plan: the viewer draws it under the map and the heatmap "
                         "over its free cells. The level's bundle gets a new version holding it.",
             openapi_extra=_FLOORPLAN_DOC, responses=problems(400, 404, 413, 415, 422))
-async def put_floorplan(site_id: str, level_name: str, request: Request, services: ServicesDep,
+async def put_floorplan(site_id: SiteId, level_name: LevelName, request: Request, services: ServicesDep,
                         _key: AdminDep) -> MapPublic:
     from lamp_core.floorplan import read_nav2_map
 
@@ -163,8 +166,7 @@ async def put_floorplan(site_id: str, level_name: str, request: Request, service
     if ctype != "multipart/form-data":
         raise ApiError("UNSUPPORTED_MEDIA_TYPE", f"Content-Type {ctype or '(none)'!r} is not accepted; send "
                                                  f"multipart/form-data with the fields 'yaml' and 'image'")
-    tmp = services.store.new_tmp_dir()
-    try:
+    with services.store.upload_dir() as tmp:
         form = await request.form(max_files=2, max_fields=4)
         try:
             for field in ("yaml", "image"):
@@ -181,14 +183,12 @@ async def put_floorplan(site_id: str, level_name: str, request: Request, service
             await form.close()
         plan = await run_in_threadpool(read_nav2_map, tmp / "yaml", tmp / "image")
         result = await run_in_threadpool(services.store.attach_floorplan, site_id, level_name, plan)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return map_public(result.level, site_id, services)
 
 
 @router.delete("/maps/{site_id}/{level_name}", status_code=204, summary="Delete a level map",
                responses=problems(404))
-def delete_map(site_id: str, level_name: str, services: ServicesDep, _key: AdminDep) -> Response:
+def delete_map(site_id: SiteId, level_name: LevelName, services: ServicesDep, _key: AdminDep) -> Response:
     services.store.delete(site_id, level_name)
     return Response(status_code=204)
 
@@ -202,7 +202,7 @@ def list_maps(session: SessionDep, services: ServicesDep, _key: AdminDep) -> Map
 
 @router.get("/maps/{site_id}/{level_name}", response_model=MapPublic, summary="One imported map",
             responses=problems(404))
-def get_map(site_id: str, level_name: str, session: SessionDep, services: ServicesDep, _key: AdminDep) -> MapPublic:
+def get_map(site_id: SiteId, level_name: LevelName, session: SessionDep, services: ServicesDep, _key: AdminDep) -> MapPublic:
     level = session.scalar(select(Level).join(Level.site).where(Site.site_id == site_id,
                                                                  Level.level_name == level_name))
     if level is None:

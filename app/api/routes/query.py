@@ -9,6 +9,7 @@ from fastapi import APIRouter, Body, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 
+from ...errors import ApiError
 from ...schemas import QueryRequest, QueryResponse
 from ..deps import ServicesDep
 from .common import PROBLEM_RESPONSES
@@ -38,6 +39,15 @@ def query_examples(example: dict[str, Any] | None) -> dict[str, Any]:
     }
 
 
+def require_json(request: Request) -> None:
+    """415 for a body that is not declared as JSON (``text/plain`` holding JSON included)."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype and ctype != "application/json" and not ctype.endswith("+json"):
+        raise ApiError("UNSUPPORTED_MEDIA_TYPE", f"Content-Type {ctype!r} is not accepted: send the query as "
+                                                 f"application/json",
+                       errors=[{"pointer": "", "detail": "Content-Type must be application/json"}])
+
+
 class QueryRoute(APIRoute):
     """Counts requests rejected by schema validation as query outcomes too."""
 
@@ -46,6 +56,7 @@ class QueryRoute(APIRoute):
 
         async def counted(request: Request) -> Response:
             try:
+                require_json(request)
                 return await handler(request)
             except RequestValidationError:
                 services = getattr(request.app.state, "services", None)

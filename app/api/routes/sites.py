@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
+import numpy as np
+
 from fastapi import APIRouter, Query, Response
 from sqlalchemy import func, select
 from sqlalchemy.orm import selectinload
@@ -15,9 +17,19 @@ from ...models import Edge, Level, Node, Site
 from ...schemas import (Bounds, EdgePublic, EdgesPublic, HeatmapPublic, LevelPublic, NodePublic, NodesPublic,
                         Point, Pose, Quaternion, SitePublic, SitesPublic)
 from ..deps import ServicesDep, SessionDep
-from .common import problems
+from .common import LevelName, SiteId, problems
 
 router = APIRouter(prefix="/v1/sites", tags=["sites"])
+
+MAX_OFFSET = 2**31 - 1
+"""Largest page offset (SQL offsets are 64-bit integers; no level has 2^31 rows)."""
+Offset = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="Rows to skip (at most 2^31 - 1).")]
+MAX_URL_TEXT = 4096
+"""Longest heatmap text (characters): even percent-encoded (<= 9 bytes a character) it stays
+within the HTTP server's 64 KiB request line; the service's own limit (LAMP_MAX_TEXT_LENGTH,
+default 1000) applies first."""
+MAX_HEIGHT_M = 10_000.0
+"""Largest |height| (m) of a heatmap's camera plane: far beyond any level, still finite in the field."""
 
 
 def _bounds(b: dict | None) -> Bounds | None:
@@ -75,14 +87,14 @@ def list_sites(session: SessionDep, services: ServicesDep) -> SitesPublic:
 
 @router.get("/{site_id}", response_model=SitePublic, summary="One site and its levels",
             responses=problems(404, 503))
-def get_site(site_id: str, session: SessionDep, services: ServicesDep) -> SitePublic:
+def get_site(site_id: SiteId, session: SessionDep, services: ServicesDep) -> SitePublic:
     return site_public(_site(session, site_id, services), services)
 
 
 @router.get("/{site_id}/levels/{level_name}/nodes", response_model=NodesPublic,
             summary="Graph nodes of a level (camera poses + sampling scores)", responses=problems(400, 404, 422))
-def list_nodes(site_id: str, level_name: str, session: SessionDep, services: ServicesDep,
-               offset: Annotated[int, Query(ge=0)] = 0,
+def list_nodes(site_id: SiteId, level_name: LevelName, session: SessionDep, services: ServicesDep,
+               offset: Offset = 0,
                limit: Annotated[int, Query(ge=1, le=100_000, description="Page size (all nodes by default).")]
                = 100_000) -> NodesPublic:
     level = _level(_site(session, site_id, services), level_name)
@@ -100,8 +112,8 @@ def list_nodes(site_id: str, level_name: str, session: SessionDep, services: Ser
 
 @router.get("/{site_id}/levels/{level_name}/edges", response_model=EdgesPublic,
             summary="Graph edges of a level (traversed polylines)", responses=problems(400, 404, 422))
-def list_edges(site_id: str, level_name: str, session: SessionDep, services: ServicesDep,
-               offset: Annotated[int, Query(ge=0)] = 0,
+def list_edges(site_id: SiteId, level_name: LevelName, session: SessionDep, services: ServicesDep,
+               offset: Offset = 0,
                limit: Annotated[int, Query(ge=1, le=100_000)] = 100_000) -> EdgesPublic:
     level = _level(_site(session, site_id, services), level_name)
     total = session.scalar(select(func.count()).select_from(Edge).where(Edge.level_pk == level.id)) or 0
@@ -117,10 +129,12 @@ def list_edges(site_id: str, level_name: str, session: SessionDep, services: Ser
                 **problems(400, 404, 422, 503),
                 200: {"content": {"application/json": {}, "image/png": {}},
                       "description": "JSON grid, or a viridis PNG (north up; extent in X-Heatmap-Extent)"}})
-def get_heatmap(site_id: str, level_name: str, services: ServicesDep,
-                text: Annotated[str, Query(max_length=100_000, description="Goal text.")],
-                height: Annotated[float | None, Query(description="Camera height z (m); default: median node z.")]
-                = None,
+def get_heatmap(site_id: SiteId, level_name: LevelName, services: ServicesDep,
+                text: Annotated[str, Query(max_length=MAX_URL_TEXT, json_schema_extra={"pattern": r"\S"},
+                                           description="Goal text (not blank: EMPTY_TEXT).")],
+                height: Annotated[float | None, Query(ge=-MAX_HEIGHT_M, le=MAX_HEIGHT_M, allow_inf_nan=False,
+                                                      description="Camera height z (m, |z| <= 10 km); default: "
+                                                                  "median node z.")] = None,
                 resolution: Annotated[float, Query(ge=0.05, le=100.0, description="Cell size (m).")] = 1.0,
                 max_cells: Annotated[int | None, Query(ge=16, description="Cap on cells (<= server limit).")]
                 = None,
@@ -131,6 +145,10 @@ def get_heatmap(site_id: str, level_name: str, services: ServicesDep,
     entry, hm = services.engine.heatmap(site_id, level_name, text, height=height, resolution=resolution,
                                         max_cells=max_cells)
     sims = hm.sims
+    if not np.all(np.isfinite(sims)):  # never NaN as `null` or "nan" in a header: refuse instead
+        raise ApiError("BAD_REQUEST", f"the field gives no finite similarity at height {hm.height:g} m; choose a "
+                                      f"height near the level's cameras", status=400,
+                       errors=[{"pointer": "/query/height", "detail": "no finite similarity at this height"}])
     lo, hi = float(sims.min()), float(sims.max())
     if format == "png":
         r = float(hm.resolution)
