@@ -20,6 +20,7 @@ import numpy as np
 from lamp_core.errors import LampError
 from lamp_core.query import check_text, plan_on_map, run_query
 
+from .batcher import QueryBatcher
 from .errors import ApiError, not_ready
 from .live import LiveFeed
 from .registry import LoadedMap, MapRegistry
@@ -49,6 +50,10 @@ class QueryEngine:
         self._cache_lock = threading.Lock()
         self._heatmap_slots = threading.BoundedSemaphore(settings.heatmap_concurrency)
         """At most ``LAMP_HEATMAP_CONCURRENCY`` heatmaps are computed at once; more get 503."""
+        self.batcher: QueryBatcher | None = None
+        """Batches concurrent queries (``LAMP_BATCH_MAX_SIZE`` > 1); None answers each alone."""
+        if settings.batch_max_size > 1:
+            self.batcher = QueryBatcher(settings.batch_max_size, settings.batch_wait_ms, settings.batch_workers)
         self.sites = None
         """``app.site_plans.SitePlans``: sites with a site file are answered across their levels."""
 
@@ -169,6 +174,8 @@ class QueryEngine:
     def plan(self, lamp_map, z: np.ndarray, start_pose: np.ndarray, **planner_options):
         """The engine's one call into a map: the two-stage search for unit goal ``z [d]`` from the
         camera pose ``start_pose [7]`` (``QueryResult``)."""
+        if self.batcher is not None:  # queries arriving together for one map run as one batch
+            return self.batcher.query(lamp_map, z, start_pose, **planner_options)
         return plan_on_map(lamp_map, z, start_pose, **planner_options)
 
     # ------------------------------------------------------------------ heatmap

@@ -229,6 +229,8 @@ class Services:
             except Exception:  # noqa: BLE001
                 log.exception("viewer did not stop cleanly")
         self.engine.feed.stop()
+        if self.engine.batcher is not None:
+            self.engine.batcher.stop()
         if self.sync is not None:
             self.sync.stop()
         self.db.dispose()

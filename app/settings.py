@@ -92,6 +92,12 @@ class Settings(BaseSettings):
     """Heatmap grids kept per map (bytes; least recently used evicted). Must be >= LAMP_HEATMAP_MAX_BYTES."""
     heatmap_concurrency: int = Field(2, ge=1, le=64)
     """Heatmaps computed at once; more concurrent requests get 503 HEATMAP_BUSY with Retry-After."""
+    batch_max_size: int = Field(16, ge=1, le=1024)
+    """Most queries answered in one batch (``app.batcher``); 1 answers every query alone."""
+    batch_wait_ms: float = Field(2.0, ge=0.0, le=1000.0, allow_inf_nan=False)
+    """Longest a query waits for others to join its batch (ms); a lone query pays at most this."""
+    batch_workers: int = Field(1, ge=1, le=64)
+    """Threads answering batches (each uses LAMP_TORCH_THREADS torch threads)."""
     allow_random_weights: bool = False
     """Accept bundles marked ``random_weights`` (test-only open_clip weights). Never in production."""
     log_level: str = "info"

@@ -1,23 +1,33 @@
-"""Service throughput and latency through real HTTP.
+"""Service throughput and latency through real HTTP, from one asyncio load generator.
 
-Starts ``lamp serve`` (falls back to ``python -m app serve``) on 127.0.0.1 with the
-simulated demo site of ``--preset`` (built once and cached in ``--data-dir``), waits for
-``/readyz``, then sends ``POST /v1/query`` from 1, 4 and 16 concurrent clients (threads,
-one ``httpx.Client`` each) and reports queries/s and client-side latency p50/p90/p99,
-bounded per concurrency level by ``--queries`` and ``--max-seconds``. Queries cycle over
-the simulator's ground-truth phrasings and start poses; each distinct text is sent once
-before timing, so the numbers are for cached text embeddings (the service caches them)
-and the cold text-embedding cost is reported separately.
+Starts ``lamp serve`` (``python -m app serve`` from ``--server-root``) on 127.0.0.1, serving
+either the simulated demo site of ``--preset`` (built once and cached in ``--data-dir``) or
+a prebuilt ``--bundle`` (imported through the admin API), waits for ``/readyz``, then sends
+``POST /v1/query`` from 1, 4, 16 and 64 concurrent clients. The clients are coroutines of
+ONE asyncio process sharing one ``httpx.AsyncClient`` (keep-alive connections, one per
+client, reused), so the load generator costs the server little CPU: a thread per client
+with its own blocking client (the previous version) competed with the server for the same
+two cores.
 
-Writes ``benchmarks/results/service_<preset>.json`` and ``.md``.
+Each level runs for ``--seconds`` (after ``--warmup-seconds`` at that concurrency) and
+reports queries/s, client-side latency p50/p90/p99, the server's own ``timing_ms`` (total,
+coarse, fine) and errors by status. Queries cycle over the simulator's ground-truth
+phrasings and start poses; each distinct text is sent once before timing (the service
+caches text embeddings), and the cold text-embedding cost is reported apart. Also
+reported: the server's resident memory (``VmRSS``/``VmHWM``) when ready and after the
+load, and heatmap latency (first and repeated requests of one grid).
 
-    python benchmarks/bench_service.py --preset tiny
-    python benchmarks/bench_service.py --preset small --queries 300 --max-seconds 120
+Writes ``benchmarks/results/service_<name>.json`` and ``.md`` (``<name>``: ``--name`` or the
+preset).
+
+    python benchmarks/bench_service.py --preset small
+    python benchmarks/bench_service.py --bundle /path/to/city-bundle --truth /path/to/truth.json --name city
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import platform
@@ -26,28 +36,19 @@ import socket
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
+ADMIN_KEY = "bench-admin-key-0123456789abcdef"
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def serve_command() -> list[str]:
-    lamp = shutil.which("lamp")
-    if lamp:
-        ok = subprocess.run([lamp, "serve", "--help"], capture_output=True, timeout=120)
-        if ok.returncode == 0:
-            return [lamp, "serve"]
-    return [sys.executable, "-m", "app", "serve"]
 
 
 def percentile(xs: list[float], q: float) -> float:
@@ -57,6 +58,19 @@ def percentile(xs: list[float], q: float) -> float:
     k = (len(s) - 1) * q
     lo, hi = int(k), min(int(k) + 1, len(s) - 1)
     return s[lo] + (s[hi] - s[lo]) * (k - lo)
+
+
+def rss_mb(pid: int) -> dict[str, float]:
+    """``VmRSS`` (now) and ``VmHWM`` (peak) of a process, MB."""
+    out = {}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                k, v = line.split(":", 1)
+                out[k] = round(int(v.split()[0]) / 1024, 1)
+    except OSError:
+        pass
+    return {"rss_mb": out.get("VmRSS"), "peak_rss_mb": out.get("VmHWM")}
 
 
 def wait_ready(base: str, proc: subprocess.Popen, timeout: float) -> float:
@@ -69,154 +83,217 @@ def wait_ready(base: str, proc: subprocess.Popen, timeout: float) -> float:
                 return time.monotonic() - t0
         except httpx.TransportError:
             pass
-        time.sleep(1.0)
+        time.sleep(0.5)
     raise TimeoutError(f"server not ready after {timeout:.0f} s")
 
 
-def query_bodies(base: str, data_dir: Path, preset: str, seed: int, top_k: int) -> list[dict]:
+def import_bundle(base: str, data_dir: Path, bundle: Path) -> dict:
+    """Copy ``bundle`` into the data dir (server-side imports must lie there) and PUT it."""
+    meta = json.loads((bundle / "bundle.json").read_text())
+    dest = data_dir / "incoming" / bundle.name
+    if not dest.exists():
+        shutil.copytree(bundle, dest)
+    r = httpx.put(f"{base}/v1/admin/maps/{meta['site']}/{meta['level']}", json={"path": str(dest)},
+                  headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=3600)
+    r.raise_for_status()
+    return meta
+
+
+def query_bodies(site_id: str, level: str, truth: dict | None, top_k: int) -> list[dict]:
+    texts = [q for o in (truth or {}).get("objects", []) for q in (o.get("queries") or [])[:2]]
+    starts = [{"level_name": level, "position": {"x": s[0], "y": s[1], "z": s[2]}, "yaw": s[3]}
+              for s in (truth or {}).get("starts", [])]
+    if not texts or not starts:
+        raise SystemExit("no ground-truth queries: give --truth (the simulator's truth.json)")
+    return [{"site_id": site_id, "goal": {"text": t}, "start": starts[i % len(starts)], "options": {"top_k": top_k}}
+            for i, t in enumerate(texts)]
+
+
+def demo_target(base: str, data_dir: Path, preset: str, seed: int) -> tuple[str, str, dict | None]:
     spec = httpx.get(f"{base}/openapi.json", timeout=30).json()
     ex = spec["paths"]["/v1/query"]["post"]["requestBody"]["content"]["application/json"]["examples"]
     example = ex["text_goal"]["value"]
     truth_p = data_dir / "demo" / f"{preset}-seed{seed}" / "sim" / "truth.json"
-    texts, starts = [example["goal"]["text"]], [example["start"]]
-    if truth_p.is_file():
-        truth = json.loads(truth_p.read_text())
-        texts = [q for o in truth.get("objects", []) for q in (o.get("queries") or [])[:2]] or texts
-        level = example["start"].get("level_name")
-        starts = [{"level_name": level, "position": {"x": s[0], "y": s[1], "z": s[2]}, "yaw": s[3]}
-                  for s in truth.get("starts", [])] or starts
-    bodies = []
-    for i, text in enumerate(texts):
-        bodies.append({"site_id": example["site_id"], "goal": {"text": text}, "start": starts[i % len(starts)],
-                       "options": {"top_k": top_k}})
-    return bodies
+    truth = json.loads(truth_p.read_text()) if truth_p.is_file() else None
+    return example["site_id"], example["start"].get("level_name") or "L1", truth
 
 
-def run_level(base: str, bodies: list[dict], clients: int, n_queries: int, max_seconds: float) -> dict:
+async def run_level(base: str, bodies: list[dict], clients: int, seconds: float, warmup: float) -> dict:
     lat: list[float] = []
-    server_ms: list[float] = []
+    server: dict[str, list[float]] = {"total": [], "coarse": [], "fine": []}
     errors: dict[str, int] = {}
-    lock = threading.Lock()
-    counter = iter(range(n_queries))
-    deadline = time.monotonic() + max_seconds
+    counter = 0
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(base_url=base, timeout=300, limits=limits) as client:
+        start = time.perf_counter()
+        t_measure = start + warmup
+        t_end = t_measure + seconds
 
-    def worker() -> None:
-        with httpx.Client(base_url=base, timeout=120) as client:
-            while time.monotonic() < deadline:
-                with lock:
-                    i = next(counter, None)
-                if i is None:
+        async def worker() -> None:
+            nonlocal counter
+            while True:
+                now = time.perf_counter()
+                if now >= t_end:
                     return
-                body = bodies[i % len(bodies)]
+                body = bodies[counter % len(bodies)]
+                counter += 1
                 t0 = time.perf_counter()
                 try:
-                    r = client.post("/v1/query", json=body)
+                    r = await client.post("/v1/query", json=body)
                     dt = time.perf_counter() - t0
-                    ok = r.status_code == 200
-                    key = None if ok else f"HTTP {r.status_code}"
-                    srv = r.json()["timing_ms"]["total"] if ok else None
+                    key = None if r.status_code == 200 else f"HTTP {r.status_code}"
+                    timing = r.json().get("timing_ms", {}) if key is None else {}
                 except httpx.HTTPError as e:
-                    dt, ok, key, srv = time.perf_counter() - t0, False, type(e).__name__, None
-                with lock:
-                    if ok:
-                        lat.append(dt * 1e3)
-                        server_ms.append(srv)
-                    else:
-                        errors[key] = errors.get(key, 0) + 1
+                    dt, key, timing = time.perf_counter() - t0, type(e).__name__, {}
+                if t0 < t_measure or t0 + dt > t_end:
+                    continue  # only requests wholly inside the measured window count
+                if key is None:
+                    lat.append(dt * 1e3)
+                    for k in server:
+                        if k in timing:
+                            server[k].append(float(timing[k]))
+                else:
+                    errors[key] = errors.get(key, 0) + 1
 
-    t0 = time.perf_counter()
-    threads = [threading.Thread(target=worker) for _ in range(clients)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    elapsed = time.perf_counter() - t0
+        await asyncio.gather(*(worker() for _ in range(clients)))
     return {
-        "clients": clients, "completed": len(lat), "errors": errors, "seconds": round(elapsed, 3),
-        "queries_per_s": round(len(lat) / elapsed, 2) if elapsed > 0 else 0.0,
+        "clients": clients, "completed": len(lat), "errors": errors, "seconds": seconds,
+        "queries_per_s": round(len(lat) / seconds, 2),
         "latency_ms": {"p50": round(percentile(lat, 0.5), 2), "p90": round(percentile(lat, 0.9), 2),
                        "p99": round(percentile(lat, 0.99), 2),
-                       "mean": round(statistics.fmean(lat), 2) if lat else float("nan")},
-        "server_total_ms_p50": round(percentile(server_ms, 0.5), 2),
+                       "mean": round(statistics.fmean(lat), 2) if lat else None},
+        "server_ms_p50": {k: round(percentile(v, 0.5), 2) for k, v in server.items() if v},
     }
+
+
+def heatmap_timing(base: str, site_id: str, level: str, texts: list[str]) -> dict:
+    """Default heatmaps (JSON) of ``texts`` (embeddings already cached): the first, then the rest."""
+    url = f"{base}/v1/sites/{site_id}/levels/{level}/heatmap"
+    out = []
+    with httpx.Client(timeout=300) as c:
+        for text in texts:
+            t = time.perf_counter()
+            r = c.get(url, params={"text": text})
+            out.append(((time.perf_counter() - t) * 1e3, r.status_code, len(r.content)))
+    cells = None
+    try:
+        d = r.json()
+        cells = len(d["xs"]) * len(d["ys"])
+    except Exception:  # noqa: BLE001 - a failed heatmap shows in the status codes
+        pass
+    return {"first_ms": round(out[0][0], 1), "repeat_ms_p50": round(percentile([o[0] for o in out[1:]], 0.5), 1),
+            "status": sorted({o[1] for o in out}), "cells": cells, "bytes": out[-1][2]}
 
 
 def markdown(res: dict) -> str:
     m = res["machine"]
     lines = [
-        f"# Service benchmark — `{res['preset']}` preset",
+        f"# Service benchmark — `{res['name']}`",
         "",
         f"`POST /v1/query` through real HTTP to `{' '.join(res['command'])}` on 127.0.0.1 (one uvicorn "
-        f"worker), site `{res['site_id']}` (simulated sensor), {res['distinct_texts']} distinct goal texts "
-        f"(text embeddings cached after the warm-up pass), options `{json.dumps(res['options'])}`.",
+        f"worker, server torch threads: {res['server_threads'] or 'service default'}), site `{res['site_id']}` "
+        f"(simulated sensor, {res['nodes']} graph nodes), {res['distinct_texts']} distinct goal texts (embeddings "
+        f"cached after the warm-up pass), options `{json.dumps(res['options'])}`. Load generator: one asyncio "
+        f"process, one shared `httpx.AsyncClient` with a keep-alive connection per client; each level measured "
+        f"for {res['seconds_per_level']} s after {res['warmup_seconds']} s of warm-up at that concurrency.",
         "",
         f"Machine: {m['cpus']} CPUs, {m['platform']}, Python {m['python']}; load average at start "
-        f"{m['loadavg_start']}. Ready after {res['ready_s']:.1f} s "
-        f"({'demo reused from the cache' if res['demo_cached'] else 'includes simulating and building the demo'}).",
+        f"{m['loadavg_start']}, at end {m['loadavg_end']} (the server's own load included; "
+        f"{'other work was running on the machine' if m['loaded'] else 'quiet machine at start'}). "
+        f"Ready after {res['ready_s']:.1f} s.",
         "",
-        "| clients | completed | errors | queries/s | p50 ms | p90 ms | p99 ms | server p50 ms |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| clients | completed | errors | queries/s | p50 ms | p90 ms | p99 ms | server total p50 ms "
+        "| coarse p50 | fine p50 |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for lv in res["levels"]:
-        lat = lv["latency_ms"]
+        lat, srv = lv["latency_ms"], lv["server_ms_p50"]
         lines.append(f"| {lv['clients']} | {lv['completed']} | {sum(lv['errors'].values())} | "
                      f"{lv['queries_per_s']} | {lat['p50']} | {lat['p90']} | {lat['p99']} | "
-                     f"{lv['server_total_ms_p50']} |")
-    cold = res["cold_text_embed_ms"]
+                     f"{srv.get('total', '—')} | {srv.get('coarse', '—')} | {srv.get('fine', '—')} |")
+    cold, mem, hm = res["cold_text_embed_ms"], res["memory"], res["heatmap"]
     lines += ["", f"Cold text embedding (first use of a text, server side): median {cold['p50']} ms over "
-                  f"{cold['n']} texts.", "",
-              "Latency is client-side wall time per request; *server* is the service's own `timing_ms.total`. "
-              "Each concurrency level is bounded by the query count and the time limit shown in the JSON.", ""]
+                  f"{cold['n']} texts.",
+              f"Server memory: RSS {mem['ready']['rss_mb']} MB when ready, {mem['after']['rss_mb']} MB after the "
+              f"load (peak {mem['after']['peak_rss_mb']} MB).",
+              f"Heatmap ({hm['cells']} cells): first {hm['first_ms']} ms, then p50 {hm['repeat_ms_p50']} ms "
+              f"(status {hm['status']}).", "",
+              "Latency is client-side wall time per request; *server* is the service's own `timing_ms`.", ""]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default="tiny", choices=["tiny", "small", "campus"])
+    ap.add_argument("--preset", default="small", help="demo preset served when no --bundle is given")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bundle", type=Path, help="serve this prebuilt bundle instead of a demo")
+    ap.add_argument("--truth", type=Path, help="the simulator's truth.json of --bundle (queries, starts)")
+    ap.add_argument("--name", help="results name (default: the preset)")
     ap.add_argument("--data-dir", type=Path, default=None,
-                    help="service data dir (default .lamp/bench-data/<preset>; reused so the demo is built once)")
-    ap.add_argument("--port", type=int, default=0)
-    ap.add_argument("--concurrency", default="1,4,16")
-    ap.add_argument("--queries", type=int, default=200, help="queries per concurrency level (upper bound)")
-    ap.add_argument("--max-seconds", type=float, default=60.0, help="time limit per concurrency level")
+                    help="service data dir (default .lamp/bench-data/<name>; reused so a demo is built once)")
+    ap.add_argument("--server-root", type=Path, default=ROOT, help="source tree the server runs from")
+    ap.add_argument("--server-threads", type=int, default=None, help="LAMP_TORCH_THREADS of the server")
+    ap.add_argument("--server-env", action="append", default=[], metavar="K=V", help="extra server env")
+    ap.add_argument("--concurrency", default="1,4,16,64")
+    ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per concurrency level")
+    ap.add_argument("--warmup-seconds", type=float, default=3.0)
     ap.add_argument("--ready-timeout", type=float, default=3600.0)
     ap.add_argument("--top-k", type=int, default=5)
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
 
-    data_dir = (args.data_dir or ROOT / ".lamp" / "bench-data" / args.preset).resolve()
+    name = args.name or (args.bundle.name if args.bundle else args.preset)
+    data_dir = (args.data_dir or ROOT / ".lamp" / "bench-data" / name).resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
-    port = args.port or free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
-    cmd = serve_command()
+    cmd = [sys.executable, "-m", "app", "serve"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("LAMP_")}
-    env.update(LAMP_DATA_DIR=str(data_dir), LAMP_DEMO_PRESET=args.preset, LAMP_DEMO_SEED=str(args.seed),
-               LAMP_VIEWER="0", LAMP_LOG_LEVEL="info",
-               PYTHONPATH=str(ROOT) + os.pathsep + env.get("PYTHONPATH", ""))
+    env.update(LAMP_DATA_DIR=str(data_dir), LAMP_DEMO_PRESET="none" if args.bundle else args.preset,
+               LAMP_DEMO_SEED=str(args.seed), LAMP_VIEWER="0", LAMP_LOG_LEVEL="warning", LAMP_ADMIN_KEYS=ADMIN_KEY,
+               PYTHONPATH=str(args.server_root) + os.pathsep + env.get("PYTHONPATH", ""))
+    if args.server_threads is not None:
+        env["LAMP_TORCH_THREADS"] = str(args.server_threads)
+    for kv in args.server_env:
+        k, _, v = kv.partition("=")
+        env[k] = v
     log_path = data_dir / "bench-server.log"
-    demo_cached = (data_dir / "demo" / f"{args.preset}-seed{args.seed}" / "demo.json").is_file()
-    load0 = os.getloadavg() if hasattr(os, "getloadavg") else None
-    print(f"bench: starting {' '.join(cmd)} on {base} (data {data_dir}, log {log_path})", flush=True)
+    load0 = os.getloadavg()
+    print(f"bench: starting {' '.join(cmd)} from {args.server_root} on {base} (data {data_dir})", flush=True)
     with open(log_path, "w") as log:
-        proc = subprocess.Popen([*cmd, "--host", "127.0.0.1", "--port", str(port)], cwd=ROOT, env=env,
+        proc = subprocess.Popen([*cmd, "--host", "127.0.0.1", "--port", str(port)], cwd=args.server_root, env=env,
                                 stdout=log, stderr=subprocess.STDOUT)
     try:
         ready_s = wait_ready(base, proc, args.ready_timeout)
+        if args.bundle:
+            t = time.monotonic()
+            meta = import_bundle(base, data_dir, args.bundle.resolve())
+            ready_s += time.monotonic() - t
+            site_id, level = meta["site"], meta["level"]
+            truth = json.loads(args.truth.read_text()) if args.truth else None
+        else:
+            site_id, level, truth = demo_target(base, data_dir, args.preset, args.seed)
         print(f"bench: ready after {ready_s:.1f} s", flush=True)
-        bodies = query_bodies(base, data_dir, args.preset, args.seed, args.top_k)
+        site = httpx.get(f"{base}/v1/sites/{site_id}", timeout=30).json()
+        nodes = sum(lv.get("node_count", 0) for lv in site.get("levels", []))
+        bodies = query_bodies(site_id, level, truth, args.top_k)
+        mem_ready = rss_mb(proc.pid)
         cold = []
         with httpx.Client(base_url=base, timeout=300) as c:
             for b in {b["goal"]["text"]: b for b in bodies}.values():  # warm-up: each text once
                 r = c.post("/v1/query", json=b)
                 r.raise_for_status()
-                cold.append(r.json()["timing_ms"]["text_embed"])
+                cold.append(r.json().get("timing_ms", {}).get("text_embed", float("nan")))
         levels = []
         for n in (int(x) for x in args.concurrency.split(",")):
-            lv = run_level(base, bodies, n, args.queries, args.max_seconds)
+            lv = asyncio.run(run_level(base, bodies, n, args.seconds, args.warmup_seconds))
             print(f"bench: {n:>2} clients: {lv['queries_per_s']} q/s, p50 {lv['latency_ms']['p50']} ms, "
-                  f"p99 {lv['latency_ms']['p99']} ms, errors {lv['errors']}", flush=True)
+                  f"p99 {lv['latency_ms']['p99']} ms, server {lv['server_ms_p50']}, errors {lv['errors']}",
+                  flush=True)
             levels.append(lv)
+        mem_after = rss_mb(proc.pid)
+        heat = heatmap_timing(base, site_id, level, list({b["goal"]["text"]: 0 for b in bodies})[:6])
+        print(f"bench: heatmap {heat}; memory ready {mem_ready}, after {mem_after}", flush=True)
     finally:
         proc.terminate()
         try:
@@ -224,19 +301,24 @@ def main(argv: list[str] | None = None) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
+    load1 = os.getloadavg()
+    cpus = os.cpu_count() or 1
     res = {
-        "preset": args.preset, "seed": args.seed, "site_id": bodies[0]["site_id"], "command": cmd,
+        "name": name, "preset": None if args.bundle else args.preset, "bundle": str(args.bundle) if args.bundle else None,
+        "seed": args.seed, "site_id": site_id, "nodes": nodes, "command": cmd, "server_root": str(args.server_root),
+        "server_threads": args.server_threads, "server_env": args.server_env,
         "distinct_texts": len({b["goal"]["text"] for b in bodies}), "options": bodies[0]["options"],
-        "demo_cached": demo_cached, "queries_per_level": args.queries, "max_seconds_per_level": args.max_seconds, "ready_s": ready_s,
+        "seconds_per_level": args.seconds, "warmup_seconds": args.warmup_seconds, "ready_s": round(ready_s, 1),
         "cold_text_embed_ms": {"n": len(cold), "p50": round(percentile(cold, 0.5), 2)},
-        "levels": levels,
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "loadavg_start": [round(x, 2) for x in load0] if load0 else None},
+        "levels": levels, "memory": {"ready": mem_ready, "after": mem_after}, "heatmap": heat,
+        "machine": {"cpus": cpus, "platform": platform.platform(), "python": platform.python_version(),
+                    "loadavg_start": [round(x, 2) for x in load0], "loadavg_end": [round(x, 2) for x in load1],
+                    "loaded": load0[0] > 0.5 * cpus},
     }
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    (args.out_dir / f"service_{args.preset}.json").write_text(json.dumps(res, indent=2))
-    (args.out_dir / f"service_{args.preset}.md").write_text(markdown(res))
-    print(f"bench: wrote {args.out_dir / f'service_{args.preset}.md'}")
+    (args.out_dir / f"service_{name}.json").write_text(json.dumps(res, indent=2))
+    (args.out_dir / f"service_{name}.md").write_text(markdown(res))
+    print(f"bench: wrote {args.out_dir / f'service_{name}.md'}")
     return 0 if all(not lv["errors"] for lv in levels) else 1
 
 

@@ -69,6 +69,10 @@ def _presets() -> dict[str, BuildConfig]:
         # One level of the simulated 3-level building (~2.5k poses a level; lamp_core.sim_building).
         "building": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=250),
                                 train=replace(TRAIN_PRESETS["small"], epochs=80, patience=None)),
+        # ~94k poses: the NeRF-like field, 32k of ~47k nodes kept (>= 30k). Epochs bound the
+        # build (see benchmarks/results/city_build.md for its time on 2 cores).
+        "city": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=32000),
+                            train=replace(TRAIN_PRESETS["default"], epochs=12, batch_size=2048, patience=None)),
         "default": BuildConfig(),
     }
 

@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sim", help="simulate a site (simulated semantic camera) as a lamp-capture/1 directory")
-    s.add_argument("--preset", default="tiny", choices=["tiny", "small", "campus", "building"])
+    s.add_argument("--preset", default="tiny", choices=["tiny", "small", "campus", "city", "building"])
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_sim)

@@ -93,6 +93,25 @@ class LampMap:
             cfg = cfg.replace(top_k=top_k, **options)
         return self.planner.query(goal, start_pose, cfg)
 
+    def query_batch(self, items: list[tuple[np.ndarray, np.ndarray, dict[str, Any]]]) -> list[Any]:
+        """Answer ``(goal, start_pose, options)`` queries together (options as for :meth:`query`);
+        each slot holds its ``QueryResult`` or the exception of that query alone."""
+        cfgs: list[Any] = []
+        for _, _, options in items:
+            try:
+                top_k = options.get("top_k")
+                rest = {k: v for k, v in options.items() if k not in ("top_k", "config")}
+                cfg = options.get("config") or self._planner_config
+                cfgs.append(cfg.replace(top_k=top_k, **rest) if top_k is not None or rest else cfg)
+            except Exception as e:  # noqa: BLE001 - a bad option fails its own query
+                cfgs.append(e)
+        ok = [i for i, c in enumerate(cfgs) if not isinstance(c, BaseException)]
+        answers = self.planner.query_batch([(items[i][0], items[i][1], cfgs[i]) for i in ok])
+        out: list[Any] = list(cfgs)
+        for i, res in zip(ok, answers):
+            out[i] = res
+        return out
+
     def node_similarities(self, goal: np.ndarray) -> np.ndarray:
         return self.planner.node_similarities(goal)
 

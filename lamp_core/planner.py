@@ -376,9 +376,8 @@ class Planner:
         return float(1.0 / (1.0 + math.exp(-max(min(logit, 50.0), -50.0))))
 
     # ---------------------------------------------------------------- fine
-    def _fine(self, z: np.ndarray, node: int, base: np.ndarray, cfg: PlannerConfig
-              ) -> tuple[np.ndarray, float, float]:
-        """Refine around ``base`` (the best-heading pose of coarse goal ``node``)."""
+    def _fine_candidates(self, node: int, base: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
+        """Candidate poses ``[C, 7]`` around ``base`` (the best-heading pose of coarse goal ``node``)."""
         rng = np.random.default_rng(cfg.seed + node)
         # Candidate positions: uniform in a disc at the node's height, kept near visited positions.
         n = cfg.n_candidates
@@ -396,45 +395,73 @@ class Planner:
         quats = _np_qmul(_np_yaw_quat(dyaw), np.repeat(base[None, 3:], nyaw, 0))  # [Y, 4]
         P = np.concatenate([np.repeat(pos, nyaw, 0), np.tile(quats, (len(pos), 1))], 1)  # [C, 7]
         P[:, 3:] = canonicalize_quat(P[:, 3:])
-        with torch.inference_mode():
-            mu, _ = self.field(torch.as_tensor(P, dtype=torch.float32, device=self.device))
-            s = (mu @ torch.as_tensor(z, device=self.device)).cpu().numpy()
-        best = np.argsort(-s)[: cfg.refine_top]
-        x0 = P[best]  # [B, 7]
-        if cfg.refine_steps > 0:
-            x = self._refine(z, x0, cfg)
-        else:
-            x = x0
-        # Keep the refined goals near visited positions (project back if they drifted).
-        d, idx = self._visited_tree.query(x[:, :3])
-        far = d > cfg.max_offset_from_visited_m
-        if far.any():
-            v = self.visited[idx[far]]
-            x[far, :3] = v + (x[far, :3] - v) * (cfg.max_offset_from_visited_m / d[far])[:, None]
-        with torch.inference_mode():
-            mu, logk = self.field(torch.as_tensor(x, dtype=torch.float32, device=self.device))
-            s = (mu @ torch.as_tensor(z, device=self.device)).cpu().numpy()
-            k = torch.exp(logk).cpu().numpy()
-        j = int(np.argmax(s))
-        return x[j], float(s[j]), float(k[j])
+        return P
 
-    def _refine(self, z: np.ndarray, x0: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
+    def _scores(self, poses: list[np.ndarray], goals: list[np.ndarray], with_kappa: bool = False):
+        """One field pass over the poses of every job (``poses[j] [N_j, 7]``); per job, the cosine
+        of each pose to the job's goal ``goals[j] [d]`` (and, with ``with_kappa``, κ): lists of ``[N_j]``."""
+        sizes = [len(p) for p in poses]
+        with torch.inference_mode():
+            mu, logk = self.field(torch.as_tensor(np.concatenate(poses), dtype=torch.float32, device=self.device))
+            s = [(m @ torch.as_tensor(z, device=self.device)).cpu().numpy()
+                 for m, z in zip(torch.split(mu, sizes), goals)]
+            if not with_kappa:
+                return s
+            return s, [k.cpu().numpy() for k in torch.split(torch.exp(logk), sizes)]
+
+    def _fine_batch(self, jobs: list[tuple[np.ndarray, int, np.ndarray, PlannerConfig]]
+                    ) -> list[tuple[np.ndarray, float, float]]:
+        """The fine stage of several ``(z, node, base, cfg)`` jobs at once: one field pass over all
+        candidates of all jobs, one (batched) Adam refinement per group of equal refinement
+        settings, one field pass over all refined poses. Per job: ``(pose [7], score, κ)``."""
+        if not jobs:
+            return []
+        goals = [j[0] for j in jobs]
+        cands = [self._fine_candidates(node, base, cfg) for _, node, base, cfg in jobs]
+        x0 = [P[np.argsort(-s)[: cfg.refine_top]]  # [B_j, 7] the best candidates of job j
+              for P, s, (*_, cfg) in zip(cands, self._scores(cands, goals), jobs)]
+        xs = [x.copy() for x in x0]
+        groups: dict[tuple, list[int]] = {}
+        for i, (_, _, _, cfg) in enumerate(jobs):
+            if cfg.refine_steps > 0:
+                groups.setdefault((cfg.refine_steps, cfg.refine_lr, cfg.lambda_dist), []).append(i)
+        for (steps, lr, lam), idx in groups.items():
+            Zr = np.repeat(np.stack([jobs[i][0] for i in idx]), [len(x0[i]) for i in idx], 0)
+            out = self._refine(Zr, np.concatenate([x0[i] for i in idx]), steps, lr, lam)
+            for i, x in zip(idx, np.split(out, np.cumsum([len(x0[i]) for i in idx])[:-1])):
+                xs[i] = x
+        for x, (*_, cfg) in zip(xs, jobs):  # keep the refined goals near visited positions
+            d, idx = self._visited_tree.query(x[:, :3])
+            far = d > cfg.max_offset_from_visited_m
+            if far.any():
+                v = self.visited[idx[far]]
+                x[far, :3] = v + (x[far, :3] - v) * (cfg.max_offset_from_visited_m / d[far])[:, None]
+        out = []
+        for x, s, k in zip(xs, *self._scores(xs, goals, with_kappa=True)):
+            j = int(np.argmax(s))
+            out.append((x[j], float(s[j]), float(k[j])))
+        return out
+
+    def _refine(self, Z: np.ndarray, x0: np.ndarray, steps: int, lr: float, lam: float) -> np.ndarray:
+        """Adam on ``(dx, dy, dyaw)`` of every row of ``x0 [R, 7]``, maximising ``sim(F(x), Z[r]) −
+        λ·‖dt‖`` for the row's own goal ``Z [R, d]``. The loss is a sum of per-row terms and Adam
+        is elementwise, so rows are optimised independently: batching changes no answer."""
         dev = self.device
         t0 = torch.as_tensor(x0[:, :3], dtype=torch.float32, device=dev)
         q0 = torch.as_tensor(x0[:, 3:], dtype=torch.float32, device=dev)
-        zt = torch.as_tensor(z, dtype=torch.float32, device=dev)
+        zt = torch.as_tensor(Z, dtype=torch.float32, device=dev)
         dt = torch.zeros(len(x0), 2, device=dev, requires_grad=True)  # x, y offset (m)
         dyaw = torch.zeros(len(x0), device=dev, requires_grad=True)
-        opt = torch.optim.Adam([dt, dyaw], lr=cfg.refine_lr)
+        opt = torch.optim.Adam([dt, dyaw], lr=lr)
         # Gradients only w.r.t. the offsets (autograd.grad): the shared field's parameters
         # are never written, so concurrent queries on one map are safe.
-        for _ in range(cfg.refine_steps):
+        for _ in range(steps):
             t = torch.cat([t0[:, :2] + dt, t0[:, 2:]], 1)
             q = _qmul(_yaw_quat(dyaw), q0)
             mu, _ = self.field(torch.cat([t, q], 1))
-            sim = mu @ zt
+            sim = (mu * zt).sum(1)
             dist = torch.sqrt((dt ** 2).sum(1) + 1e-12)
-            loss = (-(sim) + cfg.lambda_dist * dist).sum()
+            loss = (-(sim) + lam * dist).sum()
             g_dt, g_yaw = torch.autograd.grad(loss, [dt, dyaw])
             dt.grad, dyaw.grad = g_dt, g_yaw
             opt.step()
@@ -447,14 +474,81 @@ class Planner:
 
     # ---------------------------------------------------------------- query
     def query(self, goal: np.ndarray, start_pose: np.ndarray, config: PlannerConfig | None = None) -> QueryResult:
-        cfg = config or self.config
+        """Answer one goal from one start (the batch of one of :meth:`query_batch`)."""
+        res = self.query_batch([(goal, start_pose, config)])[0]
+        if isinstance(res, BaseException):
+            raise res
+        return res
+
+    def query_batch(self, items: "list[tuple[np.ndarray, np.ndarray, PlannerConfig | None]]"
+                    ) -> list["QueryResult | Exception"]:
+        """Answer several ``(goal, start_pose, config)`` queries together.
+
+        The coarse stage scores every node and support point for all B goals as one matrix
+        product; the fine stage runs one field pass (and one batched Adam pass) over the
+        candidates of all B queries (:meth:`_fine_batch`). The answers are those of B calls of
+        :meth:`query`: :meth:`query` is this with B = 1. A query that fails (bad goal, bad start,
+        no route) gets its exception in its slot; the others are answered. ``timing_ms`` of
+        each answer holds the batch's stage times (every query waited for them).
+        """
         t0 = time.perf_counter()
-        z = self.check_goal(goal)
-        start = np.asarray(start_pose, dtype=np.float64).reshape(-1)
-        if start.shape[0] != 7 or not np.all(np.isfinite(start)):
-            raise QueryError("start pose must be 7 finite numbers [tx,ty,tz,qx,qy,qz,qw]",
-                             code="BAD_POSE", pointer="/start/pose")
-        hs = self.heading_similarities(z)  # [K, H]
+        out: list = [None] * len(items)
+        ok: list[tuple[int, np.ndarray, np.ndarray, PlannerConfig]] = []
+        for i, (goal, start_pose, config) in enumerate(items):
+            try:
+                z = self.check_goal(goal)
+                start = np.asarray(start_pose, dtype=np.float64).reshape(-1)
+                if start.shape[0] != 7 or not np.all(np.isfinite(start)):
+                    raise QueryError("start pose must be 7 finite numbers [tx,ty,tz,qx,qy,qz,qw]",
+                                     code="BAD_POSE", pointer="/start/pose")
+                ok.append((i, z, start, config or self.config))
+            except Exception as e:  # noqa: BLE001 - this query fails alone
+                out[i] = e
+        if not ok:
+            return out
+        Z = np.stack([z for _, z, _, _ in ok], 1)  # [d, B]
+        K, H, d = self.heading_mu.shape
+        HS = (self.heading_mu.reshape(K * H, d) @ Z).reshape(K, H, len(ok))  # [K, H, B]
+        SS = (self.sup_mu.reshape(-1, d) @ Z).reshape(len(self.sup_mu), H, len(ok))  # [S, H, B]
+        coarse = []
+        for b, (i, z, start, cfg) in enumerate(ok):
+            try:
+                coarse.append((i, z, start, cfg, self._coarse(start, cfg, HS[:, :, b], SS[:, :, b])))
+            except Exception as e:  # noqa: BLE001
+                out[i] = e
+        t1 = time.perf_counter()
+        jobs, owners = [], []
+        for c, (_, z, _, cfg, co) in enumerate(coarse):
+            if cfg.fine:
+                places = [(co["goal_node"], co["base_pose"])] + [(x.node, x.pose) for x in
+                                                                  co["cands"][1:cfg.fine_places]]
+                for node, base in places:
+                    jobs.append((z, node, base, cfg))
+                    owners.append(c)
+        try:
+            fine = self._fine_batch(jobs)
+        except Exception:  # noqa: BLE001 - isolate: one failing job must not fail the batch
+            fine = []
+            for job in jobs:
+                try:
+                    fine.append(self._fine_batch([job])[0])
+                except Exception as e:  # noqa: BLE001
+                    fine.append(e)
+        per_query: dict[int, list] = {}
+        for c, f in zip(owners, fine):
+            per_query.setdefault(c, []).append(f)
+        t2 = time.perf_counter()
+        timing = {"coarse": (t1 - t0) * 1e3, "fine": (t2 - t1) * 1e3}
+        for c, (i, z, start, cfg, co) in enumerate(coarse):
+            try:
+                out[i] = self._finish(start, cfg, co, per_query.get(c), timing)
+            except Exception as e:  # noqa: BLE001
+                out[i] = e
+        return out
+
+    def _coarse(self, start: np.ndarray, cfg: PlannerConfig, hs: np.ndarray, ss: np.ndarray) -> dict:
+        """The coarse stage of one query from its scores ``hs [K, H]`` (nodes) and ``ss [S, H]``
+        (edge support points): goal node, base pose, route, top-k candidates, confidence."""
         best_h = hs.argmax(1)
         sims = hs[np.arange(len(hs)), best_h]
         goal_node = int(np.argmax(sims))
@@ -463,7 +557,6 @@ class Planner:
         base_score = float(sims[goal_node])
         base_kappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
         approach = np.zeros((0, 3))  # traversed points from the goal node to base_pose (ends excluded)
-        ss = self.sup_mu @ z  # [S, H]
         if len(self.sup_pos):
             j, jh = np.unravel_index(int(np.argmax(ss)), ss.shape)
             if ss[j, jh] > base_score:
@@ -477,12 +570,24 @@ class Planner:
                            float(self.heading_kappa[i, best_h[i]])) for i in self.top_candidates(sims, cfg.top_k)]
         if approach.size or cands[0].node != goal_node:
             cands = [Candidate(goal_node, base_pose.copy(), base_score, base_kappa)] + cands[: cfg.top_k - 1]
-        confidence = self.confidence(hs, ss, cfg)
-        t1 = time.perf_counter()
+        return {"sims": sims, "goal_node": goal_node, "start_node": start_node, "base_pose": base_pose,
+                "base_score": base_score, "base_kappa": base_kappa, "approach": approach, "nodes": nodes,
+                "waypoints": waypoints, "coarse_len": coarse_len, "cands": cands,
+                "confidence": self.confidence(hs, ss, cfg)}
+
+    def _finish(self, start: np.ndarray, cfg: PlannerConfig, co: dict, fine: list | None,
+                timing: dict[str, float]) -> QueryResult:
+        """Pick the best refined place (``fine``: per searched place ``(pose, score, κ)``), build
+        the fine path and the result."""
+        goal_node, base_pose, approach = co["goal_node"], co["base_pose"], co["approach"]
+        nodes, waypoints, coarse_len = co["nodes"], co["waypoints"], co["coarse_len"]
+        start_node, cands, confidence = co["start_node"], co["cands"], co["confidence"]
         if cfg.fine:
-            gpose, gscore, gkappa = self._fine(z, goal_node, base_pose, cfg)
-            for c in cands[1:cfg.fine_places]:  # other distinct places: the best refined pose wins
-                p_, s_, k_ = self._fine(z, c.node, c.pose, cfg)
+            for f in fine or []:
+                if isinstance(f, BaseException):
+                    raise f
+            gpose, gscore, gkappa = fine[0]
+            for c, (p_, s_, k_) in zip(cands[1:cfg.fine_places], fine[1:]):  # the best refined pose wins
                 if s_ > gscore:
                     gpose, gscore, gkappa = p_, s_, k_
                     goal_node, base_pose, approach = c.node, c.pose.copy(), np.zeros((0, 3))
@@ -490,7 +595,7 @@ class Planner:
                     waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
                     coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
         else:
-            gpose, gscore, gkappa = base_pose.copy(), base_score, base_kappa
+            gpose, gscore, gkappa = base_pose.copy(), co["base_score"], co["base_kappa"]
         node_pose = self.graph.poses[goal_node]
         # Fine path: along the traversed polyline to the base pose, then to the refined goal.
         pts = np.concatenate([node_pose[None, :3], approach, base_pose[None, :3], gpose[None, :3]], 0)
@@ -508,20 +613,20 @@ class Planner:
         yaw0 = float(yaw_from_camera_quat(node_pose[3:]))
         yaw1 = float(yaw_from_camera_quat(gpose[3:]))
         dyaw = math.remainder(yaw1 - yaw0, 2 * math.pi)
-        fine = np.zeros((len(pts), 7))
-        fine[:, :3] = pts
-        fine[:, 3:] = canonicalize_quat(_np_qmul(_np_yaw_quat(w * dyaw), np.repeat(node_pose[None, 3:], len(pts), 0)))
-        fine[-1] = gpose
+        fine_poses = np.zeros((len(pts), 7))
+        fine_poses[:, :3] = pts
+        fine_poses[:, 3:] = canonicalize_quat(_np_qmul(_np_yaw_quat(w * dyaw),
+                                                       np.repeat(node_pose[None, 3:], len(pts), 0)))
+        fine_poses[-1] = gpose
         fine_len = float(cum[-1])
-        t2 = time.perf_counter()
         from .vmf import mean_cosine
 
         mc = float(mean_cosine(torch.tensor([gkappa], dtype=torch.float64), self.dim)[0])
         return QueryResult(
             goal_pose=gpose, goal_yaw=yaw1, goal_score=gscore, goal_kappa=gkappa, goal_mean_cosine=mc,
             goal_node=goal_node, start_node=start_node, candidates=cands, coarse_nodes=nodes,
-            coarse_waypoints=waypoints, coarse_length_m=coarse_len, fine_poses=fine, fine_length_m=fine_len,
-            node_scores=sims, timing_ms={"coarse": (t1 - t0) * 1e3, "fine": (t2 - t1) * 1e3},
+            coarse_waypoints=waypoints, coarse_length_m=coarse_len, fine_poses=fine_poses, fine_length_m=fine_len,
+            node_scores=co["sims"], timing_ms=dict(timing),
             confidence=confidence, found=bool(confidence >= cfg.found_threshold),
         )
 

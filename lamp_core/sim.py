@@ -440,6 +440,13 @@ SIM_PRESETS: dict[str, SimConfig] = {
     "campus": SimConfig(preset="campus", site="sim-campus", size_m=340.0, blocks_per_side=8, open_blocks=10,
                         n_buildings=64, setback_m=(3.0, 8.0), building_height_m=(8.0, 30.0),
                         n_large=20, n_small=20, step_m=0.5, max_range_m=50.0),
+    # 1000 m x 1000 m (1 km²), 10 x 10 blocks (~98 m), 100 buildings, 60 objects (30 large, 30
+    # small), a 23.6 km route. Traversal density: one robot pose per metre driven (4 cameras),
+    # ~94k poses, ~47k graph nodes before sampling: sized so that simulate + build fit in about
+    # 15 min on 2 cores (half the campus's 0.5 m step, which would double the poses).
+    "city": SimConfig(preset="city", site="sim-city", size_m=1000.0, blocks_per_side=10, open_blocks=20,
+                      n_buildings=100, setback_m=(3.0, 10.0), building_height_m=(8.0, 40.0),
+                      n_large=30, n_small=30, step_m=1.0, max_range_m=50.0),
     # One level of the 3-level indoor ``building`` (lamp_core.sim_building): 57 m x 57 m, corridors
     # 3 m wide, walled rooms and open halls, 12 objects of an indoor catalogue per level.
     "building": SimConfig(preset="building", site="sim-building", size_m=57.0, blocks_per_side=3,

@@ -23,6 +23,7 @@ def healthz(services: ServicesDep) -> dict:
     rd = services.readiness
     return {"status": "ok", "ready": rd.ready, "state": rd.state, "detail": rd.detail,
             "maps_loaded": len(services.registry), "viewer": services.viewer is not None,
+            "batcher": services.engine.batcher.stats() if services.engine.batcher is not None else None,
             "torch_threads": services.torch_threads,
             **replica_report(services.db, services.registry, services.sync)}
 
