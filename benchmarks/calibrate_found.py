@@ -22,7 +22,7 @@ from scipy.optimize import minimize
 
 def absent_queries(truth: dict) -> list[str]:
     if truth.get("absent_queries"):
-        return [q for a in truth["absent_queries"] for q in a["queries"]]
+        return [q for a in truth["absent_queries"] for q in (a.get("queries") or [a["query"]])]
     from lamp_core.sim import CATALOGUE
 
     placed = {o["name"] for o in truth["objects"]}

@@ -62,7 +62,10 @@ def _presets() -> dict[str, BuildConfig]:
         # Epoch counts, not time caps, bound training: a time cap makes the map depend on the load.
         "tiny": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=120),
                             train=replace(TRAIN_PRESETS["small"], epochs=80, patience=None)),
-        "small": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=600),
+        # The floor-plane grid field: on the tuning seed of `small` SR hard 45% -> 65% against the 4x256 PE
+        # field at about the same bytes (benchmarks/results/tune_small_seed0.md). Not for campus: there
+        # it fell to 45% / 20% against 62.5% / 30% (tune_campus_seed0.md).
+        "small": BuildConfig(field_preset="grid", sampling=SamplingConfig(n_nodes=600),
                              train=replace(TRAIN_PRESETS["small"], epochs=60, patience=15)),
         "campus": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=2000),
                               train=replace(TRAIN_PRESETS["default"], epochs=70, batch_size=1024, patience=10)),

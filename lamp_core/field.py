@@ -145,7 +145,7 @@ FIELD_PRESETS: dict[str, dict[str, Any]] = {
     "default": dict(hidden=256, depth=8, skip_at=4, pos_freqs=10, rot_freqs=4),
     # Local features: a hashed multi-resolution grid over the floor plane (16 m .. 1 m cells) with a
     # small MLP head; low-frequency NeRF encoding of position and the rotation encoding as before.
-    "grid": dict(hidden=128, depth=3, skip_at=None, pos_freqs=4, rot_freqs=4, grid_levels=8,
+    "grid": dict(hidden=256, depth=3, skip_at=None, pos_freqs=4, rot_freqs=4, grid_levels=8,
                  grid_features=4, grid_log2_size=14, grid_coarsest_m=16.0, grid_finest_m=1.0),
 }
 """Named architectures (everything but ``dim``, which comes from the encoder); see ``field_preset``.

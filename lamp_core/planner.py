@@ -58,8 +58,13 @@ class PlannerConfig:
     """Number of candidate goals returned (distinct places, see ``candidate_separation_m``)."""
     candidate_separation_m: float = 3.0
     """Top-k candidate goals are at least this far apart (non-maximum suppression)."""
-    fine: bool = True
-    """Run the fine stage; when False the goal is the best node's pose."""
+    fine: bool = False
+    """Run the fine stage (sampled local search around the coarse goal, then ``refine_steps`` of Adam);
+    when False the goal is the coarse stage's best pose (a node or edge support point at a rig
+    heading). Off by default: on the tuning seed it gained no success and no consistent goal
+    distance (campus: SR easy 62.5% → 60%, hard 30% → 27.5%, median GDist easy +4%, hard −5%;
+    small with the grid field: easy 65% → 60%), at 5–20× the query time; see
+    benchmarks/results/tune_small_seed0.md and tune_campus_seed0.md."""
     fine_places: int = 1
     """How many of the best distinct coarse places (the top-k candidates, best first) the fine stage
     searches around; the best refined pose over all of them wins and the route goes to its place."""
@@ -82,9 +87,20 @@ class PlannerConfig:
     apart, half of them never seen) dropped coarse success from 15% to 5%. An integer forces
     that many evenly spaced headings; 1 uses the node poses as stored. Fixed at load (cached)."""
 
+    coarse_splat_cell_m: float = 0.0
+    """Cell (m) of a grid onto which the field's outputs at every coarse pose (nodes × headings, edge
+    support points) are splatted at load time, each over the cells in its view up to
+    ``coarse_splat_range_m`` (mean embedding per cell, as the grid baseline does with capture
+    embeddings; no occlusion: the bundle holds no buildings). A query then looks where its best
+    cell is and takes the best coarse pose within ``coarse_splat_range_m`` of it, instead of the
+    best pose anywhere: a pose that sees the target from afar no longer wins. 0: off. Fixed at load."""
+    coarse_splat_range_m: float = 10.0
+    """Splat range (m) and radius around the best cell in which the goal pose is chosen."""
+
     def __post_init__(self) -> None:
         require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
-                       "edge_support_m")
+                       "edge_support_m", "coarse_splat_cell_m")
+        require_positive(self, "coarse_splat_range_m")
         require_positive(self, "candidate_radius_m", "refine_lr")
         require(isinstance(self.found_threshold, (int, float)) and 0.0 <= self.found_threshold <= 1.0,
                 "PlannerConfig", "found_threshold", self.found_threshold, "must be a number in [0, 1]")
@@ -109,7 +125,7 @@ class PlannerConfig:
 
 FOUND_CALIBRATION: dict[str, dict[str, float]] = {
     # Fitted by benchmarks/calibrate_found.py on seed 0 (the tuning seed) of the simulated sites.
-    "default": {"b": -1.998, "w_max": 2.341, "w_prom": 1.030},
+    "default": {"b": -2.328, "w_max": 3.164, "w_prom": 0.626},
 }
 """Logistic weights of ``Planner.confidence`` (bias ``b``, best score ``w_max``, prominence ``w_prom``)."""
 
@@ -206,6 +222,7 @@ class Planner:
             self.heading_kappa = self.node_kappa[:, None]
         self.node_pos = np.asarray(graph.poses[:, :3], dtype=np.float64)
         self._init_support(self.config.edge_support_m, h)
+        self.splat = self._init_splat(self.config)
         self._node_tree = cKDTree(self.node_pos)
         pts = [self.node_pos] + [np.asarray(p, dtype=np.float64) for p in graph.polylines if len(p)]
         if visited is not None and len(visited):
@@ -253,6 +270,35 @@ class Planner:
         mu, k = self.field.predict(self.sup_poses.reshape(-1, 7))
         self.sup_mu = mu.reshape(len(base), h, self.dim)
         self.sup_kappa = k.reshape(len(base), h)
+
+    def _init_splat(self, cfg: PlannerConfig):
+        """The load-time splat grid of the coarse poses' field outputs (see ``coarse_splat_cell_m``)."""
+        if cfg.coarse_splat_cell_m <= 0:
+            return None
+        from .baselines import GridConfig, GridMap  # baselines import this module
+
+        poses = np.concatenate([self.heading_poses.reshape(-1, 7), self.sup_poses.reshape(-1, 7)], 0)
+        mu = np.concatenate([self.heading_mu.reshape(-1, self.dim), self.sup_mu.reshape(-1, self.dim)], 0)
+        pad = cfg.coarse_splat_range_m
+        lo, hi = self.node_pos.min(0) - pad, self.node_pos.max(0) + pad
+        if len(self.sup_pos):
+            lo, hi = np.minimum(lo, self.sup_pos.min(0) - pad), np.maximum(hi, self.sup_pos.max(0) + pad)
+        gcfg = GridConfig(cell_m=cfg.coarse_splat_cell_m, range_m=cfg.coarse_splat_range_m, occlusion=False)
+        return GridMap.build(poses[:, :3], yaw_from_camera_quat(poses[:, 3:]), mu, lo, hi, None, gcfg)
+
+    def splat_region(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Masks ``([K] nodes, [S] support points)`` of the coarse poses within range of the goal's
+        best splat cell (the nearest node alone when none is), or None without a splat grid."""
+        if self.splat is None:
+            return None
+        tgt = self.splat.centres[int(np.argmax(self.splat.emb @ z))]
+        r = self.config.coarse_splat_range_m
+        dn = np.linalg.norm(self.node_pos[:, :2] - tgt, axis=1)
+        ds = np.linalg.norm(self.sup_pos[:, :2] - tgt, axis=1) if len(self.sup_pos) else np.zeros(0)
+        mn, ms = dn <= r, ds <= r
+        if not mn.any() and not ms.any():
+            mn[int(np.argmin(dn))] = True
+        return mn, ms
 
     # ---------------------------------------------------------------- coarse
     def _offsets(self, n: int | None) -> np.ndarray:
@@ -513,7 +559,7 @@ class Planner:
         coarse = []
         for b, (i, z, start, cfg) in enumerate(ok):
             try:
-                coarse.append((i, z, start, cfg, self._coarse(start, cfg, HS[:, :, b], SS[:, :, b])))
+                coarse.append((i, z, start, cfg, self._coarse(start, cfg, HS[:, :, b], SS[:, :, b], z)))
             except Exception as e:  # noqa: BLE001
                 out[i] = e
         t1 = time.perf_counter()
@@ -546,20 +592,25 @@ class Planner:
                 out[i] = e
         return out
 
-    def _coarse(self, start: np.ndarray, cfg: PlannerConfig, hs: np.ndarray, ss: np.ndarray) -> dict:
+    def _coarse(self, start: np.ndarray, cfg: PlannerConfig, hs: np.ndarray, ss: np.ndarray,
+                z: np.ndarray | None = None) -> dict:
         """The coarse stage of one query from its scores ``hs [K, H]`` (nodes) and ``ss [S, H]``
-        (edge support points): goal node, base pose, route, top-k candidates, confidence."""
+        (edge support points): goal node, base pose, route, top-k candidates, confidence. With a
+        splat grid (and the goal ``z``), the goal pose is the best within the goal's splat region."""
         best_h = hs.argmax(1)
         sims = hs[np.arange(len(hs)), best_h]
-        goal_node = int(np.argmax(sims))
+        region = self.splat_region(z) if z is not None else None
+        pick_n, pick_s = (sims, ss) if region is None else \
+            (np.where(region[0], sims, -np.inf), np.where(region[1][:, None], ss, -np.inf))
+        goal_node = int(np.argmax(pick_n))
         start_node = self.nearest_node(start[:3])
         base_pose = self.heading_poses[goal_node, best_h[goal_node]]
         base_score = float(sims[goal_node])
         base_kappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
         approach = np.zeros((0, 3))  # traversed points from the goal node to base_pose (ends excluded)
         if len(self.sup_pos):
-            j, jh = np.unravel_index(int(np.argmax(ss)), ss.shape)
-            if ss[j, jh] > base_score:
+            j, jh = np.unravel_index(int(np.argmax(pick_s)), ss.shape)
+            if pick_s[j, jh] > (base_score if np.isfinite(pick_n[goal_node]) else -np.inf):
                 goal_node, approach = self._approach(start_node, int(j))
                 base_pose = self.sup_poses[j, jh]
                 base_score, base_kappa = float(ss[j, jh]), float(self.sup_kappa[j, jh])

@@ -66,6 +66,10 @@ class TrainConfig:
     """Learning-rate schedule over the planned steps: "cosine" (down to lr·lr_min_ratio) or "constant"."""
     lr_min_ratio: float = 0.05
     """Final learning rate of the cosine schedule, as a fraction of ``lr``."""
+    rare_view_weight: float = 0.0
+    """Extra loss weight of distinctive views: sample ``i`` weighs ``1 + rare_view_weight · r_i / mean(r)``
+    with ``r_i = 1 − cos(z_i, mean of its 16 nearest views in position and heading)``. Small objects
+    are seen by few poses, and their views differ from their neighbours'; 0 weighs all views alike."""
     progress: bool = False
     """Show a tqdm progress bar over epochs."""
     device: str = "cpu"
@@ -104,6 +108,8 @@ class TrainConfig:
         require(self.schedule in SCHEDULES, c, "schedule", self.schedule, f"must be one of {SCHEDULES}")
         require(is_num(self.lr_min_ratio) and 0 <= self.lr_min_ratio <= 1, c, "lr_min_ratio",
                 self.lr_min_ratio, "must be in [0, 1]")
+        require(is_num(self.rare_view_weight) and self.rare_view_weight >= 0, c, "rare_view_weight",
+                self.rare_view_weight, "must be a finite number >= 0")
         require(isinstance(self.progress, bool), c, "progress", self.progress, "must be a bool")
         require(isinstance(self.device, str) and self.device != "", c, "device", self.device,
                 "must be a torch device string such as 'cpu' or 'cuda'")
@@ -185,14 +191,39 @@ def _check_inputs(poses: np.ndarray, embeddings: np.ndarray, dim: int) -> tuple[
     return poses, embeddings / en[:, None]
 
 
-def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
-    """Scalar loss ``mean(NLL − log prior) / d`` of one batch (see the module docstring)."""
+def rare_view_weights(poses: np.ndarray, z: np.ndarray, strength: float, k: int = 16) -> np.ndarray:
+    """Per-sample loss weights ``[N]`` (mean 1 + strength) favouring views unlike their neighbours'.
+
+    Neighbours: the ``k`` nearest poses in (x, y, 3 m · cos yaw, 3 m · sin yaw) of the optical axis,
+    so views from one spot in other directions are not neighbours.
+    """
+    from scipy.spatial import cKDTree
+
+    from .geometry import quat_to_matrix
+
+    fwd = quat_to_matrix(poses[:, 3:])[:, :, 2]  # optical axis in the world
+    yaw = np.arctan2(fwd[:, 1], fwd[:, 0])
+    key = np.stack([poses[:, 0], poses[:, 1], 3 * np.cos(yaw), 3 * np.sin(yaw)], 1)
+    k = int(min(k, len(poses)))
+    _, nn = cKDTree(key).query(key, k=k)
+    nn = np.asarray(nn).reshape(len(poses), k)
+    local = z[nn].mean(1)
+    local /= np.maximum(np.linalg.norm(local, axis=1, keepdims=True), 1e-12)
+    r = np.clip(1.0 - (z * local).sum(1), 0.0, None)
+    return (1.0 + strength * r / max(float(r.mean()), 1e-12)).astype(np.float32)
+
+
+def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: TrainConfig,
+               weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Scalar loss ``mean(w · (NLL − log prior)) / d`` of one batch (see the module docstring)."""
     mu, log_kappa = field(poses)  # [B, d], [B]
     nll = vmf.nll(mu, torch.exp(log_kappa), z, normalize=False)  # [B]
     obj = nll
     if cfg.prior_scaling != "none":
         obj = obj - vmf.gamma_log_prior(log_kappa, field.cfg.dim, cfg.prior_alpha, cfg.prior_beta,
                                         cfg.prior_scaling)
+    if weights is not None:
+        obj = obj * weights
     return obj.mean() / field.cfg.dim
 
 
@@ -252,6 +283,9 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
     P = torch.as_tensor(poses, dtype=torch.float32, device=device)  # [N, 7]
     Z = torch.as_tensor(z_np, dtype=torch.float32, device=device)  # [N, d]
     P_tr, Z_tr = P[tr_idx], Z[tr_idx]
+    W_tr = None
+    if train_cfg.rare_view_weight > 0:
+        W_tr = torch.as_tensor(rare_view_weights(poses, z_np, train_cfg.rare_view_weight)[tr_idx], device=device)
     P_val, Z_val = P[val_idx], Z[val_idx]
     n_tr = len(tr_idx)
 
@@ -281,7 +315,7 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
         timed_out = False
         for s in range(steps_per_epoch):
             idx = order[s * train_cfg.batch_size:(s + 1) * train_cfg.batch_size]
-            loss = _objective(field, P_tr[idx], Z_tr[idx], train_cfg)
+            loss = _objective(field, P_tr[idx], Z_tr[idx], train_cfg, None if W_tr is None else W_tr[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if train_cfg.grad_clip is not None:

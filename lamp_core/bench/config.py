@@ -143,10 +143,16 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V("paper: nodes only", "coarse", "implicit", planner={"coarse_headings": 1, "edge_support_m": 0.0}),
         V("+ rig headings", "coarse", "implicit", planner={"edge_support_m": 0.0}),
         V("+ edge support points", "coarse", "implicit"),
-        V("fine off", "fine", "implicit", planner={"fine": False}),
+        V("+ splat region (2 m cells, 10 m)", "coarse", "implicit",
+          planner={"coarse_splat_cell_m": 2.0, "coarse_splat_range_m": 10.0}),
+        V("fine off (default)", "fine", "implicit", planner={"fine": False}),
+        V("fine: sampled local search only", "fine", "implicit", planner={"fine": True, "refine_steps": 0}),
     ]
-    out += [V(f"fine on, λ = {lam:g} /m", "fine", "implicit", planner={"lambda_dist": float(lam)})
+    # The paper's fine stage: the sampled search, then 15 Adam steps on sim − λ·dist.
+    out += [V(f"fine: + Adam, λ = {lam:g} /m", "fine", "implicit",
+              planner={"fine": True, "refine_steps": 15, "lambda_dist": float(lam)})
             for lam in (0.0, 0.1, 0.5, 1.0, 5.0)]
+    out += [V("rare-view weighting 1.0", "prior", "implicit", build={"rare_view_weight": 1.0})]
     out += [
         V("prior on κ/d (default)", "prior", "implicit", build={"prior_scaling": "kappa_over_d"}),
         V("prior on κ (paper)", "prior", "implicit", build={"prior_scaling": "kappa"}),

@@ -54,7 +54,7 @@ def test_route_is_shortest_against_networkx_dijkstra(toy_field, toy_graph):
 
 
 def test_query_paths_follow_edges_and_fine_improves(toy_field, toy_graph):
-    p = make_planner(toy_field, toy_graph)
+    p = make_planner(toy_field, toy_graph, fine=True)  # the fine stage is off by default
     z = np.random.default_rng(3).normal(size=32).astype(np.float32)
     res = p.query(z, start_pose(0.3, 0.1))
     assert res.start_node == 0
@@ -76,7 +76,7 @@ def test_query_paths_follow_edges_and_fine_improves(toy_field, toy_graph):
 
 
 def test_query_is_deterministic_and_no_fine(toy_field, toy_graph):
-    p = make_planner(toy_field, toy_graph)
+    p = make_planner(toy_field, toy_graph, fine=True)
     z = np.ones(32, np.float32)
     a = p.query(z, start_pose(1, 1))
     b = p.query(z, start_pose(1, 1))
@@ -200,7 +200,7 @@ def test_gradient_refinement_moves_toward_known_optimum(toy_graph):
     node = toy_graph.poses[14]
     peak = node[:2] + np.array([1.5, 0.0])  # 1.5 m from the node, within max_offset_from_visited_m
     field = _PeakField(peak.tolist())
-    base = dict(n_candidates=1, candidate_radius_m=1e-3, refine_top=1, max_offset_from_visited_m=5.0,
+    base = dict(fine=True, n_candidates=1, candidate_radius_m=1e-3, refine_top=1, max_offset_from_visited_m=5.0,
                 edge_support_m=0.0, coarse_headings=1, candidate_yaws=1)
     z = np.eye(32, dtype=np.float32)[1]
     start = start_pose(*toy_graph.poses[0, :2])
@@ -234,3 +234,23 @@ def test_found_accepts_present_and_rejects_synthetic_absent_goal(tiny_site):
     strict = m.query(enc.embed_text([large[0]["sensor_description"]])[0], start,
                      found_threshold=min(1.0, present.confidence + 1e-6))
     assert not strict.found and strict.confidence == pytest.approx(present.confidence)
+
+
+def test_splat_region_restricts_the_goal_to_the_best_cell(toy_field, toy_graph):
+    """With a load-time splat grid, the goal is the best coarse pose within range of the goal's best
+    splat cell; every pose of that region is within ``coarse_splat_range_m`` of the cell."""
+    p = make_planner(toy_field, toy_graph, coarse_splat_cell_m=1.0, coarse_splat_range_m=3.0)
+    assert p.splat is not None and p.splat.n_cells > 0
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        z = rng.normal(size=32).astype(np.float32)
+        z /= np.linalg.norm(z)
+        mn, ms = p.splat_region(z)
+        tgt = p.splat.centres[int(np.argmax(p.splat.emb @ z))]
+        assert (np.linalg.norm(p.node_pos[mn, :2] - tgt, axis=1) <= 3.0 + 1e-9).all()
+        res = p.query(z, start_pose(0, 0))
+        allowed = np.concatenate([p.node_pos[mn], p.sup_pos[ms]])[:, :2]
+        assert np.min(np.linalg.norm(allowed - res.goal_pose[:2], axis=1)) < 1e-6
+        sims = p.heading_similarities(z).max(1)
+        assert res.goal_score >= sims[mn].max() - 1e-6  # the best of the region (a support point may beat it)
+    assert make_planner(toy_field, toy_graph).splat is None  # off by default

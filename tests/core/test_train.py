@@ -201,3 +201,22 @@ def test_progress_bar_runs(data, capsys):
                          dataclasses.replace(BASE, epochs=2, progress=True))
     assert rep.epochs_run == 2
     assert "train field" in capsys.readouterr().err
+
+
+def test_rare_view_weights_favour_views_unlike_their_neighbours():
+    from lamp_core.geometry import camera_quat_from_yaw
+    from lamp_core.train import rare_view_weights
+
+    rng = np.random.default_rng(0)
+    n = 200
+    pos = np.stack([np.linspace(0, 50, n), np.zeros(n), np.full(n, 1.2)], 1)
+    poses = np.concatenate([pos, camera_quat_from_yaw(np.zeros(n))], 1)
+    z = np.tile(rng.normal(size=32), (n, 1)) + 0.01 * rng.normal(size=(n, 32))
+    z[100] = rng.normal(size=32)  # one view sees something its neighbours do not
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    w = rare_view_weights(poses, z, strength=2.0)
+    assert w.shape == (n,) and w.dtype == np.float32
+    assert w.mean() == pytest.approx(3.0, rel=1e-5) and (w >= 1.0).all()
+    assert int(np.argmax(w)) == 100
+    with pytest.raises(ConfigError, match="rare_view_weight"):
+        TrainConfig(rare_view_weight=-1.0)
