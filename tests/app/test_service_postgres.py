@@ -188,6 +188,13 @@ def test_import_replace_delete(replica, pg_url, tiny_bundle, tmp_path, clone, au
         body = {"site_id": SITE, "goal": {"text": "a bench"}, "start": {"level_name": LEVEL, "position":
                 {"x": 20.0, "y": 8.0, "z": 1.2}, "yaw": 0.0}}
         assert c.post("/v1/query", json=body).json()["map_version"] == 2
+        # Listings read the database: sites, one site's levels, the admin list and one map.
+        assert {x["site_id"] for x in c.get("/v1/sites").json()["data"]} == {SITE, "lab"}
+        assert c.get(f"/v1/sites/{SITE}").json()["levels"][0]["bundle_version"] == 2
+        listed = c.get("/v1/admin/maps", headers=auth).json()
+        assert listed["count"] == 2 and all(m["loaded"] for m in listed["data"])
+        assert c.get(f"/v1/admin/maps/{SITE}/{LEVEL}", headers=auth).json()["version"] == 2
+        problem(c.get("/v1/admin/maps/lab/L7", headers=auth), 404, "UNKNOWN_MAP")
         assert c.delete(f"/v1/admin/maps/{SITE}/{LEVEL}", headers=auth).status_code == 204
         problem(c.post("/v1/query", json=body), 404, "UNKNOWN_SITE")
         heads = {(s, lv): (v, d) for s, lv, v, d in _db_state(pg_url)["heads"]}
