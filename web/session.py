@@ -96,6 +96,8 @@ class ClientSession:
         self.selected_live: int | None = None
         self.ready = threading.Event()
         """Set once the browser's first view is drawn."""
+        self.camera_target: tuple[np.ndarray, np.ndarray] | None = None
+        """``(position, look_at)`` (scene coordinates) the viewer last moved this camera to."""
         self._hm_gen = 0
         self._hm_lock = threading.Lock()
 
