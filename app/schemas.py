@@ -177,7 +177,7 @@ class QueryOptions(_Strict):
     """Planner options; omitted ones take the map's defaults (``PlannerConfig``)."""
 
     top_k: int = Field(5, ge=1, description="Number of candidate goals returned (distinct places).")
-    fine: bool = Field(True, strict=True, description="Run the fine stage (pose refinement by Adam).")
+    fine: bool | None = Field(None, strict=True, description="Run the fine stage (omitted: the planner's default).")
     lambda_dist: float | None = Field(None, ge=0, le=1000,
                                       description="Distance penalty (per m) of the fine stage (paper: 5).")
     n_candidates: int | None = Field(None, ge=1, le=4096, description="Candidate poses of the fine stage.")

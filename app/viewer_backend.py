@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from lamp_core.errors import QueryError
 
 from .engine import QueryEngine
-from .errors import ApiError, validation_errors
+from .errors import PROBLEM_TYPES, ApiError, validation_errors
 from .registry import MapRegistry
 from .schemas import QueryRequest
 
@@ -65,7 +65,9 @@ class ServiceViewerBackend:
         except ValidationError as e:
             errs = validation_errors([{**err, "loc": ("body", *err.get("loc", ()))} for err in e.errors()])
             detail = "; ".join(f"{x['pointer']}: {x['detail']}" for x in errs)
-            raise QueryError(f"invalid request: {detail}", code="BAD_REQUEST",
+            types = {err.get("type") for err in e.errors()}  # one domain code (EMPTY_TEXT, ...) as HTTP gives it
+            code = next(iter(types)) if len(types) == 1 and next(iter(types)) in PROBLEM_TYPES else "BAD_REQUEST"
+            raise QueryError(f"invalid request: {detail}", code=code,
                              pointer=errs[0]["pointer"] if errs else None) from None
         except ApiError as e:
             ptr = e.errors[0]["pointer"] if e.errors else None

@@ -34,8 +34,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, QueryError
-from .geometry import (base_quat_from_yaw, camera_quat_from_yaw, canonicalize_quat, yaw_from_base_quat,
-                       yaw_from_camera_quat)
+from .geometry import camera_quat_from_yaw, canonicalize_quat, yaw_from_base_quat, yaw_from_camera_quat
 
 FRAME_ID = "map"
 """The only frame poses are given and answered in (REP 105)."""
@@ -273,7 +272,7 @@ def check_start_on_map(lamp_map, start: StartPose, max_distance_m: float = DEFAU
 
 
 # ---------------------------------------------------------------------- answer pieces
-def ros_pose(position: np.ndarray, quat: np.ndarray) -> dict[str, Any]:
+def ros_pose(position, quat) -> dict[str, Any]:
     """``[3]`` + ``[4]`` xyzw -> ``geometry_msgs/Pose`` dict."""
     p = [float(v) for v in position[:3]]
     q = [float(v) for v in quat]
@@ -281,37 +280,47 @@ def ros_pose(position: np.ndarray, quat: np.ndarray) -> dict[str, Any]:
             "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
 
 
-def base_pose(position: np.ndarray, yaw: float, elevation: float) -> dict[str, Any]:
-    """A REP 103 ``base_link`` pose at ground height ``elevation`` with heading ``yaw``."""
-    return ros_pose(np.array([position[0], position[1], elevation]), base_quat_from_yaw(float(yaw)))
+def base_pose(position, yaw: float, elevation: float) -> dict[str, Any]:
+    """A REP 103 ``base_link`` pose at ground height ``elevation`` with heading ``yaw``
+    (the quaternion of ``geometry.base_quat_from_yaw``, written out: this runs per answered pose)."""
+    h = 0.5 * float(yaw)
+    return {"position": {"x": float(position[0]), "y": float(position[1]), "z": float(elevation)},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(h), "w": math.cos(h)}}
 
 
 def camera_yaw(camera_pose: np.ndarray) -> float:
     return float(yaw_from_camera_quat(np.asarray(camera_pose, dtype=np.float64)[3:]))
 
 
-def placed(camera_pose: np.ndarray, level_name: str, elevation: float, yaw: float | None = None) -> dict[str, Any]:
-    """``{level_name, pose (base_link), camera_pose (optical), yaw}`` of one camera pose ``[7]``."""
-    c = np.asarray(camera_pose, dtype=np.float64)
-    yaw = camera_yaw(c) if yaw is None else float(yaw)
-    return {"level_name": level_name, "pose": base_pose(c[:3], yaw, elevation), "camera_pose": ros_pose(c[:3], c[3:]),
-            "yaw": yaw}
+def placed_all(camera_poses, level_name: str, elevation: float, yaws=None) -> list[dict[str, Any]]:
+    """``{level_name, pose (base_link), camera_pose (optical), yaw}`` of each camera pose ``[N, 7]``
+    (headings of the optical axes unless ``yaws [N]`` are given)."""
+    c = np.asarray(camera_poses, dtype=np.float64).reshape(-1, 7)
+    if not len(c):
+        return []
+    y = yaw_from_camera_quat(c[:, 3:]) if yaws is None else np.asarray(yaws, dtype=np.float64).reshape(-1)
+    return [{"level_name": level_name, "pose": base_pose(p, h, elevation), "camera_pose": ros_pose(p[:3], p[3:]),
+             "yaw": h} for p, h in zip(c.tolist(), y.tolist())]
+
+
+def placed(camera_pose, level_name: str, elevation: float, yaw: float | None = None) -> dict[str, Any]:
+    """:func:`placed_all` of one camera pose ``[7]``."""
+    return placed_all(camera_pose, level_name, elevation, None if yaw is None else [yaw])[0]
 
 
 def path_headings(points: np.ndarray, final_yaw: float | None = None) -> np.ndarray:
     """Heading (rad) of travel at each of ``points [P, >=2]``: towards the next distinct point;
-    the last point (and trailing repeats) take ``final_yaw`` (default: the last heading)."""
-    P = len(points)
-    yaws = np.zeros(P)
-    nxt = None  # heading towards the next distinct point, scanning backwards
-    for i in range(P - 1, -1, -1):
-        if i + 1 < P and np.linalg.norm(points[i + 1, :2] - points[i, :2]) >= 1e-6:
-            d = points[i + 1, :2] - points[i, :2]
-            nxt = float(np.arctan2(d[1], d[0]))
-        yaws[i] = nxt if nxt is not None else (final_yaw if final_yaw is not None else 0.0)
-    if P and final_yaw is not None:
-        yaws[-1] = final_yaw
-    return yaws
+    the last point (and trailing repeats) take ``final_yaw`` (default: the last heading). ``[P]``"""
+    pts = np.asarray(points, dtype=np.float64)
+    P = len(pts)
+    if P == 0:
+        return np.zeros(0)
+    d = np.diff(pts[:, :2], axis=0)  # [P-1, 2]
+    moving = np.linalg.norm(d, axis=1) >= 1e-6
+    seg = np.arctan2(d[:, 1], d[:, 0])
+    last = final_yaw if final_yaw is not None else (float(seg[moving][-1]) if moving.any() else 0.0)
+    nxt = np.minimum.accumulate(np.where(moving, np.arange(P - 1), P - 1)[::-1])[::-1]  # next moving segment
+    return np.append(np.append(seg, last)[nxt], last)
 
 
 def simplify_polyline(points: np.ndarray, tolerance: float) -> np.ndarray:
@@ -348,23 +357,18 @@ def via_points(points: np.ndarray, spacing_m: float, tolerance_m: float = NAV_PA
     """Thin a dense route ``[P, 3]`` to via-points: RDP within ``tolerance_m`` (no corner is
     cut by more), then straight stretches split so no gap exceeds ``spacing_m``. The first
     point (where the robot is) is dropped; the last is kept. ``[V, 3]``."""
-    pts = np.asarray(points, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0:
-        return pts.reshape(0, 3)
-    keep = [pts[0]]
-    for p in pts[1:]:  # drop repeats
-        if np.linalg.norm(p[:2] - keep[-1][:2]) > 1e-6:
-            keep.append(p)
-    pts = np.stack(keep)
+        return pts
+    pts = pts[np.concatenate([[True], np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1) > 1e-6])]  # no repeats
     if len(pts) == 1:
         return pts
-    corners = pts[simplify_polyline(pts, tolerance_m)]
-    out = []
-    for a, b in zip(corners[:-1], corners[1:]):
-        n = max(1, int(math.ceil(np.linalg.norm(b[:2] - a[:2]) / spacing_m - 1e-9)))
-        for k in range(1, n + 1):
-            out.append(a + (b - a) * (k / n))
-    return np.stack(out)
+    corners = pts[simplify_polyline(pts, tolerance_m)]  # [C, 3]
+    seg = np.diff(corners, axis=0)  # [C-1, 3]
+    n = np.maximum(1, np.ceil(np.linalg.norm(seg[:, :2], axis=1) / spacing_m - 1e-9).astype(int))  # pieces
+    i = np.repeat(np.arange(len(seg)), n)  # segment of each via-point
+    k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + 1  # 1..n within its segment
+    return corners[i] + seg[i] * (k / n[i])[:, None]
 
 
 def ros_time(t: float) -> dict[str, int]:
@@ -382,7 +386,7 @@ def nav_path(route: np.ndarray, goal_position: np.ndarray, goal_yaw: float, elev
     v = via_points(pts, spacing_m)  # [V, 3], the start itself dropped
     heads = path_headings(np.concatenate([pts[:1], v]), final_yaw=goal_yaw)[1:]  # [V]
     header = {"frame_id": FRAME_ID, "stamp": dict(stamp or ros_time(time.time()))}
-    poses = [{"header": dict(header), "pose": base_pose(p, h, elevation)} for p, h in zip(v, heads)]
+    poses = [{"header": dict(header), "pose": base_pose(p, h, elevation)} for p, h in zip(v.tolist(), heads.tolist())]
     return {"header": header, "poses": poses}
 
 
@@ -400,20 +404,23 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
     goal_pose = np.asarray(res.goal_pose, dtype=np.float64)
     goal_yaw = float(res.goal_yaw)
     mc = getattr(res, "goal_mean_cosine", None)
-    goal = {**placed(goal_pose, lv, elev, goal_yaw), "score": float(res.goal_score), "kappa": float(res.goal_kappa),
+    goal = {**placed_all(goal_pose, lv, elev, [goal_yaw])[0], "score": float(res.goal_score),
+            "kappa": float(res.goal_kappa),
             "mean_cosine": float(mc) if mc is not None and math.isfinite(mc) else None,
             "node_id": int(res.goal_node)}
-    candidates = [{"node_id": int(c.node), **placed(c.pose, lv, elev), "score": float(c.score),
-                   "kappa": float(c.kappa)} for c in res.candidates]
+    cand_poses = placed_all([c.pose for c in res.candidates], lv, elev)
+    candidates = [{"node_id": int(c.node), **p, "score": float(c.score), "kappa": float(c.kappa)}
+                  for c, p in zip(res.candidates, cand_poses)]
     wp = np.asarray(res.coarse_waypoints, dtype=np.float64).reshape(-1, 3)  # [P, 3]
     fine_poses = np.asarray(res.fine_poses, dtype=np.float64).reshape(-1, 7)  # [M, 7]
     heads = path_headings(wp, final_yaw=camera_yaw(fine_poses[0]) if len(fine_poses) else goal_yaw)
     coarse = {"level_name": lv,
-              "nodes": [{"node_id": int(i), **placed(poses[i], lv, elev)} for i in res.coarse_nodes],
-              "waypoints": [{"level_name": lv, "pose": base_pose(p, h, elev), "yaw": float(h)}
-                            for p, h in zip(wp, heads)],
+              "nodes": [{"node_id": int(i), **p} for i, p in
+                        zip(res.coarse_nodes, placed_all(poses[list(res.coarse_nodes)], lv, elev))],
+              "waypoints": [{"level_name": lv, "pose": base_pose(p, h, elev), "yaw": h}
+                            for p, h in zip(wp.tolist(), heads.tolist())],
               "length_m": float(res.coarse_length_m)}
-    fine = {"level_name": lv, "poses": [placed(p, lv, elev) for p in fine_poses], "length_m": float(res.fine_length_m)}
+    fine = {"level_name": lv, "poses": placed_all(fine_poses, lv, elev), "length_m": float(res.fine_length_m)}
     route = np.concatenate([wp, fine_poses[:, :3]]) if len(fine_poses) else wp
     path = nav_path(route, goal_pose[:3], goal_yaw, elev, spacing_m=nav_path_spacing_m, stamp=stamp)
     path["poses"][-1]["pose"] = goal["pose"]  # exactly the goal's base pose

@@ -105,3 +105,11 @@ def test_start_off_map_limit_is_a_setting(served_app, tiny_cache, tmp_path, tiny
         assert "limit 1 m" in p["detail"]
     finally:
         client.__exit__(None, None, None)
+
+
+def test_found_threshold_is_a_query_option(tiny_client, tiny_query):
+    """``options.found_threshold`` reaches the planner; ``found`` and ``confidence`` are top-level."""
+    low = tiny_client.post("/v1/query", json={**tiny_query, "options": {"found_threshold": 0.0}}).json()
+    high = tiny_client.post("/v1/query", json={**tiny_query, "options": {"found_threshold": 1.0}}).json()
+    assert low["confidence"] == high["confidence"] and 0.0 <= low["confidence"] <= 1.0
+    assert low["found"] is True and high["found"] is (high["confidence"] >= 1.0)

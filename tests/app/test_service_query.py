@@ -60,7 +60,7 @@ def test_query_response_shape(tiny_client, tiny_query):
     assert nav["header"]["frame_id"] == "map" and set(nav["header"]["stamp"]) == {"sec", "nanosec"}
     assert nav["poses"][-1]["pose"] == g["pose"] and all(p["header"]["frame_id"] == "map" for p in nav["poses"])
     assert d["legs"] == [{"level_name": "L1", "elevation_m": elev, "coarse_path": cp, "fine_path": fp,
-                          "nav_path": nav}]
+                          "nav_path": nav, "length_m": pytest.approx(cp["length_m"] + fp["length_m"])}]
     assert set(d["timing_ms"]) == {"text_embed", "coarse", "fine", "total"}
     assert d["timing_ms"]["total"] >= d["timing_ms"]["coarse"] + d["timing_ms"]["fine"] - 1e-6
     assert d["node_scores"] is None
