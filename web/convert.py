@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from lamp_core.errors import LampError
+from lamp_core.query import ros_pose
 
 
 class ResponseError(LampError, ValueError):
@@ -66,10 +67,9 @@ def pose_from_json(pose: Any, pointer: str = "") -> np.ndarray:
 
 
 def pose_to_json(pose: np.ndarray) -> dict:
-    """``[7]`` -> ``{"position": {x, y, z}, "orientation": {x, y, z, w}}``."""
+    """``[7]`` -> ``{"position": {x, y, z}, "orientation": {x, y, z, w}}`` (``lamp_core.query.ros_pose``)."""
     p = np.asarray(pose, dtype=np.float64)
-    return {"position": point_to_json(p[:3]),
-            "orientation": {"x": float(p[3]), "y": float(p[4]), "z": float(p[5]), "w": float(p[6])}}
+    return ros_pose(p[:3], p[3:])
 
 
 def _member(item: Any, key: str, pointer: str) -> Any:

@@ -73,7 +73,9 @@ def test_api_doc_names_every_answer_field():
 
     import re
 
-    named = {w for span in re.findall(r"`([^`]+)`", doc) for w in re.findall(r"[A-Za-z_][A-Za-z0-9_]*", span)}
+    lines = [line for line in doc.splitlines() if not line.lstrip().startswith("```")]  # inline code, per line
+    named = {w for line in lines for span in re.findall(r"`([^`]+)`", line)
+             for w in re.findall(r"[A-Za-z_][A-Za-z0-9_]*", span)}
     missing = sorted(set(fields(QueryResponse)) - named)
     assert not missing, missing
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Any, Callable
 
 from fastapi import APIRouter, Body, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
+
+from lamp_core.query import base_pose
 
 from ...errors import ApiError
 from ...schemas import QueryRequest, QueryResponse
@@ -16,24 +17,26 @@ from .common import PROBLEM_RESPONSES
 
 EXAMPLE_TEXT = {
     "site_id": "sim-small",
-    "goal": {"text": "a red fire hydrant"},
-    "start": {"level_name": "L1", "position": {"x": 0.0, "y": 0.0, "z": 1.2}, "yaw": 0.0},
+    "goal": {"text": "where can I wait for the bus"},
+    "start": {"level_name": "L1", "position": {"x": 13.5, "y": 8.0, "z": 0.0}, "yaw": 0.0},
     "options": {"top_k": 3},
 }
 """Placeholder example; replaced at run time by one that works on the served demo site."""
 
 
 def query_examples(example: dict[str, Any] | None) -> dict[str, Any]:
+    """Request examples (the served demo site's when known): the start as position + yaw, and as
+    the PoseStamped a robot's ``map -> base_link`` transform gives."""
     ex = example or EXAMPLE_TEXT
-    pose_start = dict(ex["start"])
-    pos = pose_start.pop("position", {"x": 0.0, "y": 0.0, "z": 0.0})
-    yaw = float(pose_start.pop("yaw", 0.0))
-    pose_start["pose"] = {"position": pos, "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2),
-                                                           "w": math.cos(yaw / 2)}}
+    start = dict(ex["start"])
+    pos = start.pop("position", {"x": 0.0, "y": 0.0, "z": 0.0})
+    yaw = float(start.pop("yaw", 0.0))
+    start.update(header={"frame_id": "map"},
+                 pose=base_pose([pos["x"], pos["y"]], yaw, float(pos.get("z", 0.0))))
     return {
         "text_goal": {"summary": "Text goal, start as position + yaw", "value": ex},
-        "text_goal_pose": {"summary": "Text goal, start as a ROS Pose (base_link orientation)",
-                           "value": {**ex, "start": pose_start, "options": {"top_k": 5, "fine": True}}},
+        "text_goal_pose_stamped": {"summary": "Text goal, start as a geometry_msgs/PoseStamped (base_link, map)",
+                                   "value": {**ex, "start": start, "options": {"top_k": 5, "nav_path_spacing_m": 1.0}}},
         "coarse_only": {"summary": "Coarse stage only (no pose refinement)",
                         "value": {**ex, "options": {"top_k": 3, "fine": False}}},
     }
