@@ -272,3 +272,14 @@ def test_floor_grid_shapes_gradients_and_locality():
         g.table[0] += 1.0
     assert not torch.equal(g(near), before_near)
     assert torch.equal(g(far), before_far)
+
+
+def test_fields_written_before_the_grid_still_load():
+    """A ``lamp-field/1`` description (no grid keys) still loads; an unknown arch names the fix."""
+    field = LanguageField(field_preset("tiny", D), [0.0, 0.0, 0.0], [5.0, 5.0, 1.0])
+    old = {k: v for k, v in field.describe().items() if not k.startswith("grid_")}
+    old["arch"] = "lamp-field/1"
+    loaded = LanguageField.from_description(old)
+    assert loaded.grid is None and loaded.cfg.encoding_dim == field.cfg.encoding_dim
+    with pytest.raises(BundleError, match="rebuild the map"):
+        LanguageField.from_description({**old, "arch": "lamp-field/9"})
