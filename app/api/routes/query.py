@@ -76,13 +76,15 @@ _DESCRIPTION = """
 Find the pose that best matches a natural-language goal and plan a route to it.
 
 **Coarse stage**: the language field is evaluated at every graph node (cached); the best
-node is the coarse goal and A* plans the route from the node nearest the start.
-**Fine stage**: candidate poses around that node are scored and refined by Adam
-(`options.lambda_dist` weighs the distance penalty).
+node is the coarse goal and the route from the node nearest the start is the shortest path
+(Dijkstra) over the graph. **Fine stage**: candidate poses around that node are scored and
+refined (`options.lambda_dist` weighs the distance penalty).
 
-Poses are in the site's `map` frame (REP 103/105). `goal.pose` and candidate/node poses
-are camera poses (OpenCV optical axes); `goal.base_pose` and `coarse_path.waypoints`
-carry REP 103 base_link headings for Nav2. Every pose has `level_name` and `yaw`.
+The start may be a `geometry_msgs/PoseStamped` (`header.frame_id` must be `map`), a `pose`, or
+`position` + `yaw`. Every `pose` in the answer is a REP 103 `base_link` pose at the level's
+ground height (what Nav2 takes); `camera_pose` is the optical pose the map scored; `nav_path`
+is a ready `nav_msgs/Path` of via-points (`options.nav_path_spacing_m`). Every field:
+docs/api.md. A start far from the graph is `START_OFF_MAP`.
 
 The embedded demo site is **simulated**: its sensor is a simulated semantic camera, not
 real images.
