@@ -132,7 +132,15 @@ class SitePlans:
         if plan is None:
             return None
         version, spec = plan
-        entries = {lv: self.registry.get(site_id, lv) for lv in spec.levels}  # UNKNOWN_LEVEL / MAP_UNAVAILABLE
+        entries = {}
+        for lv in spec.levels:
+            try:
+                entries[lv] = self.registry.get(site_id, lv)
+            except LampError as e:  # a declared level was deleted or failed to load
+                raise ApiError("MAP_UNAVAILABLE", f"the site file v{version} of {site_id!r} declares level {lv!r}, "
+                                                  f"which has no served map ({e}); re-import that level's map or a "
+                                                  f"site file without it", status=503,
+                               headers={"Retry-After": "30"}) from None
         key = (version, tuple(sorted((lv, e.version, id(e.map)) for lv, e in entries.items())))
         with self._lock:
             hit = self._sites.get(site_id)

@@ -111,10 +111,14 @@ def test_site_file_import_transitions_and_cross_level_query(tower_client, tower,
         <= tower["truth"]["success_radius_m"]
     assert g["z"] == LEVELS[a["level_name"]]  # base_link at the goal level's floor
 
-    # A new version replaces the old; a query on the start level's goal stays one leg.
+    # A new version replaces the old.
     r = _put_site(c, auth, _site_doc(robot_speed_mps=0.5), name="site.json", ctype="application/json")
     assert r.status_code == 200 and r.json()["site_version"] == 2
     assert c.post("/v1/query", json=q).json()["site_version"] == 2
+    # A declared level whose map is deleted: the site's queries say so (503), never a 500.
+    assert c.delete("/v1/admin/maps/tower/L3", headers=auth).status_code == 204
+    body = problem(c.post("/v1/query", json=q), 503, "MAP_UNAVAILABLE")
+    assert "'L3'" in body["detail"]
 
 
 @pytest.mark.parametrize("mutate, pointer, words", [
