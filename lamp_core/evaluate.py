@@ -9,7 +9,9 @@
 Reported for easy (large) and hard (small) objects apart, for the implicit map (coarse +
 fine), the implicit map without the fine stage, the paper's literal coarse stage (stored
 node poses only) with the fine stage, and the explicit node baseline with the same sparse
-nodes; plus memory at rest and query time.
+nodes; plus memory at rest and query time. The paper's full set of comparisons (grid and
+node baselines, memory matching, node selection, ablations, seeds) is ``lamp bench paper``
+(:mod:`lamp_core.bench`), which scores with the same :class:`Scorer`.
 """
 
 from __future__ import annotations

@@ -9,8 +9,8 @@ plus overrides. Adding a variant is one line in :func:`default_variants`:
   retrained (and cached) for each distinct set;
 * ``sampling``: :class:`lamp_core.sampling.SamplingConfig` fields (``method``, ``weights``):
   the graph is re-sampled from the same trained field;
-* ``baseline``: node maps ``{"nodes": "count" | "memory" | "dense", "select": <sampling
-  method>}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
+* ``baseline``: node maps ``{"nodes": "count" | "memory" | "dense" | "fraction", "select":
+  <sampling method>[, "fraction": <share of the keyframes>]}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
   :class:`lamp_core.baselines.GridConfig` field.
 
 Variants whose overrides come to the same configuration are evaluated once.
@@ -121,6 +121,7 @@ SAMPLERS: tuple[tuple[str, dict[str, Any]], ...] = (
 
 def default_variants(preset: BenchPreset) -> list[Variant]:
     """Every row of the report (see the module docstring to add one)."""
+    from ..build import BuildConfig
     from ..field import FIELD_PRESETS
 
     V = Variant
@@ -136,6 +137,11 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"}),
     ]
     out += [V(f"Grid ({c:g} m)", "sizes", "grid", baseline={"cell_m": float(c)}) for c in preset.grid_sizes_m]
+    out += [V(f"Node sparse ({f:g} of the keyframes, random)", "sizes", "node",
+              baseline={"nodes": "fraction", "fraction": f, "select": "random_node"}) for f in (0.25, 0.5)]
+    k = BuildConfig.preset(preset.build_preset).sampling.n_nodes
+    if k:
+        out += [V(f"Implicit (x{r:g} nodes)", "sizes", "implicit", sampling={"n_nodes": int(k * r)}) for r in (0.5, 2)]
     for name, s in SAMPLERS:
         out.append(V(name, "samplers", "implicit", sampling=dict(s)))
         out.append(V(name, "samplers", "node", sampling=dict(s), baseline={"nodes": "count"}))

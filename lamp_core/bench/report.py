@@ -239,7 +239,7 @@ def absent_table(doc: dict, agg: dict) -> list[str]:
 
 
 GROUP_TITLES = {
-    "sizes": "Success against memory (grid cell sizes beside the main rows)",
+    "sizes": "Success against memory (more sizes of each method, beside the main rows)",
     "coarse": "Ablation: coarse stage",
     "fine": "Ablation: fine stage (λ per metre of offset)",
     "prior": "Ablation: prior on the concentration (field retrained per row)",

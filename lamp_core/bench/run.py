@@ -191,9 +191,9 @@ class SeedRun:
         m = self.lamp_map(build)
         if not sampling and n_nodes is None:
             return m.graph
-        key = (canonical(build), canonical({**sampling, "n_nodes": n_nodes}))
+        over = {**sampling, **({"n_nodes": n_nodes} if n_nodes is not None else {})}
+        key = (canonical(build), canonical(over))
         if key not in self._graphs:
-            over = {**sampling, **({"n_nodes": n_nodes} if n_nodes is not None else {})}
             if "weights" in over:
                 over["weights"] = tuple(over["weights"])
             cfg = replace(self.base_cfg.sampling, **over)
@@ -240,10 +240,14 @@ class SeedRun:
                 g = self.graph(build, samp, k)
                 nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True)
                 info.update(target_bytes=target, matched_bytes=got)
+            elif mode == "fraction":
+                k = max(1, int(round(float(v.baseline.get("fraction", 0.5)) * self.full.num_nodes)))
+                g = self.graph(build, {**sampling, "method": v.baseline.get("select", "random_node")}, k)
+                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True)
             elif mode == "dense":
                 nm = NodeMap(self.capture.poses, self.emb, Router(m.graph))
             else:
-                raise ConfigError(f"node baseline 'nodes' must be count, memory or dense, got {mode!r}",
+                raise ConfigError(f"node baseline 'nodes' must be count, memory, fraction or dense, got {mode!r}",
                                   pointer="baseline.nodes")
             info.update(bytes_at_rest=nm.bytes_at_rest(), nodes=len(nm.poses))
             return nm, info
