@@ -272,6 +272,8 @@ def test_replica_loads_a_map_it_never_saw_and_checks_hashes(replica, pg_url, tin
             ea = a.app.state.services.registry.peek(SITE, LEVEL)
             assert eb is not None and (eb.version, eb.sha256) == (ea.version, ea.sha256)
             assert eb.bundle_path.is_relative_to(tmp_path / "b")
+            m = b.get(f"/v1/admin/maps/{SITE}/{LEVEL}", headers=auth).json()
+            assert m["loaded"] and m["bundle_path"] == str(eb.bundle_path)  # B's own copy, not A's
             assert not (tmp_path / "b" / "demo").exists()
         finally:
             _close(b)

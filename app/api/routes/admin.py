@@ -47,12 +47,12 @@ _BODY_DOC = {
 
 
 def map_public(level: Level, site_id: str, services) -> MapPublic:
-    try:
-        loaded = services.registry.get(site_id, level.level_name).version == level.version
-    except Exception:  # noqa: BLE001
-        loaded = False
+    entry = services.registry.peek(site_id, level.level_name)
+    loaded = entry is not None and entry.version == level.version
+    # This replica's copy when it serves that version (the row names the importing replica's).
+    path = str(entry.bundle_path) if loaded else level.bundle_path
     return MapPublic(site_id=site_id, level_name=level.level_name, version=level.version, sha256=level.sha256,
-                     map_id=level.map_id, bundle_path=level.bundle_path, encoder=level.encoder_id,
+                     map_id=level.map_id, bundle_path=path, encoder=level.encoder_id,
                      embedding_dim=level.dimension, elevation_m=level.elevation, node_count=level.node_count,
                      edge_count=level.edge_count, simulated=level.simulated, loaded=loaded,
                      created_at=level.created_at, updated_at=level.updated_at)
