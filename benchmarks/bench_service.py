@@ -73,6 +73,12 @@ def rss_mb(pid: int) -> dict[str, float]:
     return {"rss_mb": out.get("VmRSS"), "peak_rss_mb": out.get("VmHWM")}
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time (s) of a process, all its threads (``/proc/<pid>/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def wait_ready(base: str, proc: subprocess.Popen, timeout: float) -> float:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -118,7 +124,8 @@ def demo_target(base: str, data_dir: Path, preset: str, seed: int) -> tuple[str,
     return example["site_id"], example["start"].get("level_name") or "L1", truth
 
 
-async def run_level(base: str, bodies: list[dict], clients: int, seconds: float, warmup: float) -> dict:
+async def run_level(base: str, bodies: list[dict], clients: int, seconds: float, warmup: float,
+                    server_pid: int) -> dict:
     lat: list[float] = []
     server: dict[str, list[float]] = {"total": [], "coarse": [], "fine": []}
     errors: dict[str, int] = {}
@@ -155,7 +162,16 @@ async def run_level(base: str, bodies: list[dict], clients: int, seconds: float,
                 else:
                     errors[key] = errors.get(key, 0) + 1
 
-        await asyncio.gather(*(worker() for _ in range(clients)))
+        cpu: dict[str, float] = {}
+
+        async def cpu_window() -> None:  # CPU time of server and load generator over the measured window
+            await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
+            s0, c0 = cpu_seconds(server_pid), time.process_time()
+            await asyncio.sleep(max(0.0, t_end - time.perf_counter()))
+            cpu["server"], cpu["client"] = cpu_seconds(server_pid) - s0, time.process_time() - c0
+
+        await asyncio.gather(cpu_window(), *(worker() for _ in range(clients)))
+    n = max(len(lat), 1)
     return {
         "clients": clients, "completed": len(lat), "errors": errors, "seconds": seconds,
         "queries_per_s": round(len(lat) / seconds, 2),
@@ -163,6 +179,8 @@ async def run_level(base: str, bodies: list[dict], clients: int, seconds: float,
                        "p99": round(percentile(lat, 0.99), 2),
                        "mean": round(statistics.fmean(lat), 2) if lat else None},
         "server_ms_p50": {k: round(percentile(v, 0.5), 2) for k, v in server.items() if v},
+        "cpu_ms_per_query": {"server": round(cpu["server"] * 1e3 / n, 2), "client": round(cpu["client"] * 1e3 / n, 2)},
+        "server_cpu_share": round(cpu["server"] / seconds, 2),
     }
 
 
@@ -203,14 +221,15 @@ def markdown(res: dict) -> str:
         f"Ready after {res['ready_s']:.1f} s.",
         "",
         "| clients | completed | errors | queries/s | p50 ms | p90 ms | p99 ms | server total p50 ms "
-        "| coarse p50 | fine p50 |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| coarse p50 | fine p50 | server CPU ms/query | cores the server got |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for lv in res["levels"]:
         lat, srv = lv["latency_ms"], lv["server_ms_p50"]
         lines.append(f"| {lv['clients']} | {lv['completed']} | {sum(lv['errors'].values())} | "
                      f"{lv['queries_per_s']} | {lat['p50']} | {lat['p90']} | {lat['p99']} | "
-                     f"{srv.get('total', '—')} | {srv.get('coarse', '—')} | {srv.get('fine', '—')} |")
+                     f"{srv.get('total', '—')} | {srv.get('coarse', '—')} | {srv.get('fine', '—')} | "
+                     f"{lv['cpu_ms_per_query']['server']} | {lv['server_cpu_share']} |")
     cold, mem, hm = res["cold_text_embed_ms"], res["memory"], res["heatmap"]
     lines += ["", f"Cold text embedding (first use of a text, server side): median {cold['p50']} ms over "
                   f"{cold['n']} texts.",
@@ -218,7 +237,11 @@ def markdown(res: dict) -> str:
               f"load (peak {mem['after']['peak_rss_mb']} MB).",
               f"Heatmap ({hm['cells']} cells): first {hm['first_ms']} ms, then p50 {hm['repeat_ms_p50']} ms "
               f"(status {hm['status']}).", "",
-              "Latency is client-side wall time per request; *server* is the service's own `timing_ms`.", ""]
+              "Latency is client-side wall time per request; *server* is the service's own `timing_ms` "
+              "(with batching it includes the wait in the batch queue). *Server CPU ms/query* is the server "
+              "process's CPU time over the measured window divided by the queries answered; *cores the server "
+              "got* is that CPU time over the window's length (2.0 = both cores): on a machine shared with "
+              "other work it shows how much of the machine the server actually had.", ""]
     return "\n".join(lines)
 
 
@@ -286,9 +309,10 @@ def main(argv: list[str] | None = None) -> int:
                 cold.append(r.json().get("timing_ms", {}).get("text_embed", float("nan")))
         levels = []
         for n in (int(x) for x in args.concurrency.split(",")):
-            lv = asyncio.run(run_level(base, bodies, n, args.seconds, args.warmup_seconds))
+            lv = asyncio.run(run_level(base, bodies, n, args.seconds, args.warmup_seconds, proc.pid))
             print(f"bench: {n:>2} clients: {lv['queries_per_s']} q/s, p50 {lv['latency_ms']['p50']} ms, "
-                  f"p99 {lv['latency_ms']['p99']} ms, server {lv['server_ms_p50']}, errors {lv['errors']}",
+                  f"p99 {lv['latency_ms']['p99']} ms, server {lv['server_ms_p50']}, cpu/query {lv['cpu_ms_per_query']}, "
+                  f"server cores {lv['server_cpu_share']}, errors {lv['errors']}",
                   flush=True)
             levels.append(lv)
         mem_after = rss_mb(proc.pid)

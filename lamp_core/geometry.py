@@ -74,10 +74,15 @@ def camera_quat_from_yaw(yaw: np.ndarray | float, pitch: np.ndarray | float = 0.
 
 
 def yaw_from_camera_quat(q: np.ndarray) -> np.ndarray:
-    """Heading (rad, in (-pi, pi]) of the optical axis (camera +z) projected on the floor."""
-    R = quat_to_matrix(q)
-    fwd = R[..., :, 2]
-    return np.arctan2(fwd[..., 1], fwd[..., 0])
+    """Heading (rad, in (-pi, pi]) of the optical axis (camera +z) projected on the floor.
+
+    The third column of the rotation matrix of ``q`` in closed form (its x and y entries are
+    ``2(xz + wy)`` and ``2(yz − wx)`` over ``|q|²``; the positive scale does not change the
+    angle), so one pose costs no scipy ``Rotation``: the query answer asks this per path pose.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(y * z - w * x, x * z + w * y)
 
 
 def base_quat_from_yaw(yaw: np.ndarray | float) -> np.ndarray:

@@ -66,3 +66,16 @@ def test_umeyama_recovers_similarity():
 def test_polyline_length():
     assert g.polyline_length(np.array([[0, 0, 0], [3, 4, 0], [3, 4, 1]])) == pytest.approx(6.0)
     assert g.polyline_length(np.zeros((1, 3))) == 0.0
+
+
+def test_camera_yaw_closed_form_matches_the_rotation_matrix():
+    """The oracle of the closed form: the optical axis of scipy's rotation matrix (any norm, both signs)."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.random.default_rng(3).normal(size=(2000, 4))
+    fwd = Rotation.from_quat(q).as_matrix()[:, :, 2]
+    ref = np.arctan2(fwd[:, 1], fwd[:, 0])
+    for qq in (q, -q, 5 * q):
+        d = np.angle(np.exp(1j * (g.yaw_from_camera_quat(qq) - ref)))
+        assert np.abs(d).max() < 1e-12
+    assert g.yaw_from_camera_quat(q[0]).shape == ()
