@@ -311,7 +311,7 @@ class MapStore:
 
     def attach_floorplan(self, site_id: str, level_name: str, plan) -> ImportResult:
         """Store ``plan`` (a :class:`lamp_core.floorplan.FloorPlan`) with the level: a copy of the
-        served bundle gets the plan (``floorplan.yaml`` + ``.pgm``) and is imported as the level's
+        served bundle gets the plan (``floorplan.yaml`` + ``.png``) and is imported as the level's
         next version, so it is versioned, verified and swapped like any map."""
         from lamp_core.bundle import attach_floorplan, read_meta
 

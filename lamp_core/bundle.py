@@ -8,8 +8,8 @@ renamed into place)::
     field.safetensors  the field's weights (safetensors, never pickle)
     graph.npz          sampled nodes (poses, score terms) and edges (u, v, length, polyline)
     traversal.npy      optional: downsampled traversed positions (display, fine-stage support)
-    floorplan.yaml     optional: the level's floor plan, a Nav2 map (with floorplan.pgm)
-    floorplan.pgm
+    floorplan.yaml     optional: the level's floor plan, a Nav2 map (with floorplan.png;
+    floorplan.png      PNG, not PGM: a city's plan is 4 MB as PGM, a few kB as PNG)
     explicit.npy       evaluation part, only with ``lamp build --with-baseline``: capture
                        embeddings at the sampled nodes (the explicit baseline). Listed under
                        ``evaluation_files``, not ``files``: the service copies and loads only
@@ -39,13 +39,15 @@ from .fsio import replace_dir, staging_dir
 
 FORMAT = "lamp-bundle/1"
 REQUIRED_FILES = ("field.safetensors", "graph.npz")
-OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "floorplan.yaml", "floorplan.pgm")
-FLOORPLAN_FILES = ("floorplan.yaml", "floorplan.pgm")
+OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "floorplan.yaml", "floorplan.png", "floorplan.pgm")
+FLOORPLAN_FILES = ("floorplan.yaml", "floorplan.png")
+"""What a bundle's floor plan is written as (``floorplan.pgm``: bundles of the first version)."""
 """``explicit.npy`` here only in bundles written before it became an evaluation part."""
 EVALUATION_FILES = ("explicit.npy",)
 """Parts used by evaluation only (``evaluation_files`` in bundle.json); never served."""
 PART_ROLES = {"field.safetensors": "field", "graph.npz": "graph", "traversal.npy": "traversal",
-              "explicit.npy": "evaluation", "floorplan.yaml": "floorplan", "floorplan.pgm": "floorplan"}
+              "explicit.npy": "evaluation", "floorplan.yaml": "floorplan", "floorplan.png": "floorplan",
+              "floorplan.pgm": "floorplan"}
 
 
 def sha256_file(path: Path) -> str:
@@ -112,17 +114,19 @@ def _write_floorplan(plan, directory: Path) -> None:
 
 def attach_floorplan(path: str | os.PathLike, plan) -> Path:
     """Add (or replace) the floor plan of the bundle at ``path``, atomically: the bundle is
-    copied, the plan written as ``floorplan.yaml`` + ``floorplan.pgm`` and ``bundle.json``'s
-    hashes updated, then the copy renamed into place. Returns ``path``."""
+    copied (without an earlier plan's files), the plan written as ``floorplan.yaml`` +
+    ``floorplan.png`` and ``bundle.json``'s hashes updated, then the copy renamed into place.
+    Returns ``path``."""
     root = Path(path)
     meta = verify_bundle(root)
     with staging_dir(root) as tmp:
-        names = ["bundle.json", *meta["files"], *[f for f in (meta.get("evaluation_files") or {})
-                                                  if (root / f).is_file()]]
+        old_plan = [f for f in meta["files"] if PART_ROLES.get(f) == "floorplan"]
+        names = ["bundle.json", *[f for f in meta["files"] if f not in old_plan],
+                 *[f for f in (meta.get("evaluation_files") or {}) if (root / f).is_file()]]
         for f in names:
             shutil.copyfile(root / f, tmp / f)
         _write_floorplan(plan, tmp)
-        files = dict(meta["files"])
+        files = {f: d for f, d in meta["files"].items() if f not in old_plan}
         files.update({f: sha256_file(tmp / f) for f in FLOORPLAN_FILES})
         meta = {**meta, "files": files, "floorplan": plan.to_meta()}
         meta.update(part_sizes(tmp, list(files) + [f for f in (meta.get("evaluation_files") or {})

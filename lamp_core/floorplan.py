@@ -251,7 +251,8 @@ def trinary_image(plan: FloorPlan) -> np.ndarray:
 def write_nav2_map(plan: FloorPlan, out_dir: str | os.PathLike, *, yaml_name: str = YAML_NAME,
                    image_name: str = IMAGE_NAME) -> Path:
     """Write ``plan`` as a Nav2 trinary map (``yaml_name`` + ``image_name`` in ``out_dir``), each
-    file atomically; returns the YAML's path."""
+    file atomically; returns the YAML's path. The image is PGM (P5, as Nav2's ``map_saver``
+    writes it) or PNG, by ``image_name``'s suffix; Nav2 reads both."""
     import yaml
     from PIL import Image
 
@@ -261,7 +262,10 @@ def write_nav2_map(plan: FloorPlan, out_dir: str | os.PathLike, *, yaml_name: st
             "origin": [float(v) for v in plan.origin], "negate": 0, "occupied_thresh": 0.65,
             "free_thresh": 0.196}
     text = yaml.safe_dump(body, sort_keys=False, default_flow_style=None)
-    _atomic_write(out / image_name, lambda fh: Image.fromarray(trinary_image(plan), mode="L").save(fh, format="PPM"))
+    fmt = {".png": "PNG", ".pgm": "PPM"}.get(Path(image_name).suffix.lower())
+    if fmt is None:
+        raise FloorPlanError(f"floor plan image {image_name!r}: write .pgm or .png")
+    _atomic_write(out / image_name, lambda fh: Image.fromarray(trinary_image(plan), mode="L").save(fh, format=fmt))
     _atomic_write(out / yaml_name, lambda fh: fh.write(text.encode()))
     return out / yaml_name
 

@@ -70,14 +70,28 @@ def test_thresholds_negate_and_modes_follow_nav2(tmp_path):
     assert read_nav2_map(_nav2(tmp_path, px, extra="mode: raw\n")).grid[0].tolist() == [0, 100, UNKNOWN, UNKNOWN]
 
 
-def test_write_then_read_gives_the_same_grid(tmp_path):
+@pytest.mark.parametrize("image_name", ["map.pgm", "map.png"])
+def test_write_then_read_gives_the_same_grid(tmp_path, image_name):
     plan = read_nav2_map(_nav2(tmp_path, PIXELS, origin=(-3.5, 7.25, 0.1)))
-    y = write_nav2_map(plan, tmp_path / "out")
+    y = write_nav2_map(plan, tmp_path / "out", image_name=image_name)
     back = read_nav2_map(y)
     np.testing.assert_array_equal(back.grid, plan.grid)
     assert back.origin == pytest.approx(plan.origin) and back.resolution == plan.resolution
-    with Image.open(tmp_path / "out" / "map.pgm") as im:  # map_saver's trinary values
+    with Image.open(tmp_path / "out" / image_name) as im:  # map_saver's trinary values
+        assert im.format == ("PNG" if image_name.endswith("png") else "PPM")
         assert im.mode == "L" and sorted(set(np.asarray(im).ravel().tolist())) == [0, 205, 254]
+    with pytest.raises(FloorPlanError, match=".pgm or .png"):
+        write_nav2_map(plan, tmp_path / "out", image_name="map.bmp")
+
+
+def test_a_city_sized_plan_is_small_as_png(tmp_path):
+    """2000 x 2000 cells (a 1 km site at 0.5 m) of blocks and roads: PNG stays far below PGM."""
+    plan = plan_from_boxes([0, 0], [1000, 1000], np.array([[x, y, x + 60, y + 60] for x in range(20, 980, 80)
+                                                           for y in range(20, 980, 80)]), 0.5)
+    write_nav2_map(plan, tmp_path, image_name="map.png")
+    write_nav2_map(plan, tmp_path, yaml_name="pgm.yaml", image_name="map.pgm")
+    png, pgm = (tmp_path / "map.png").stat().st_size, (tmp_path / "map.pgm").stat().st_size
+    assert pgm > 4_000_000 and png < pgm / 50
 
 
 @pytest.mark.parametrize("yaml_text, what", [
@@ -137,7 +151,7 @@ def test_simulated_site_has_a_nav2_map_of_its_own_world_in_capture_and_bundle(ti
     # The robot drove where the plan is free.
     assert plan.is_free(m.graph.poses[:, :2]).mean() > 0.99
     meta = json.loads((tiny_site["bundle"] / "bundle.json").read_text())
-    assert {"floorplan.yaml", "floorplan.pgm"} <= set(meta["files"]) and meta["floorplan"]["occupied_cells"] > 0
+    assert {"floorplan.yaml", "floorplan.png"} <= set(meta["files"]) and meta["floorplan"]["occupied_cells"] > 0
 
 
 def test_cli_attaches_a_nav2_map_to_a_bundle_and_refuses_the_wrong_level(tiny_site, tmp_path, capsys):
