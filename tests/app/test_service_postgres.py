@@ -225,6 +225,12 @@ def test_pagination(replica, pg_url, tmp_path, problem):
             assert pages == full["data"]  # stable order, nothing lost or repeated
             assert c.get(f"{base}/{kind}", params={"offset": full["count"]}).json()["data"] == []
             problem(c.get(f"{base}/{kind}", params={"limit": 0}), 400, "BAD_REQUEST")
+            problem(c.get(f"{base}/{kind}", params={"offset": 2**63}), 400, "BAD_REQUEST")
+            # The largest accepted offset is an empty page on PostgreSQL too (bigint OFFSET).
+            from app.api.routes.sites import MAX_OFFSET
+
+            r = c.get(f"{base}/{kind}", params={"offset": MAX_OFFSET, "limit": 5})
+            assert r.status_code == 200 and r.json()["data"] == [], r.text
         ids = [n["node_id"] for n in c.get(f"{base}/nodes").json()["data"]]
         assert ids == sorted(ids)
     finally:
