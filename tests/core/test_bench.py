@@ -160,3 +160,34 @@ def test_auc_and_bootstrap():
     assert auc([2, 3], [0, 1]) == 1.0 and auc([0, 1], [2, 3]) == 0.0 and auc([1], [1]) == 0.5
     lo, hi = bootstrap_ci([np.array([1, 0] * 50), np.array([1] * 100)], 500)
     assert lo < 0.75 < hi and hi - lo < 0.2
+
+
+@pytest.fixture(scope="module")
+def seed_run(tiny_site, tmp_path_factory):
+    """A SeedRun on the session's tiny site and bundle (no simulation or training here)."""
+    import lamp_core.bench.run as run_mod
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(run_mod, "cached_site", lambda cache, preset, seed: tiny_site["capture"])
+    mp.setattr(run_mod, "cached_bundle", lambda cache, cap, cap_dir, cfg, progress: (tiny_site["bundle"], None))
+    run = run_mod.SeedRun(BENCH_PRESETS["tiny"], 0, tmp_path_factory.mktemp("bench-cache"), progress=False)
+    yield run
+    mp.undo()
+
+
+def test_seed_run_prepares_every_kind_and_asks_every_query(seed_run):
+    from lamp_core.bench.run import implicit_bytes
+
+    run = seed_run
+    assert run.graph({}, {"n_nodes": 60}).num_nodes == 60 and run.graph({}, {"n_nodes": 90}).num_nodes == 90
+    target = implicit_bytes(run.lamp_map({}))
+    nm, info = run.prepare(Variant("n", "main", "node", baseline={"nodes": "memory", "select": "lamp"}), {}, {}, {})
+    assert info["bytes_at_rest"] <= target < info["bytes_at_rest"] + run.dim * 4 + 400
+    gm, info = run.prepare(Variant("g", "main", "grid", baseline={"cell_m": "memory"}), {}, {}, {})
+    assert 0 <= target - info["bytes_at_rest"] < gm.cell_bytes()
+    lm, info = run.prepare(Variant("i", "main", "implicit"), {}, {}, {"fine": False})
+    assert info["bytes_at_rest"] == target and not lm.planner_config.fine
+    rows, absent, figs = run.ask(gm, figures=True)
+    assert len(rows) == len(run.present) * len(run.start_poses) and len(absent) == len(run.absent)
+    assert len(figs) == len(run.figure_queries) and figs[0]["map"]
+    assert all(r["found"] is None for r in rows)  # baselines carry no 'found'
