@@ -134,6 +134,8 @@ class QueryEngine:
         self._thread_setup()
         try:
             resp = self._query(req)
+            if self._swapped_meanwhile(req, resp):  # answer on the version now served, never an older one
+                resp = self._query(req)
         except (ApiError, LampError) as e:
             if self.metrics is not None:
                 self.metrics.outcome(getattr(e, "code", "LAMP_ERROR"))
@@ -152,6 +154,15 @@ class QueryEngine:
         if publish:
             self.feed.publish(req.model_dump(mode="json"), resp)
         return resp
+
+    def _swapped_meanwhile(self, req: QueryRequest, resp: dict[str, Any]) -> bool:
+        """True when a newer version of the answer's map was installed while the query ran (a
+        swap, here or through another replica): other queries may already have been answered
+        on it, so this one is answered again rather than with the older version."""
+        if resp.get("site_version") is not None:  # a cross-level answer: several maps, no one version
+            return False
+        entry = self.registry.peek(req.site_id, resp.get("level_name") or "")
+        return entry is not None and entry.version > int(resp.get("map_version") or 0)
 
     def _query(self, req: QueryRequest) -> dict[str, Any]:
         opts = req.options

@@ -89,3 +89,29 @@ def test_damaged_local_copy_is_rewritten_from_the_database(tmp_path, served_app,
         verify_bundle(stored)  # the copy on disk is whole again
     finally:
         c.__exit__(None, None, None)
+
+
+def test_a_query_overtaken_by_a_swap_is_answered_on_the_new_version(fresh_tiny_client, tiny_query):
+    """A swap lands while a query runs (here: installed from inside the query): the answer is
+    computed again on the new version, so no answer is older than one already given."""
+    c = fresh_tiny_client
+    services = c.app.state.services
+    engine, reg = services.engine, services.registry
+    real = engine._query
+    calls = []
+
+    def query_then_swap(req):
+        resp = real(req)
+        if not calls:
+            cur = reg.peek("sim-tiny", "L1")
+            reg.install(LoadedMap(cur.site_id, cur.level_name, cur.version + 1, cur.sha256, cur.bundle_path, cur.map))
+        calls.append(resp["map_version"])
+        return resp
+
+    engine._query = query_then_swap
+    try:
+        d = c.post("/v1/query", json=tiny_query).json()
+    finally:
+        engine._query = real
+    assert calls == [1, 2] and d["map_version"] == 2
+    assert c.post("/v1/query", json=tiny_query).json()["map_version"] == 2
