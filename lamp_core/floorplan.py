@@ -25,9 +25,9 @@ Plans are written back as trinary PGM (254 free, 0 occupied, 205 unknown, thresh
 
 from __future__ import annotations
 
+import io
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from .errors import LampError
+from .fsio import atomic_write_bytes
 
 FREE, OCCUPIED, UNKNOWN = 0, 100, -1
 MODES = ("trinary", "scale", "raw")
@@ -271,15 +272,9 @@ def write_nav2_map(plan: FloorPlan, out_dir: str | os.PathLike, *, yaml_name: st
 
 
 def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buf = io.BytesIO()
+    write(buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def find_nav2_map(directory: str | os.PathLike) -> Path | None:

@@ -68,6 +68,7 @@ from scipy.spatial import cKDTree
 
 from .config import require, require_positive
 from .errors import LampError, QueryError
+from .fsio import atomic_write_text
 
 SITE_FORMAT = "lamp-site/1"
 SITE_FILE_NAMES = ("site.yaml", "site.yml", "site.json")
@@ -445,10 +446,7 @@ def write_site_file(spec: SiteSpec, path: str | os.PathLike) -> Path:
     p = Path(path)
     doc = spec.to_dict()
     text = json.dumps(doc, indent=2) if p.suffix.lower() == ".json" else yaml.safe_dump(doc, sort_keys=False)
-    tmp = p.with_name(f".{p.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, p)
-    return p
+    return atomic_write_text(p, text)
 
 
 # ------------------------------------------------------------------------------ joined graph

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..evaluate import summarize
+from ..fsio import atomic_write_text
 from .config import GROUPS, SAMPLERS
 
 SUBSETS = ("all", "easy", "hard")
@@ -472,9 +472,7 @@ def plot_topdown(doc: dict, path_prefix: Path) -> list[Path]:
 
 # --------------------------------------------------------------------------- writer
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def write_report(doc: dict[str, Any], out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
