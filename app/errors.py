@@ -324,6 +324,9 @@ class UnhandledErrorMiddleware:
 async def unhandled_error_handler(request: Request, exc: Exception) -> JSONResponse:
     rid = getattr(request.state, "request_id", None)
     log.error("unhandled error on %s %s (request %s)", request.method, request.url.path, rid, exc_info=exc)
+    metrics = getattr(getattr(request.app.state, "services", None), "metrics", None)
+    if metrics is not None:
+        metrics.unhandled_errors.inc()
     return problem_response(request, code="INTERNAL", status=500,
                             detail=f"unexpected server error; quote request id {rid} when reporting it")
 

@@ -35,6 +35,9 @@ class Metrics:
             registry=self.registry)
         for kind in ("upload", "staging"):
             self.leftovers_removed.labels(kind=kind)
+        self.unhandled_errors = Counter(
+            "lamp_unhandled_errors_total", "Requests answered 500 INTERNAL: a bug (the log has the request id).",
+            registry=self.registry)
         self.ready = Gauge("lamp_ready", "1 when the service is ready to answer queries.",
                            registry=self.registry)
         for s in STAGES:

@@ -244,6 +244,8 @@ def test_d7_keep_alive_survives_handled_errors(live_server):
             p = json.loads(body)
             assert p["status"] == status and "Traceback" not in body.decode()
     assert json.loads(res[0][2])["code"] == "INTERNAL" and "simulated bug" not in res[0][2].decode()
+    metrics = _same_connection(live_server.port, [("GET", "/metrics", None)])[0][2].decode()
+    assert "lamp_unhandled_errors_total 2.0" in metrics  # the two bugs, counted for alerting
 
 
 # ---------------------------------------------------------------------- D10
