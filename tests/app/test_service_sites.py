@@ -115,7 +115,7 @@ def test_heatmap_errors(tiny_client, problem):
 def test_openapi_examples_work_on_demo(tiny_client):
     spec = tiny_client.get("/openapi.json").json()
     examples = spec["paths"]["/v1/query"]["post"]["requestBody"]["content"]["application/json"]["examples"]
-    assert set(examples) == {"text_goal", "text_goal_pose", "coarse_only"}
+    assert set(examples) == {"text_goal", "text_goal_pose_stamped", "coarse_only"}
     for name, ex in examples.items():
         assert ex["value"]["site_id"] == "sim-tiny"
         r = tiny_client.post("/v1/query", json=ex["value"])
