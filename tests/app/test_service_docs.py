@@ -88,3 +88,21 @@ def _models_in(annotation) -> list[type]:
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return [annotation]
     return [m for a in get_args(annotation) for m in _models_in(a)]
+
+
+def test_readme_curl_body_answers(tiny_client):
+    """The README's curl body is a valid query whose start lies on the demo maps (it is written for
+    sim-small, 7.7..122 m; its start is inside the tiny site too, which the tests serve)."""
+    import json
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    m = re.search(r"curl -s localhost:8000/v1/query -H 'content-type: application/json' -d '(\{.*?\})'\n", readme,
+                  re.S)
+    assert m, "the README's query curl is missing"
+    body = json.loads(m.group(1))
+    assert body["site_id"] == "sim-small" and body["start"]["header"]["frame_id"] == "map"
+    r = tiny_client.post("/v1/query", json={**body, "site_id": "sim-tiny"})
+    assert r.status_code == 200, r.text
+    assert r.json()["start"]["distance_to_graph_m"] < 5.0
