@@ -82,6 +82,8 @@ assert isinstance(g["yaw"], float) and g["level_name"], g
 assert len(d["coarse_path"]["nodes"]) > 0 and len(d["coarse_path"]["waypoints"]) > 0, d["coarse_path"]
 assert len(d["fine_path"]["poses"]) > 0, d["fine_path"]
 assert d["simulated"] is True
+nav = d["nav_path"]  # nav_msgs/Path for Nav2: map frame, ends at the goal's base_link pose
+assert nav["header"]["frame_id"] == "map" and nav["poses"] and nav["poses"][-1]["pose"] == g["pose"], nav["header"]
 print(f"smoke: goal at ({p['x']:.2f}, {p['y']:.2f}, {p['z']:.2f}) yaw {g['yaw']:.2f} score {g['score']:.3f}; "
       f"coarse {len(d['coarse_path']['nodes'])} nodes / {d['coarse_path']['length_m']:.1f} m; "
       f"fine {len(d['fine_path']['poses'])} poses; {d['timing_ms']['total']:.0f} ms")
