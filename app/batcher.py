@@ -152,6 +152,10 @@ class QueryBatcher:
                 groups.setdefault(id(it.lamp_map), []).append(it)
             for items in groups.values():
                 self._answer(items)
+            if len(batch) >= max(4, self.max_batch // 2) and self._queue.empty():
+                from .registry import release_free_heap
+
+                release_free_heap()  # a burst ended: its answers' memory goes back to the OS
 
     @staticmethod
     def _answer(items: list[_Item]) -> None:

@@ -59,7 +59,24 @@ def load_map(path: Path, device: str = "cpu"):
     lamp_map = load_bundle(path, device=device, evaluation=False)  # the explicit baseline is never served
     lamp_map.node_embeddings()
     lamp_map.field_grid(lamp_map.grid_spec())  # the default heatmap's grid, so it answers in milliseconds
+    release_free_heap()
     return lamp_map
+
+
+def release_free_heap() -> None:
+    """Give the heap freed by loading (the field's batched evaluation of every node heading and
+    grid cell: hundreds of MB on a city level) back to the OS (glibc ``malloc_trim``); elsewhere
+    a no-op. Without it the resident size stays at the load's peak."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        if libc is not None and hasattr(libc, "malloc_trim"):
+            libc.malloc_trim(0)
+    except OSError:  # pragma: no cover - no C library to ask
+        pass
 
 
 class MapRegistry:

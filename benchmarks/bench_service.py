@@ -262,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup-seconds", type=float, default=3.0)
     ap.add_argument("--ready-timeout", type=float, default=3600.0)
     ap.add_argument("--top-k", type=int, default=5)
+    ap.add_argument("--option", action="append", default=[], metavar="K=JSON",
+                    help="extra query option, e.g. fine=true (repeatable)")
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
 
@@ -300,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         site = httpx.get(f"{base}/v1/sites/{site_id}", timeout=30).json()
         nodes = sum(lv.get("node_count", 0) for lv in site.get("levels", []))
         bodies = query_bodies(site_id, level, truth, args.top_k)
+        for kv in args.option:
+            k, _, v = kv.partition("=")
+            for b in bodies:
+                b["options"][k] = json.loads(v)
         mem_ready = rss_mb(proc.pid)
         cold = []
         with httpx.Client(base_url=base, timeout=300) as c:
