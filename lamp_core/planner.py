@@ -373,15 +373,29 @@ class Planner:
         return np.concatenate(pts, 0)
 
     def top_candidates(self, sims: np.ndarray, k: int) -> list[int]:
-        order = np.argsort(-sims, kind="stable")
-        chosen: list[int] = []
+        """The ``k`` best nodes by ``sims [K]``, each at least ``candidate_separation_m`` from the
+        ones before (greedy non-maximum suppression, best first, ties by node id). Only the best
+        few hundred nodes are sorted unless suppression needs more: a full sort of a city level's
+        32,000 nodes cost 2.6 ms of a 26 ms query."""
         sep = self.config.candidate_separation_m
-        for i in order:
-            if all(np.linalg.norm(self.node_pos[i] - self.node_pos[j]) >= sep for j in chosen):
-                chosen.append(int(i))
-            if len(chosen) >= k:
-                break
-        return chosen
+        n = len(sims)
+        m = min(n, max(64, 32 * k))
+        while True:
+            if m < n:
+                t = np.partition(sims, n - m)[n - m]  # the m-th largest score
+                top = np.flatnonzero(sims >= t)  # all its ties too, so the order is exactly the full sort's
+                order = top[np.lexsort((top, -sims[top]))]
+            else:
+                order = np.argsort(-sims, kind="stable")
+            chosen: list[int] = []
+            for i in order:
+                if all(np.linalg.norm(self.node_pos[i] - self.node_pos[j]) >= sep for j in chosen):
+                    chosen.append(int(i))
+                if len(chosen) >= k:
+                    return chosen
+            if m >= n:
+                return chosen
+            m = min(n, 8 * m)
 
     def _approach(self, start_node: int, j: int) -> tuple[int, np.ndarray]:
         """For support point ``j``: the edge end reached more cheaply from ``start_node`` and the

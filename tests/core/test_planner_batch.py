@@ -73,3 +73,28 @@ def test_a_failing_query_fails_only_itself(tiny_map, goals, tiny_site):
     _same(out[3], p.query(*items[3]))
     with pytest.raises(QueryError):
         p.query(*items[1])
+
+
+def test_top_candidates_equal_the_full_sort(tiny_map):
+    """Partial sorting picks the same candidates, in the same order, as the full stable sort."""
+    p = tiny_map.planner
+
+    def reference(sims, k):
+        chosen = []
+        for i in np.argsort(-sims, kind="stable"):
+            if all(np.linalg.norm(p.node_pos[i] - p.node_pos[j]) >= p.config.candidate_separation_m for j in chosen):
+                chosen.append(int(i))
+            if len(chosen) >= k:
+                break
+        return chosen
+
+    rng = np.random.default_rng(0)
+    n = len(p.node_pos)
+    for trial in range(30):
+        sims = rng.normal(size=n).astype(np.float32)
+        if trial % 3 == 0:
+            sims = np.round(sims, 1)  # many ties
+        if trial % 5 == 0:
+            sims[:] = 0.5  # all tied: suppression walks far down the order
+        for k in (1, 3, 5, 50):
+            assert p.top_candidates(sims, k) == reference(sims, k)
