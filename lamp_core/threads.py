@@ -94,13 +94,21 @@ def choose_threads(role: str, flag: int | None = None, env: Mapping[str, str] | 
 
 
 def apply_threads(choice: ThreadChoice) -> ThreadChoice:
-    """Set torch's intra-op thread count to ``choice`` (process-wide) and log it."""
+    """Set torch's intra-op thread count to ``choice`` (process-wide), and the BLAS behind numpy
+    (its matrix products: the coarse stage's scores) to the same, and log it."""
     import torch
 
-    if choice.source != "torch-default" and torch.get_num_threads() != choice.threads:
-        torch.set_num_threads(choice.threads)
-    log.info("torch intra-op threads: %d for %s (%s; %d core(s) available)", choice.threads, choice.role,
-             choice.source, choice.available_cores)
+    if choice.source != "torch-default":
+        if torch.get_num_threads() != choice.threads:
+            torch.set_num_threads(choice.threads)
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+            pass
+        else:
+            threadpool_limits(limits=choice.threads, user_api="blas")
+    log.info("torch intra-op threads (and numpy's BLAS): %d for %s (%s; %d core(s) available)", choice.threads,
+             choice.role, choice.source, choice.available_cores)
     return choice
 
 

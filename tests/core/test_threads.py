@@ -14,9 +14,14 @@ from lamp_core.errors import ConfigError
 
 @pytest.fixture
 def restore_threads():
+    from threadpoolctl import threadpool_info, threadpool_limits
+
     before = torch.get_num_threads()
+    blas = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
     yield
     torch.set_num_threads(before)
+    if blas:
+        threadpool_limits(limits=blas[0], user_api="blas")
 
 
 def test_precedence_flag_env_default(monkeypatch):
@@ -53,7 +58,10 @@ def test_applied_to_torch_and_logged(restore_threads, caplog):
     t.start()
     t.join()
     assert out == [target]  # new worker threads get it too
-    assert f"torch intra-op threads: {target} for eval (flag" in caplog.text
+    assert f"torch intra-op threads (and numpy's BLAS): {target} for eval (flag" in caplog.text
+    from threadpoolctl import threadpool_info
+
+    assert all(p["num_threads"] == target for p in threadpool_info() if p["user_api"] == "blas")
 
 
 def test_zero_leaves_torch_alone(restore_threads):
