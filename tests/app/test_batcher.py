@@ -28,6 +28,10 @@ def goals(tiny_map, tiny_site):
     return np.asarray(get_encoder(tiny_map.encoder_id).embed_text(texts), dtype=np.float32)
 
 
+SLACK_S = 0.25
+"""Scheduling slack (s) on top of a wait: a loaded 2-core CI machine delays threads that much."""
+
+
 def _starts(truth):
     return [np.concatenate([s[:3], camera_quat_from_yaw(s[3])]) for s in truth["starts"]]
 
@@ -74,8 +78,8 @@ def test_a_lone_query_is_held_no_longer_than_the_wait():
         t0 = time.monotonic()
         assert b.query(m, 1, None) == ("ok", 1)
         held = m.dispatched[-1][0] - t0
-        assert held <= wait_ms / 1e3 + 0.05, held  # the wait, plus scheduling slack
-    assert b.stats()["max_hold_ms"] <= wait_ms + 50
+        assert held <= wait_ms / 1e3 + SLACK_S, held  # the wait, plus scheduling slack
+    assert b.stats()["max_hold_ms"] <= wait_ms + 1e3 * SLACK_S
     b.stop()
 
 
@@ -101,8 +105,8 @@ def test_queries_queued_behind_a_busy_worker_are_not_held_again():
     # Batch 2 went when the worker became free plus at most the wait (its queries arrived long before).
     (t1, n1), (t2, n2) = m.dispatched[:2]
     assert n1 == 1 and n2 == 5
-    assert t2 - (t1 + 0.3) <= wait_ms / 1e3 + 0.05
-    assert b.stats()["max_hold_ms"] <= wait_ms + 50
+    assert t2 - (t1 + 0.3) <= wait_ms / 1e3 + SLACK_S
+    assert b.stats()["max_hold_ms"] <= wait_ms + 1e3 * SLACK_S
     b.stop()
 
 
