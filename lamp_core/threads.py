@@ -93,11 +93,21 @@ def choose_threads(role: str, flag: int | None = None, env: Mapping[str, str] | 
     return ThreadChoice(n, source, role, cores)
 
 
+def blas_threads(choice: ThreadChoice) -> int:
+    """Threads of the BLAS behind numpy for ``choice``: the same as torch's, except for the service
+    and the query CLI, where they are 1. Their numpy products (the coarse stage's scores over every
+    node) are small or memory-bound, and a second BLAS thread waking and spinning beside the
+    request threads cost CPU: measured on the small site through HTTP, 2 BLAS threads took the
+    coarse stage from 1.3 to 16.7 ms and the server from 21 to 49 CPU-ms per query."""
+    return 1 if choice.role in ("serve", "query") else choice.threads
+
+
 def apply_threads(choice: ThreadChoice) -> ThreadChoice:
-    """Set torch's intra-op thread count to ``choice`` (process-wide), and the BLAS behind numpy
-    (its matrix products: the coarse stage's scores) to the same, and log it."""
+    """Set torch's intra-op thread count to ``choice`` (process-wide) and numpy's BLAS to
+    :func:`blas_threads`, and log both."""
     import torch
 
+    blas = blas_threads(choice)
     if choice.source != "torch-default":
         if torch.get_num_threads() != choice.threads:
             torch.set_num_threads(choice.threads)
@@ -106,9 +116,9 @@ def apply_threads(choice: ThreadChoice) -> ThreadChoice:
         except ImportError:  # pragma: no cover - threadpoolctl is a dependency
             pass
         else:
-            threadpool_limits(limits=choice.threads, user_api="blas")
-    log.info("torch intra-op threads (and numpy's BLAS): %d for %s (%s; %d core(s) available)", choice.threads,
-             choice.role, choice.source, choice.available_cores)
+            threadpool_limits(limits=blas, user_api="blas")
+    log.info("torch intra-op threads: %d, numpy's BLAS: %d, for %s (%s; %d core(s) available)", choice.threads,
+             blas, choice.role, choice.source, choice.available_cores)
     return choice
 
 

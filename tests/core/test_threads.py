@@ -58,10 +58,13 @@ def test_applied_to_torch_and_logged(restore_threads, caplog):
     t.start()
     t.join()
     assert out == [target]  # new worker threads get it too
-    assert f"torch intra-op threads (and numpy's BLAS): {target} for eval (flag" in caplog.text
+    assert f"torch intra-op threads: {target}, numpy's BLAS: {target}, for eval (flag" in caplog.text
     from threadpoolctl import threadpool_info
 
     assert all(p["num_threads"] == target for p in threadpool_info() if p["user_api"] == "blas")
+    threads.set_threads("serve", flag=2)  # the service keeps numpy's memory-bound products on one thread
+    assert torch.get_num_threads() == 2
+    assert all(p["num_threads"] == 1 for p in threadpool_info() if p["user_api"] == "blas")
 
 
 def test_zero_leaves_torch_alone(restore_threads):
