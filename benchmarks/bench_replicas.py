@@ -32,6 +32,9 @@ sys.path.insert(0, str(ROOT))
 
 from app.replicas import Replica  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_service import percentile as _percentile  # noqa: E402
+
 KEY = "bench-admin-key-0123456789"
 TEXTS = ["a bench", "a parked car", "a tree", "a red fire hydrant", "a trash can", "a bus stop"]
 
@@ -54,12 +57,8 @@ def variant(src: Path, dst: Path, note: str) -> Path:
 
 
 def percentile(xs: list[float], q: float) -> float | None:
-    if not xs:
-        return None
-    s = sorted(xs)
-    k = (len(s) - 1) * q
-    lo, hi = int(k), min(int(k) + 1, len(s) - 1)
-    return round(s[lo] + (s[hi] - s[lo]) * (k - lo), 2)
+    """``bench_service.percentile`` rounded to 0.01 ms; None for no samples."""
+    return round(_percentile(xs, q), 2) if xs else None
 
 
 def client(rep: Replica, body: dict, i: int, stop: threading.Event, out: list) -> None:

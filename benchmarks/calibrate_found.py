@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from scipy.optimize import minimize
 
+from lamp_core.bench.report import auc
+
 
 def absent_queries(truth: dict) -> list[str]:
     if truth.get("absent_queries"):
@@ -30,17 +32,8 @@ def absent_queries(truth: dict) -> list[str]:
 
 
 def features(planner, z: np.ndarray) -> tuple[float, float]:
-    """The two inputs of ``Planner.confidence``: best coarse score and its prominence."""
-    s = np.concatenate([(planner.heading_mu @ z).ravel(), (planner.sup_mu @ z).ravel()])
-    mx = float(s.max())
-    q = float(np.partition(s, int(0.99 * (len(s) - 1)))[int(0.99 * (len(s) - 1))])
-    return mx, (mx - q) / max(float(s.std()), 1e-6)
-
-
-def auc(pos: np.ndarray, neg: np.ndarray) -> float:
-    """ROC AUC: probability that a present query outscores an absent one (ties count half)."""
-    d = pos[:, None] - neg[None, :]
-    return float((d > 0).mean() + 0.5 * (d == 0).mean())
+    """The two inputs of ``Planner.confidence`` for goal ``z``."""
+    return planner.found_features(planner.heading_mu @ z, planner.sup_mu @ z)
 
 
 def roc(pos: np.ndarray, neg: np.ndarray) -> list[tuple[float, float, float]]:

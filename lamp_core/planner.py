@@ -123,10 +123,8 @@ class PlannerConfig:
         return PlannerConfig(**d)
 
 
-FOUND_CALIBRATION: dict[str, dict[str, float]] = {
-    # Fitted by benchmarks/calibrate_found.py on seed 0 (the tuning seed) of the simulated sites.
-    "default": {"b": -2.328, "w_max": 3.164, "w_prom": 0.626},
-}
+FOUND_CALIBRATION: dict[str, float] = {"b": -2.328, "w_max": 3.164, "w_prom": 0.626}
+"""Fitted by benchmarks/calibrate_found.py on seed 0 (the tuning seed) of the simulated sites."""
 """Logistic weights of ``Planner.confidence`` (bias ``b``, best score ``w_max``, prominence ``w_prom``)."""
 
 
@@ -199,7 +197,7 @@ class Planner:
                  rig_offsets: np.ndarray | list[float] | None = None,
                  found_calibration: dict[str, float] | None = None):
         self.field = field_model
-        self.found_calibration = dict(found_calibration or FOUND_CALIBRATION["default"])
+        self.found_calibration = dict(found_calibration or FOUND_CALIBRATION)
         self.graph = graph
         self.config = config or PlannerConfig()
         self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d] at the stored poses
@@ -417,20 +415,25 @@ class Planner:
         inner = pl[(cum > 1e-9) & (cum < along - 1e-9)]
         return end, inner
 
-    def confidence(self, hs: np.ndarray, ss: np.ndarray, cfg: PlannerConfig | None = None) -> float:
-        """Probability (0–1) that the goal is on this map, from the coarse scores of one query.
-
-        Two features of all coarse scores ``s`` (nodes × headings and edge support points): the best
-        score and the peak's prominence ``(max − q99) / std`` (a present target stands out of the rest
-        of the map; an absent one's best pose is one of many alike). A logistic model maps them to a
-        probability; its weights (``found_calibration`` in the bundle, else ``FOUND_CALIBRATION`` for
-        the encoder family) were fitted on the simulator's tuning seed (see
-        ``benchmarks/calibrate_found.py``).
-        """
+    @staticmethod
+    def found_features(hs: np.ndarray, ss: np.ndarray) -> tuple[float, float]:
+        """The inputs of :meth:`confidence` from one query's coarse scores ``hs`` (nodes × headings)
+        and ``ss`` (edge support points × headings): the best score and the peak's prominence
+        ``(max − q99) / std`` over all of them."""
         s = np.concatenate([hs.ravel(), ss.ravel()])
         mx = float(s.max())
-        sd = float(s.std())
-        prom = (mx - float(np.partition(s, int(0.99 * (len(s) - 1)))[int(0.99 * (len(s) - 1))])) / max(sd, 1e-6)
+        k = int(0.99 * (len(s) - 1))
+        return mx, (mx - float(np.partition(s, k)[k])) / max(float(s.std()), 1e-6)
+
+    def confidence(self, hs: np.ndarray, ss: np.ndarray) -> float:
+        """Probability (0–1) that the goal is on this map, from the coarse scores of one query.
+
+        A present target stands out of the rest of the map; an absent one's best pose is one of many
+        alike. A logistic model of :meth:`found_features` gives the probability; its weights
+        (``found_calibration`` in the bundle, else ``FOUND_CALIBRATION``) were fitted on the
+        simulator's tuning seed (see ``benchmarks/calibrate_found.py``).
+        """
+        mx, prom = self.found_features(hs, ss)
         w = self.found_calibration
         logit = w["b"] + w["w_max"] * mx + w["w_prom"] * prom
         return float(1.0 / (1.0 + math.exp(-max(min(logit, 50.0), -50.0))))
@@ -638,7 +641,7 @@ class Planner:
         return {"sims": sims, "goal_node": goal_node, "start_node": start_node, "base_pose": base_pose,
                 "base_score": base_score, "base_kappa": base_kappa, "approach": approach, "nodes": nodes,
                 "waypoints": waypoints, "coarse_len": coarse_len, "cands": cands,
-                "confidence": self.confidence(hs, ss, cfg)}
+                "confidence": self.confidence(hs, ss)}
 
     def _finish(self, start: np.ndarray, cfg: PlannerConfig, co: dict, fine: list | None,
                 timing: dict[str, float]) -> QueryResult:

@@ -471,10 +471,6 @@ def plot_topdown(doc: dict, path_prefix: Path) -> list[Path]:
 
 
 # --------------------------------------------------------------------------- writer
-def _atomic_write(path: Path, text: str) -> None:
-    atomic_write_text(path, text)
-
-
 def write_report(doc: dict[str, Any], out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
     """Write ``report.md``, ``results.json`` (every number, per-query rows included) and the
     plots into ``out_dir``; returns the paths written."""
@@ -492,8 +488,8 @@ def write_report(doc: dict[str, Any], out_dir: str | Path, plots: bool = True) -
         for i, p in enumerate(plot_topdown(doc, out / "topdown")):
             written[f"topdown_{i}"] = p
             names.append(p.name)
-    _atomic_write(out / "results.json", json.dumps(doc, separators=(",", ":"), default=lambda o: o.tolist()))
+    atomic_write_text(out / "results.json", json.dumps(doc, separators=(",", ":"), default=lambda o: o.tolist()))
     written["results"] = out / "results.json"
-    _atomic_write(out / "report.md", render_markdown(doc, agg, names))
+    atomic_write_text(out / "report.md", render_markdown(doc, agg, names))
     written["report"] = out / "report.md"
     return written
