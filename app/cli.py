@@ -1,4 +1,4 @@
-"""``lamp serve``: run the HTTP service (one uvicorn worker) with the embedded viewer.
+"""``lamp serve``: run the HTTP service (one process, or ``--workers N``) with the embedded viewer.
 
 The core CLI (``lamp_core.cli``) loads this through the entry-point group ``lamp.commands``
 (``serve = "app.cli:add_serve_subparser"``); ``python -m app serve`` works without it.
@@ -31,24 +31,23 @@ def add_serve_subparser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--log-level", help="debug | info | warning | error (LAMP_LOG_LEVEL)")
     p.add_argument("--threads", type=int, help="torch intra-op threads (LAMP_TORCH_THREADS; default "
                                               "min(cores, 2); 0: torch's own)")
+    p.add_argument("--workers", type=int, help="worker processes on the one port (LAMP_WORKERS, default 1; "
+                                              "each holds its own copy of the maps; see app/workers.py)")
     p.set_defaults(func=run_serve)
     return p
 
 
-def run_serve(args: argparse.Namespace) -> int:
-    """Run the server until interrupted; returns the exit status (2 on bad settings)."""
-    try:
-        settings = load_settings(host=args.host, port=args.port, data_dir=args.data_dir,
-                                 database_url=args.database_url, demo_preset=args.demo_preset,
-                                 device=args.device, viewer_port=args.viewer_port,
-                                 viewer=False if args.no_viewer else None, log_level=args.log_level,
-                                 torch_threads=getattr(args, "threads", None))
-    except SettingsError as e:
-        print(f"lamp serve: {e}", file=sys.stderr)
-        return 2
-    import uvicorn
+def _overrides(args: argparse.Namespace) -> dict:
+    """The settings given on the command line (None: not given)."""
+    return dict(host=args.host, port=args.port, data_dir=args.data_dir, database_url=args.database_url,
+                demo_preset=args.demo_preset, device=args.device, viewer_port=args.viewer_port,
+                viewer=False if args.no_viewer else None, log_level=args.log_level,
+                torch_threads=getattr(args, "threads", None), workers=getattr(args, "workers", None))
 
-    from .main import RequestIdFilter, create_app
+
+def configure_logging(settings) -> None:
+    """Root logging of a service process: level and the request id in every record."""
+    from .main import RequestIdFilter
 
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s")
@@ -56,9 +55,34 @@ def run_serve(args: argparse.Namespace) -> int:
         h.addFilter(RequestIdFilter())
     if settings.log_level != "debug":
         logging.getLogger("alembic").setLevel(logging.WARNING)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """Run the server until interrupted; returns the exit status (2 on bad settings)."""
+    overrides = _overrides(args)
+    try:
+        settings = load_settings(**overrides)
+    except SettingsError as e:
+        print(f"lamp serve: {e}", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
+                  timeout_graceful_shutdown=10, access_log=settings.log_level == "debug")
+    if settings.workers > 1:  # uvicorn's supervisor: one socket, N spawned workers (app.workers)
+        from .workers import export_overrides
+
+        export_overrides(overrides)
+        configure_logging(settings)
+        logging.getLogger("lamp.app").info("starting %d worker processes on %s:%d", settings.workers,
+                                           settings.host, settings.port)
+        uvicorn.run("app.workers:create_worker_app", factory=True, workers=settings.workers, **common)
+        return 0
+    from .main import create_app
+
+    configure_logging(settings)
     app = create_app(settings)
-    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level=settings.log_level,
-                timeout_graceful_shutdown=10, access_log=settings.log_level == "debug")
+    uvicorn.run(app, workers=1, **common)
     return 0
 
 

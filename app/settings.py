@@ -66,6 +66,14 @@ class Settings(BaseSettings):
     bounded default, ``min(available cores, 2)`` (``lamp_core.threads``): queries are small
     and several run at once, so more threads thrash. 0 leaves torch's own setting. The demo
     build at start-up runs before this is applied, with torch's setting at start-up."""
+    workers: int = Field(1, ge=1, le=64)
+    """Worker processes answering on the one port (``lamp serve --workers``; see
+    ``app.workers``): each is a full service on the same data dir and database, only the
+    first runs the viewer. One process uses about one core at most; more workers use more
+    cores and memory (each holds its own copy of the maps)."""
+    worker_slot: int | None = Field(None, ge=0, le=63)
+    """Set by ``lamp serve --workers`` in each worker process (its slot, 0 runs the viewer);
+    None in a single-process service. Not a setting to give."""
     demo_preset: str = "small"
     """Simulated site built and served when the data dir holds no map: ``tiny``, ``small``,
     ``campus``, ``building`` (3 levels, a lift and stairs: queries search every level) or
@@ -168,7 +176,12 @@ class Settings(BaseSettings):
         """``torch_threads``, or the service's default when unset (0: leave torch alone)."""
         from lamp_core.threads import default_threads
 
-        return default_threads("serve") if self.torch_threads is None else self.torch_threads
+        from lamp_core.threads import available_cores
+
+        if self.torch_threads is not None:
+            return self.torch_threads
+        # Workers share the cores: each gets its share (at least one thread).
+        return default_threads("serve", max(1, available_cores() // self.workers))
 
     @property
     def admin_key_list(self) -> list[str]:

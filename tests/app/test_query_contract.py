@@ -68,6 +68,18 @@ def test_cli_answer_validates_against_the_response_models(tiny_bundle, tiny_quer
     assert QueryResponse.model_validate(d).model_dump(mode="json") == json.loads(json.dumps(d))
 
 
+def test_http_answer_validates_against_the_response_models(tiny_client, tiny_query):
+    """The route sends ``lamp_core.query.answer``'s dict as it is (serialised once, not
+    re-validated into ``QueryResponse`` at run time): it must be a valid ``QueryResponse``, field
+    for field, with every option that adds or changes fields."""
+    from app.schemas import QueryResponse
+
+    for options in ({}, {"return_node_scores": True, "top_k": 4}, {"fine": True, "nav_path_spacing_m": 0.5}):
+        r = tiny_client.post("/v1/query", json={**tiny_query, "options": options})
+        assert r.status_code == 200 and r.headers["content-type"] == "application/json", r.text
+        assert QueryResponse.model_validate(r.json()).model_dump(mode="json") == r.json(), options
+
+
 def test_pose_stamped_start(tiny_client, tiny_query, problem, comparable):
     plain = tiny_client.post("/v1/query", json=tiny_query)
     stamped = tiny_client.post("/v1/query", json={**tiny_query, "start": _pose_stamped(tiny_query)})

@@ -100,6 +100,9 @@ def test_site_file_import_transitions_and_cross_level_query(tower_client, tower,
     a = c.post("/v1/query", json=q)
     assert a.status_code == 200, a.text
     a = a.json()
+    from app.schemas import QueryResponse  # the route does not re-validate its answer: this does
+
+    assert QueryResponse.model_validate(a).model_dump(mode="json") == a
     assert a["level_name"] in ("L2", "L3") and a["site_version"] == 1
     assert [lg["level_name"] for lg in a["legs"]] == ["L1", a["level_name"]]
     (t,) = a["transitions"]

@@ -25,6 +25,7 @@ def healthz(services: ServicesDep) -> dict:
             "maps_loaded": len(services.registry), "viewer": services.viewer is not None,
             "batcher": services.engine.batcher.stats() if services.engine.batcher is not None else None,
             "torch_threads": services.torch_threads,
+            "worker": {"slot": services.settings.worker_slot, "workers": services.settings.workers},
             **replica_report(services.db, services.registry, services.sync)}
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Callable
 
+import orjson
+
 from fastapi import APIRouter, Body, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
@@ -91,19 +93,25 @@ real images.
 """
 
 
-def _answer(request_model: QueryRequest, services) -> dict:
-    return services.engine.query(request_model, publish=True)  # validated by response_model
+def _answer(request_model: QueryRequest, services) -> Response:
+    """The answer, serialised once with orjson. ``response_model`` documents it but does not
+    re-validate it at run time: FastAPI's validation of the plain dict into ``QueryResponse``
+    objects cost ~8 of ~17 CPU-ms per query on the small demo (benchmarks/results/
+    service_small.md). The dict is ``lamp_core.query.answer``'s, which tests check against
+    ``QueryResponse`` (tests/app/test_query_contract.py, the schemathesis fuzz run)."""
+    body = orjson.dumps(services.engine.query(request_model, publish=True), option=orjson.OPT_SERIALIZE_NUMPY)
+    return Response(body, media_type="application/json")
 
 
 @router.post("/v1/query", response_model=QueryResponse, summary="Answer a language goal",
              description=_DESCRIPTION, responses=PROBLEM_RESPONSES, operation_id="query")
 def post_query(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
-               services: ServicesDep) -> dict:
+               services: ServicesDep) -> Response:
     return _answer(body, services)
 
 
 @router.post("/query", response_model=QueryResponse, summary="Alias of POST /v1/query",
              responses=PROBLEM_RESPONSES, operation_id="query_alias", include_in_schema=True)
 def post_query_alias(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
-                     services: ServicesDep) -> dict:
+                     services: ServicesDep) -> Response:
     return _answer(body, services)
