@@ -288,6 +288,23 @@ def base_pose(position, yaw: float, elevation: float) -> dict[str, Any]:
             "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(h), "w": math.cos(h)}}
 
 
+def base_poses(points, yaws, elevation: float) -> list[dict[str, Any]]:
+    """:func:`base_pose` of each of ``points [P, >=2]`` with headings ``yaws [P]`` (one numpy pass
+    for the trigonometry, then plain dicts: a city route has thousands of waypoints)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(len(yaws), -1)
+    h = 0.5 * np.asarray(yaws, dtype=np.float64).reshape(-1)
+    z = float(elevation)
+    return [{"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": sz, "w": cw}}
+            for x, y, sz, cw in zip(pts[:, 0].tolist(), pts[:, 1].tolist(), np.sin(h).tolist(), np.cos(h).tolist())]
+
+
+def waypoint_poses(points, yaws, level_name: str, elevation: float) -> list[dict[str, Any]]:
+    """``coarse_path.waypoints``: ``{level_name, pose (base_link), yaw}`` of each of ``points [P, 3]``."""
+    y = np.asarray(yaws, dtype=np.float64).reshape(-1)
+    return [{"level_name": level_name, "pose": b, "yaw": h}
+            for b, h in zip(base_poses(points, y, elevation), y.tolist())]
+
+
 def camera_yaw(camera_pose: np.ndarray) -> float:
     return float(yaw_from_camera_quat(np.asarray(camera_pose, dtype=np.float64)[3:]))
 
@@ -299,8 +316,8 @@ def placed_all(camera_poses, level_name: str, elevation: float, yaws=None) -> li
     if not len(c):
         return []
     y = yaw_from_camera_quat(c[:, 3:]) if yaws is None else np.asarray(yaws, dtype=np.float64).reshape(-1)
-    return [{"level_name": level_name, "pose": base_pose(p, h, elevation), "camera_pose": ros_pose(p[:3], p[3:]),
-             "yaw": h} for p, h in zip(c.tolist(), y.tolist())]
+    return [{"level_name": level_name, "pose": b, "camera_pose": ros_pose(p[:3], p[3:]), "yaw": h}
+            for p, b, h in zip(c.tolist(), base_poses(c, y, elevation), y.tolist())]
 
 
 def placed(camera_pose, level_name: str, elevation: float, yaw: float | None = None) -> dict[str, Any]:
@@ -333,18 +350,19 @@ def simplify_polyline(points: np.ndarray, tolerance: float) -> np.ndarray:
     keep[[0, -1]] = True
     stack = [(0, P - 1)]
     xy = np.asarray(points, dtype=np.float64)[:, :2]
+    X, Y = xy[:, 0], xy[:, 1]
     while stack:
         a, b = stack.pop()
         if b <= a + 1:
             continue
-        seg = xy[b] - xy[a]
-        L = float(np.linalg.norm(seg))
-        rel = xy[a + 1:b] - xy[a]
-        if L < 1e-9:
-            d = np.linalg.norm(rel, axis=1)
+        sx, sy = X[b] - X[a], Y[b] - Y[a]
+        L2 = sx * sx + sy * sy
+        rx, ry = X[a + 1:b] - X[a], Y[a + 1:b] - Y[a]
+        if L2 < 1e-18:
+            d = np.hypot(rx, ry)
         else:
-            t = np.clip(rel @ seg / (L * L), 0.0, 1.0)
-            d = np.linalg.norm(rel - t[:, None] * seg, axis=1)
+            t = np.clip((rx * sx + ry * sy) / L2, 0.0, 1.0)
+            d = np.hypot(rx - t * sx, ry - t * sy)
         i = int(np.argmax(d))
         if d[i] > tolerance:
             m = a + 1 + i
@@ -386,7 +404,7 @@ def nav_path(route: np.ndarray, goal_position: np.ndarray, goal_yaw: float, elev
     v = via_points(pts, spacing_m)  # [V, 3], the start itself dropped
     heads = path_headings(np.concatenate([pts[:1], v]), final_yaw=goal_yaw)[1:]  # [V]
     header = {"frame_id": FRAME_ID, "stamp": dict(stamp or ros_time(time.time()))}
-    poses = [{"header": dict(header), "pose": base_pose(p, h, elevation)} for p, h in zip(v.tolist(), heads.tolist())]
+    poses = [{"header": dict(header), "pose": b} for b in base_poses(v, heads, elevation)]
     return {"header": header, "poses": poses}
 
 
@@ -417,8 +435,7 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
     coarse = {"level_name": lv,
               "nodes": [{"node_id": int(i), **p} for i, p in
                         zip(res.coarse_nodes, placed_all(poses[list(res.coarse_nodes)], lv, elev))],
-              "waypoints": [{"level_name": lv, "pose": base_pose(p, h, elev), "yaw": h}
-                            for p, h in zip(wp.tolist(), heads.tolist())],
+              "waypoints": waypoint_poses(wp, heads, lv, elev),
               "length_m": float(res.coarse_length_m)}
     fine = {"level_name": lv, "poses": placed_all(fine_poses, lv, elev), "length_m": float(res.fine_length_m)}
     route = np.concatenate([wp, fine_poses[:, :3]]) if len(fine_poses) else wp

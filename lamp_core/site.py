@@ -839,15 +839,15 @@ SITE_OPTIONS = ("allow_stairs",)
 
 def _leg_dict(site: Site, leg: Leg, final_yaw: float, stamp=None, spacing_m: float | None = None) -> dict[str, Any]:
     """A leg that does not hold the goal, shaped as the contract's legs are (``fine_path`` None)."""
-    from .query import DEFAULT_NAV_PATH_SPACING_M, base_pose, nav_path, path_headings, placed
+    from .query import DEFAULT_NAV_PATH_SPACING_M, nav_path, path_headings, placed_all, waypoint_poses
 
     lv, elev = leg.level, site.elevation(leg.level)
     poses = np.asarray(site.maps[lv].graph.poses, dtype=np.float64)
     wp = np.asarray(leg.waypoints, dtype=np.float64).reshape(-1, 3)
     heads = path_headings(wp, final_yaw=final_yaw)
-    coarse = {"level_name": lv, "nodes": [{"node_id": int(i), **placed(poses[i], lv, elev)} for i in leg.nodes],
-              "waypoints": [{"level_name": lv, "pose": base_pose(p, h, elev), "yaw": float(h)}
-                            for p, h in zip(wp, heads)],
+    coarse = {"level_name": lv, "nodes": [{"node_id": int(i), **p} for i, p in
+                                          zip(leg.nodes, placed_all(poses[list(leg.nodes)], lv, elev))],
+              "waypoints": waypoint_poses(wp, heads, lv, elev),
               "length_m": float(leg.length_m)}
     path = nav_path(wp[:-1] if len(wp) > 1 else wp, wp[-1], final_yaw, elev,
                     spacing_m=spacing_m or DEFAULT_NAV_PATH_SPACING_M, stamp=stamp)
