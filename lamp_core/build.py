@@ -20,6 +20,14 @@ from .train import TRAIN_PRESETS, TrainConfig
 log = logging.getLogger(__name__)
 
 
+KEYFRAME_FRACTION = 0.04
+"""Default share of the capture's poses kept as keyframes. On the tuning seed 0 (coarse stage,
+margin 0; benchmarks/results/keyframes_seed0.md) success on small objects rose from 30% to 50%
+on campus (the dense node map's 50%) from 1% of the poses on, and from 45% to 60% on small
+(dense: 60%) from about 4% (400 of 10,948); large objects kept their rate (70%, 50%). 4% of
+the poses at fp16 is 1.6 MB on campus, 0.35 MB on small."""
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     field_preset: str = "default"
@@ -34,6 +42,9 @@ class BuildConfig:
     """Graph sampling settings (method and node count)."""
     traversal_step_m: float = 0.5
     """Spacing (m) of the downsampled traversal kept in the bundle for display and the fine stage."""
+    keyframe_fraction: float = KEYFRAME_FRACTION
+    """Fraction of the capture's poses kept as the keyframe memory: those the trained field fits
+    worst, with their own embeddings (fp16; ``lamp_core.keyframes``). 0: none."""
 
     def __post_init__(self) -> None:
         from .field import FIELD_PRESETS
@@ -41,6 +52,8 @@ class BuildConfig:
         require(self.field_preset in FIELD_PRESETS, "BuildConfig", "field_preset", self.field_preset,
                 f"must be one of {sorted(FIELD_PRESETS)}")
         require(self.traversal_step_m > 0, "BuildConfig", "traversal_step_m", self.traversal_step_m, "must be > 0")
+        require(isinstance(self.keyframe_fraction, (int, float)) and 0.0 <= self.keyframe_fraction <= 1.0,
+                "BuildConfig", "keyframe_fraction", self.keyframe_fraction, "must be a number in [0, 1]")
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> "BuildConfig":
@@ -74,8 +87,10 @@ def _presets() -> dict[str, BuildConfig]:
                                 train=replace(TRAIN_PRESETS["small"], epochs=80, patience=None)),
         # ~94k poses: the NeRF-like field, 32k of ~47k nodes kept (>= 30k). Epochs bound the
         # build (see benchmarks/results/city_build.md for its time on 2 cores).
+        # 2% keyframes (1.5 MB): the bundle stays within its 10 MB budget.
         "city": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=32000),
-                            train=replace(TRAIN_PRESETS["default"], epochs=12, batch_size=2048, patience=None)),
+                            train=replace(TRAIN_PRESETS["default"], epochs=12, batch_size=2048, patience=None),
+                            keyframe_fraction=0.02),
         "default": BuildConfig(),
     }
 
@@ -213,6 +228,17 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         sampled = sample_graph(full, field_model, cfg.sampling)
     t2 = time.perf_counter()
     explicit = emb[sampled.source_index] if with_baseline else None
+    keyframes, kf_meta = None, None
+    if cfg.keyframe_fraction > 0:
+        from .keyframes import field_fit, select_keyframes
+
+        with stages("keyframes", f"{cfg.keyframe_fraction:.1%} of {len(capture)} poses"):
+            fit = field_fit(field_model, capture.poses, emb)
+            idx = select_keyframes(fit, int(round(cfg.keyframe_fraction * len(capture))))
+            keyframes = (capture.poses[idx], emb[idx], fit[idx])
+            kf_meta = {"count": int(len(idx)), "fraction": float(cfg.keyframe_fraction),
+                       "fit_cos_mean": float(fit.mean()),
+                       "fit_cos_max_kept": float(fit[idx].max()) if len(idx) else None}
     traversal = downsample_path(robot_positions(capture), cfg.traversal_step_m)
     meta = {
         "site": capture.site, "level": capture.level, "elevation": capture.elevation,
@@ -225,6 +251,8 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         "capture": {"poses": len(capture), "steps": int(len(np.unique(capture.steps)))},
         "rig": {"heading_offsets_rad": rig_heading_offsets(capture)},
     }
+    if kf_meta is not None:
+        meta["keyframes"] = kf_meta
     t3 = time.perf_counter()
     floorplan = None
     plan_yaml = find_nav2_map(capture.root) if capture.root is not None else None
@@ -233,7 +261,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     say("saving", 0.97)
     with stages("saving", str(out_dir)):
         out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,
-                          traversal=traversal, floorplan=floorplan)
+                          traversal=traversal, floorplan=floorplan, keyframes=keyframes)
     say("saved", 1.0)
     t4 = time.perf_counter()
     timing = {"train_s": t1 - t0, "graph_s": t2 - t1, "save_s": t4 - t3, "total_s": t4 - t0,

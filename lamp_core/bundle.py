@@ -37,15 +37,20 @@ import numpy as np
 from .errors import BundleError, LampError
 from .fsio import replace_dir, staging_dir
 
-FORMAT = "lamp-bundle/1"
+FORMAT = "lamp-bundle/2"
+"""Written by this version: /1 plus the optional keyframe memory (``keyframes.safetensors``)."""
+READABLE_FORMATS = ("lamp-bundle/1", FORMAT)
+"""Formats this version loads (a /1 bundle is a /2 bundle without keyframes)."""
 REQUIRED_FILES = ("field.safetensors", "graph.npz")
-OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "floorplan.yaml", "floorplan.png", "floorplan.pgm")
+OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "keyframes.safetensors", "floorplan.yaml", "floorplan.png",
+                  "floorplan.pgm")
 FLOORPLAN_FILES = ("floorplan.yaml", "floorplan.png")
 """What a bundle's floor plan is written as (``floorplan.pgm``: bundles of the first version)."""
 """``explicit.npy`` here only in bundles written before it became an evaluation part."""
 EVALUATION_FILES = ("explicit.npy",)
 """Parts used by evaluation only (``evaluation_files`` in bundle.json); never served."""
 PART_ROLES = {"field.safetensors": "field", "graph.npz": "graph", "traversal.npy": "traversal",
+              "keyframes.safetensors": "keyframes",
               "explicit.npy": "evaluation", "floorplan.yaml": "floorplan", "floorplan.png": "floorplan",
               "floorplan.pgm": "floorplan"}
 
@@ -60,10 +65,11 @@ def sha256_file(path: Path) -> str:
 
 def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, graph,
                 explicit: np.ndarray | None = None, traversal: np.ndarray | None = None,
-                floorplan=None) -> Path:
+                floorplan=None, keyframes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Path:
     """Write a bundle atomically. ``meta`` holds site, level, elevation, encoder, embedding_dim and
     any summaries; format, field description, file hashes, map id and creation time are added.
-    ``floorplan`` (a :class:`lamp_core.floorplan.FloorPlan`) is stored as a Nav2 map."""
+    ``floorplan`` (a :class:`lamp_core.floorplan.FloorPlan`) is stored as a Nav2 map;
+    ``keyframes`` ``(poses, embeddings, fit)`` as the keyframe memory (:mod:`lamp_core.keyframes`)."""
     from .field import save_field
 
     for key in ("site", "level", "encoder", "embedding_dim"):
@@ -78,6 +84,10 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
             np.save(tmp / "explicit.npy", np.asarray(explicit, dtype=np.float32))
         if traversal is not None:
             np.save(tmp / "traversal.npy", np.asarray(traversal, dtype=np.float32))
+        if keyframes is not None and len(keyframes[0]):
+            from .keyframes import KEYFRAMES_FILE, save_keyframes
+
+            save_keyframes(tmp / KEYFRAMES_FILE, *keyframes)
         if floorplan is not None:
             _write_floorplan(floorplan, tmp)
             meta = {**meta, "floorplan": floorplan.to_meta()}
@@ -157,9 +167,10 @@ def read_meta(path: str | os.PathLike) -> dict[str, Any]:
         meta = json.loads(mp.read_text())
     except json.JSONDecodeError as e:
         raise BundleError(f"{mp}: invalid JSON: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") not in READABLE_FORMATS:
         raise BundleError(f"{mp}: format is {meta.get('format') if isinstance(meta, dict) else None!r}, "
-                          f"expected {FORMAT!r}")
+                          f"expected one of {', '.join(map(repr, READABLE_FORMATS))} (a newer lamp wrote it? "
+                          f"upgrade lamp, or rebuild the bundle with this one)")
     for key in ("site", "level", "encoder", "embedding_dim", "field", "files"):
         if key not in meta:
             raise BundleError(f"{mp}: missing {key!r}")
@@ -233,6 +244,11 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
     explicit = np.load(exp_path, allow_pickle=False) if evaluation and "explicit.npy" in listed \
         and exp_path.is_file() else None
     traversal = np.load(root / "traversal.npy", allow_pickle=False) if "traversal.npy" in meta["files"] else None
+    keyframes = None
+    from .keyframes import KEYFRAMES_FILE, load_keyframes
+
+    if KEYFRAMES_FILE in meta["files"]:
+        keyframes = load_keyframes(root / KEYFRAMES_FILE, int(meta["embedding_dim"]))
     floorplan = None
     if FLOORPLAN_FILES[0] in meta["files"]:
         from .floorplan import read_nav2_map
@@ -241,6 +257,6 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
             floorplan = read_nav2_map(root / FLOORPLAN_FILES[0])
         except LampError as e:
             raise BundleError(f"{root}: cannot read the floor plan: {e}") from None
-    lamp_map = LampMap(meta, field, graph, explicit=explicit, traversal=traversal, path=root)
+    lamp_map = LampMap(meta, field, graph, explicit=explicit, traversal=traversal, path=root, keyframes=keyframes)
     lamp_map.floorplan = floorplan
     return lamp_map

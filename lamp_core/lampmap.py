@@ -30,7 +30,8 @@ class LampMap:
 
     def __init__(self, meta: dict[str, Any], field, graph, *, explicit: np.ndarray | None = None,
                  traversal: np.ndarray | None = None, path: Path | None = None,
-                 planner_config: PlannerConfig | None = None):
+                 planner_config: PlannerConfig | None = None,
+                 keyframes: tuple[np.ndarray, np.ndarray] | None = None):
         self.meta = meta
         self.field = field.eval()
         self.graph = graph
@@ -38,6 +39,8 @@ class LampMap:
         """Capture embeddings at the sampled nodes ``[K, d]`` (explicit baseline; evaluation only)."""
         self.traversal = traversal
         """Downsampled positions of the full traversal ``[T, 3]`` (display only)."""
+        self.keyframes = keyframes
+        """The keyframe memory ``(poses [M, 7], unit embeddings [M, d])`` or None (lamp_core.keyframes)."""
         self.path = path
         self.floorplan = None
         """The level's floor plan (:class:`lamp_core.floorplan.FloorPlan`, a Nav2 map) or None."""
@@ -79,7 +82,8 @@ class LampMap:
                     mu, kappa = self.field.predict(self.graph.poses)
                     self._planner = Planner(self.field, self.graph, mu, kappa, self._planner_config,
                                             visited=self.traversal, rig_offsets=self.rig_offsets,
-                                            found_calibration=self.meta.get("found_calibration"))
+                                            found_calibration=self.meta.get("found_calibration"),
+                                            keyframes=self.keyframes)
         return self._planner
 
     @property

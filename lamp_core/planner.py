@@ -96,6 +96,12 @@ class PlannerConfig:
     best pose anywhere: a pose that sees the target from afar no longer wins. 0: off. Fixed at load."""
     coarse_splat_range_m: float = 10.0
     """Splat range (m) and radius around the best cell in which the goal pose is chosen."""
+    keyframes: bool = True
+    """Score the bundle's keyframe memory (the capture poses the field fits worst, with their own
+    embeddings; ``lamp_core.keyframes``) beside the field in the coarse stage, when it has one."""
+    keyframe_margin: float = 0.0
+    """A keyframe becomes the goal when its embedding's cosine to the goal exceeds the field's best
+    coarse score by more than this."""
 
     def __post_init__(self) -> None:
         require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
@@ -189,13 +195,26 @@ def _np_qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _qmul(torch.from_numpy(np.asarray(a, np.float64)), torch.from_numpy(np.asarray(b, np.float64))).numpy()
 
 
+RANK_DECIMALS = 5
+"""Scores are compared at this many decimals when nodes are ranked (ties by node id). The cameras
+of one robot pose become nodes at one position with the same rig headings, so their scores are
+equal up to float32 rounding, which differs between a batch's matrix product and one query's:
+unrounded, a batched answer could name the twin node of the unbatched one."""
+
+
+def rank_key(scores: np.ndarray) -> np.ndarray:
+    """``scores`` rounded for ranking (see :data:`RANK_DECIMALS`)."""
+    return np.round(np.asarray(scores, dtype=np.float64), RANK_DECIMALS)
+
+
 class Planner:
     """Coarse + fine goal search on one level's map (field + sampled graph)."""
 
     def __init__(self, field_model, graph: "TopoGraph", node_mu: np.ndarray, node_kappa: np.ndarray,
                  config: PlannerConfig | None = None, visited: np.ndarray | None = None,
                  rig_offsets: np.ndarray | list[float] | None = None,
-                 found_calibration: dict[str, float] | None = None):
+                 found_calibration: dict[str, float] | None = None,
+                 keyframes: tuple[np.ndarray, np.ndarray] | None = None):
         self.field = field_model
         self.found_calibration = dict(found_calibration or FOUND_CALIBRATION)
         self.graph = graph
@@ -222,6 +241,7 @@ class Planner:
         self._init_support(self.config.edge_support_m, h)
         self.splat = self._init_splat(self.config)
         self._node_tree = cKDTree(self.node_pos)
+        self._init_keyframes(keyframes)
         pts = [self.node_pos] + [np.asarray(p, dtype=np.float64) for p in graph.polylines if len(p)]
         if visited is not None and len(visited):
             pts.append(np.asarray(visited, dtype=np.float64)[:, :3])
@@ -268,6 +288,22 @@ class Planner:
         mu, k = self.field.predict(self.sup_poses.reshape(-1, 7))
         self.sup_mu = mu.reshape(len(base), h, self.dim)
         self.sup_kappa = k.reshape(len(base), h)
+
+    def _init_keyframes(self, keyframes: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """``kf_poses [M, 7]``, ``kf_emb [M, d]`` and ``kf_anchor [M]``: the coarse pose each keyframe is
+        reached through (nearest in the floor plane; ``< K``: that node, else support point ``a - K``)."""
+        if keyframes is None or not len(keyframes[0]):
+            self.kf_poses, self.kf_emb = np.zeros((0, 7)), np.zeros((0, self.dim), np.float32)
+            self.kf_anchor = np.zeros(0, dtype=np.int64)
+            return
+        poses, emb = (np.asarray(a) for a in keyframes)
+        if emb.ndim != 2 or emb.shape[1] != self.dim or poses.shape != (len(emb), 7):
+            raise ValueError(f"keyframes must be poses [M, 7] and embeddings [M, {self.dim}], "
+                             f"got {poses.shape} and {emb.shape}")
+        self.kf_poses = np.asarray(poses, dtype=np.float64)
+        self.kf_emb = np.ascontiguousarray(emb, dtype=np.float32)
+        anchors = np.concatenate([self.node_pos[:, :2], self.sup_pos[:, :2]], 0)
+        self.kf_anchor = cKDTree(anchors).query(self.kf_poses[:, :2])[1].astype(np.int64)
 
     def _init_splat(self, cfg: PlannerConfig):
         """The load-time splat grid of the coarse poses' field outputs (see ``coarse_splat_cell_m``)."""
@@ -376,6 +412,7 @@ class Planner:
         few hundred nodes are sorted unless suppression needs more: a full sort of a city level's
         32,000 nodes cost 2.6 ms of a 26 ms query."""
         sep = self.config.candidate_separation_m
+        sims = rank_key(sims)
         n = len(sims)
         m = min(n, max(64, 32 * k))
         while True:
@@ -573,10 +610,12 @@ class Planner:
         K, H, d = self.heading_mu.shape
         HS = (self.heading_mu.reshape(K * H, d) @ Z).reshape(K, H, len(ok))  # [K, H, B]
         SS = (self.sup_mu.reshape(-1, d) @ Z).reshape(len(self.sup_mu), H, len(ok))  # [S, H, B]
+        KS = self.kf_emb @ Z if len(self.kf_emb) else None  # [M, B]
         coarse = []
         for b, (i, z, start, cfg) in enumerate(ok):
             try:
-                coarse.append((i, z, start, cfg, self._coarse(start, cfg, HS[:, :, b], SS[:, :, b], z)))
+                coarse.append((i, z, start, cfg, self._coarse(start, cfg, HS[:, :, b], SS[:, :, b], z,
+                                                              None if KS is None else KS[:, b])))
             except Exception as e:  # noqa: BLE001
                 out[i] = e
         t1 = time.perf_counter()
@@ -610,16 +649,17 @@ class Planner:
         return out
 
     def _coarse(self, start: np.ndarray, cfg: PlannerConfig, hs: np.ndarray, ss: np.ndarray,
-                z: np.ndarray | None = None) -> dict:
-        """The coarse stage of one query from its scores ``hs [K, H]`` (nodes) and ``ss [S, H]``
-        (edge support points): goal node, base pose, route, top-k candidates, confidence. With a
-        splat grid (and the goal ``z``), the goal pose is the best within the goal's splat region."""
+                z: np.ndarray | None = None, ks: np.ndarray | None = None) -> dict:
+        """The coarse stage of one query from its scores ``hs [K, H]`` (nodes), ``ss [S, H]`` (edge
+        support points) and ``ks [M]`` (keyframes): goal node, base pose, route, top-k candidates,
+        confidence. With a splat grid (and the goal ``z``), the goal pose is the best within the
+        goal's splat region."""
         best_h = hs.argmax(1)
         sims = hs[np.arange(len(hs)), best_h]
         region = self.splat_region(z) if z is not None else None
         pick_n, pick_s = (sims, ss) if region is None else \
             (np.where(region[0], sims, -np.inf), np.where(region[1][:, None], ss, -np.inf))
-        goal_node = int(np.argmax(pick_n))
+        goal_node = int(np.argmax(rank_key(pick_n)))
         start_node = self.nearest_node(start[:3])
         base_pose = self.heading_poses[goal_node, best_h[goal_node]]
         base_score = float(sims[goal_node])
@@ -631,12 +671,23 @@ class Planner:
                 goal_node, approach = self._approach(start_node, int(j))
                 base_pose = self.sup_poses[j, jh]
                 base_score, base_kappa = float(ss[j, jh]), float(self.sup_kappa[j, jh])
+        from_keyframe = False
+        if cfg.keyframes and ks is not None and len(ks):
+            j = int(np.argmax(ks))
+            if ks[j] > base_score + cfg.keyframe_margin:  # a pose the field smoothed away matches better
+                a, K = int(self.kf_anchor[j]), len(self.node_pos)
+                if a < K:
+                    goal_node, approach, base_kappa = a, np.zeros((0, 3)), float(self.heading_kappa[a, 0])
+                else:
+                    goal_node, approach = self._approach(start_node, a - K)
+                    base_kappa = float(self.sup_kappa[a - K, 0])
+                base_pose, base_score, from_keyframe = self.kf_poses[j], float(ks[j]), True
         nodes = self.route(start_node, goal_node)
         waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
         coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
         cands = [Candidate(i, self.heading_poses[i, best_h[i]].copy(), float(sims[i]),
                            float(self.heading_kappa[i, best_h[i]])) for i in self.top_candidates(sims, cfg.top_k)]
-        if approach.size or cands[0].node != goal_node:
+        if from_keyframe or approach.size or cands[0].node != goal_node:
             cands = [Candidate(goal_node, base_pose.copy(), base_score, base_kappa)] + cands[: cfg.top_k - 1]
         return {"sims": sims, "goal_node": goal_node, "start_node": start_node, "base_pose": base_pose,
                 "base_score": base_score, "base_kappa": base_kappa, "approach": approach, "nodes": nodes,

@@ -149,6 +149,7 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V("paper: nodes only", "coarse", "implicit", planner={"coarse_headings": 1, "edge_support_m": 0.0}),
         V("+ rig headings", "coarse", "implicit", planner={"edge_support_m": 0.0}),
         V("+ edge support points", "coarse", "implicit"),
+        V("without the keyframe memory", "coarse", "implicit", planner={"keyframes": False}),
         V("+ splat region (2 m cells, 10 m)", "coarse", "implicit",
           planner={"coarse_splat_cell_m": 2.0, "coarse_splat_range_m": 10.0}),
         V("fine off (default)", "fine", "implicit", planner={"fine": False}),

@@ -116,10 +116,11 @@ def cached_bundle(cache: Path, capture, cap_dir: Path, cfg, progress: bool) -> t
 
 def implicit_bytes(lamp_map, graph_bytes: int | None = None) -> int:
     """Bytes at rest of what the implicit map answers with: field, graph, traversal (the fine
-    stage's visited positions) and bundle.json (normalisation, rig); no evaluation or display
+    stage's visited positions), the keyframe memory if any, and bundle.json (normalisation, rig); no evaluation or display
     files. ``graph_bytes`` replaces the bundle graph's (a re-sampled graph)."""
     sizes = lamp_map.meta.get("sizes") or {}
     b = int(sizes.get("field.safetensors", 0)) + int(sizes.get("traversal.npy", 0))
+    b += int(sizes.get("keyframes.safetensors", 0))  # the keyframe memory answers queries too
     b += int(sizes.get("graph.npz", 0)) if graph_bytes is None else int(graph_bytes)
     if lamp_map.path is not None and (Path(lamp_map.path) / "bundle.json").is_file():
         b += (Path(lamp_map.path) / "bundle.json").stat().st_size
@@ -217,7 +218,7 @@ class SeedRun:
         info: dict[str, Any] = {}
         if v.kind == "implicit":
             g = self.graph(build, sampling)
-            lm = LampMap(m.meta, m.field, g, traversal=m.traversal, path=m.path,
+            lm = LampMap(m.meta, m.field, g, traversal=m.traversal, path=m.path, keyframes=m.keyframes,
                          planner_config=PlannerConfig().replace(**planner))
             _ = lm.planner  # the coarse-stage caches, outside the query timings
             info.update(bytes_at_rest=implicit_bytes(m, None if g is m.graph else graph_file_nbytes(g)),

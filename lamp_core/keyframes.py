@@ -1,0 +1,70 @@
+"""Keyframe memory: the capture poses whose embeddings the field explains worst, kept as they are.
+
+A neural field smooths: what few poses saw (a small object glimpsed from two or three places)
+is averaged away with what their neighbours saw. At build time the field is evaluated at every
+capture pose; the ``count`` poses of lowest cosine between the field's mean direction and the
+pose's own embedding are the ones it fits worst, and their pose and embedding (fp16) go into
+the bundle as ``keyframes.safetensors``. The coarse stage scores them beside the field
+(:class:`lamp_core.planner.Planner`): a keyframe whose embedding matches the goal better than
+the field's best pose by ``PlannerConfig.keyframe_margin`` becomes the goal. What is stored is
+what a robot run provides (poses and embeddings), a small fraction of it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+KEYFRAMES_FILE = "keyframes.safetensors"
+
+
+def field_fit(field_model, poses: np.ndarray, embeddings: np.ndarray, batch: int = 8192) -> np.ndarray:
+    """Cosine between the field's mean direction and the embedding at every pose ``[N]``."""
+    out = np.empty(len(poses), dtype=np.float32)
+    for s in range(0, len(poses), batch):
+        mu, _ = field_model.predict(poses[s:s + batch])
+        e = np.asarray(embeddings[s:s + batch], dtype=np.float32)
+        mu = mu / np.maximum(np.linalg.norm(mu, axis=1, keepdims=True), 1e-12)
+        e = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+        out[s:s + batch] = (mu * e).sum(1)
+    return out
+
+
+def select_keyframes(fit: np.ndarray, count: int) -> np.ndarray:
+    """Indices of the ``count`` worst-fitted poses (lowest ``fit``; ties by index), sorted."""
+    count = int(min(max(count, 0), len(fit)))
+    if count == 0:
+        return np.zeros(0, dtype=np.int64)
+    idx = np.argsort(fit, kind="stable")[:count]
+    return np.sort(idx)
+
+
+def save_keyframes(path: Path, poses: np.ndarray, embeddings: np.ndarray, fit: np.ndarray) -> None:
+    from safetensors.numpy import save_file
+
+    e = np.asarray(embeddings, dtype=np.float32)
+    e = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+    save_file({"poses": np.ascontiguousarray(poses, dtype=np.float32),
+               "embeddings": np.ascontiguousarray(e.astype(np.float16)),
+               "fit": np.ascontiguousarray(fit, dtype=np.float16)}, str(path))
+
+
+def load_keyframes(path: Path, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(poses [M, 7] float64, embeddings [M, d] float32, unit rows)``; BundleError if malformed."""
+    from safetensors.numpy import load_file
+
+    from .errors import BundleError
+
+    try:
+        t = load_file(str(path))
+        poses = np.asarray(t["poses"], dtype=np.float64)
+        emb = np.asarray(t["embeddings"], dtype=np.float32)
+    except Exception as e:  # noqa: BLE001 - a bad file is a bad bundle
+        raise BundleError(f"{path}: cannot read the keyframes: {e}") from None
+    if poses.ndim != 2 or poses.shape[1] != 7 or emb.shape != (len(poses), dim) or \
+            not (np.all(np.isfinite(poses)) and np.all(np.isfinite(emb))):
+        raise BundleError(f"{path}: keyframes must be poses [M, 7] and embeddings [M, {dim}] of finite numbers, "
+                          f"got {poses.shape} and {emb.shape}")
+    emb /= np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+    return poses, emb
