@@ -4,8 +4,8 @@ Starts ``lamp serve`` (``python -m app serve`` from ``--server-root``) on 127.0.
 either the simulated demo site of ``--preset`` (built once and cached in ``--data-dir``) or
 a prebuilt ``--bundle`` (imported through the admin API), waits for ``/readyz``, then sends
 ``POST /v1/query`` from 1, 4, 16 and 64 concurrent clients. The clients are coroutines of
-ONE asyncio process sharing one ``httpx.AsyncClient`` (keep-alive connections, one per
-client, reused), so the load generator costs the server little CPU: a thread per client
+ONE asyncio process sharing one ``aiohttp.ClientSession`` (keep-alive connections, one per
+client, reused; answers parsed with orjson), so the load generator costs the server little CPU: a thread per client
 with its own blocking client (the previous version) competed with the server for the same
 two cores.
 
@@ -39,7 +39,9 @@ import sys
 import time
 from pathlib import Path
 
+import aiohttp
 import httpx
+import orjson
 
 ROOT = Path(__file__).resolve().parents[1]
 ADMIN_KEY = "bench-admin-key-0123456789abcdef"
@@ -60,23 +62,53 @@ def percentile(xs: list[float], q: float) -> float:
     return s[lo] + (s[hi] - s[lo]) * (k - lo)
 
 
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (``lamp serve --workers N``: the supervisor and its workers)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
 def rss_mb(pid: int) -> dict[str, float]:
-    """``VmRSS`` (now) and ``VmHWM`` (peak) of a process, MB."""
-    out = {}
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith(("VmRSS:", "VmHWM:")):
-                k, v = line.split(":", 1)
-                out[k] = round(int(v.split()[0]) / 1024, 1)
-    except OSError:
-        pass
-    return {"rss_mb": out.get("VmRSS"), "peak_rss_mb": out.get("VmHWM")}
+    """``VmRSS`` (now) and ``VmHWM`` (peak) summed over the server's processes, MB (with
+    several workers also ``per_process``: the largest one's RSS)."""
+    tot = {"VmRSS": 0.0, "VmHWM": 0.0}
+    largest = 0.0
+    pids = process_tree(pid)
+    for p in pids:
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith(("VmRSS:", "VmHWM:")):
+                    k, v = line.split(":", 1)
+                    mb = int(v.split()[0]) / 1024
+                    tot[k] += mb
+                    if k == "VmRSS":
+                        largest = max(largest, mb)
+        except OSError:
+            pass
+    out = {"rss_mb": round(tot["VmRSS"], 1), "peak_rss_mb": round(tot["VmHWM"], 1)}
+    if len(pids) > 1:
+        out.update(processes=len(pids), largest_rss_mb=round(largest, 1))
+    return out
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU time (s) of a process, all its threads (``/proc/<pid>/stat``)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User + system CPU time (s) of the server's processes, all threads (``/proc/<pid>/stat``)."""
+    total = 0.0
+    for p in process_tree(pid):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def wait_ready(base: str, proc: subprocess.Popen, timeout: float) -> float:
@@ -130,8 +162,13 @@ async def run_level(base: str, bodies: list[dict], clients: int, seconds: float,
     server: dict[str, list[float]] = {"total": [], "coarse": [], "fine": []}
     errors: dict[str, int] = {}
     counter = 0
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=base, timeout=300, limits=limits) as client:
+    payloads = [orjson.dumps(b) for b in bodies]
+    # aiohttp (C HTTP parser) + orjson: ~1/3 of httpx's CPU per 130 KB answer, which on 2 cores
+    # is CPU the server does not have to share with its load generator.
+    connector = aiohttp.TCPConnector(limit=clients, force_close=False)
+    timeout = aiohttp.ClientTimeout(total=300)
+    headers = {"Content-Type": "application/json"}
+    async with aiohttp.ClientSession(base_url=base, connector=connector, timeout=timeout) as client:
         start = time.perf_counter()
         t_measure = start + warmup
         t_end = t_measure + seconds
@@ -142,15 +179,16 @@ async def run_level(base: str, bodies: list[dict], clients: int, seconds: float,
                 now = time.perf_counter()
                 if now >= t_end:
                     return
-                body = bodies[counter % len(bodies)]
+                body = payloads[counter % len(payloads)]
                 counter += 1
                 t0 = time.perf_counter()
                 try:
-                    r = await client.post("/v1/query", json=body)
+                    async with client.post("/v1/query", data=body, headers=headers) as r:
+                        raw = await r.read()
                     dt = time.perf_counter() - t0
-                    key = None if r.status_code == 200 else f"HTTP {r.status_code}"
-                    timing = r.json().get("timing_ms", {}) if key is None else {}
-                except httpx.HTTPError as e:
+                    key = None if r.status == 200 else f"HTTP {r.status}"
+                    timing = orjson.loads(raw).get("timing_ms", {}) if key is None else {}
+                except (aiohttp.ClientError, asyncio.TimeoutError) as e:
                     dt, key, timing = time.perf_counter() - t0, type(e).__name__, {}
                 if t0 < t_measure or t0 + dt > t_end:
                     continue  # only requests wholly inside the measured window count
@@ -208,11 +246,11 @@ def markdown(res: dict) -> str:
     lines = [
         f"# Service benchmark — `{res['name']}`",
         "",
-        f"`POST /v1/query` through real HTTP to `{' '.join(res['command'])}` on 127.0.0.1 (one uvicorn "
-        f"worker, server torch threads: {res['server_threads'] or 'service default'}), site `{res['site_id']}` "
+        f"`POST /v1/query` through real HTTP to `{' '.join(res['command'])}` on 127.0.0.1 ({res.get('server_workers') or 1} "
+        f"worker process(es), server torch threads: {res['server_threads'] or 'service default'}), site `{res['site_id']}` "
         f"(simulated sensor, {res['nodes']} graph nodes), {res['distinct_texts']} distinct goal texts (embeddings "
         f"cached after the warm-up pass), options `{json.dumps(res['options'])}`. Load generator: one asyncio "
-        f"process, one shared `httpx.AsyncClient` with a keep-alive connection per client; each level measured "
+        f"process, one shared `aiohttp.ClientSession` with a keep-alive connection per client, answers parsed with orjson; each level measured "
         f"for {res['seconds_per_level']} s after {res['warmup_seconds']} s of warm-up at that concurrency.",
         "",
         f"Machine: {m['cpus']} CPUs, {m['platform']}, Python {m['python']}; load average at start "
@@ -256,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="service data dir (default .lamp/bench-data/<name>; reused so a demo is built once)")
     ap.add_argument("--server-root", type=Path, default=ROOT, help="source tree the server runs from")
     ap.add_argument("--server-threads", type=int, default=None, help="LAMP_TORCH_THREADS of the server")
+    ap.add_argument("--server-workers", type=int, default=None, help="LAMP_WORKERS of the server (lamp serve "
+                                                                      "--workers; CPU and RSS are summed over them)")
     ap.add_argument("--server-env", action="append", default=[], metavar="K=V", help="extra server env")
     ap.add_argument("--concurrency", default="1,4,16,64")
     ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per concurrency level")
@@ -279,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
                PYTHONPATH=str(args.server_root) + os.pathsep + env.get("PYTHONPATH", ""))
     if args.server_threads is not None:
         env["LAMP_TORCH_THREADS"] = str(args.server_threads)
+    if args.server_workers is not None:
+        env["LAMP_WORKERS"] = str(args.server_workers)
     for kv in args.server_env:
         k, _, v = kv.partition("=")
         env[k] = v
@@ -336,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {
         "name": name, "preset": None if args.bundle else args.preset, "bundle": str(args.bundle) if args.bundle else None,
         "seed": args.seed, "site_id": site_id, "nodes": nodes, "command": cmd, "server_root": str(args.server_root),
-        "server_threads": args.server_threads, "server_env": args.server_env,
+        "server_threads": args.server_threads, "server_workers": args.server_workers, "server_env": args.server_env,
         "distinct_texts": len({b["goal"]["text"] for b in bodies}), "options": bodies[0]["options"],
         "seconds_per_level": args.seconds, "warmup_seconds": args.warmup_seconds, "ready_s": round(ready_s, 1),
         "cold_text_embed_ms": {"n": len(cold), "p50": round(percentile(cold, 0.5), 2)},
