@@ -104,17 +104,22 @@ def test_two_pages_own_queries_and_a_shared_live_layer():
                 assert b.layers.query.goal is None and b.layers.heatmap.image is None and b.last_response is None
                 np.testing.assert_allclose(b.start_pose, b_start)
                 assert _goal_box(b_page).input_value() == ""
+                a.heatmap_panel.opacity.value = 1.0  # exact viridis colours in A's frame
+                a_page.wait_for_timeout(700)
+                e = a.frame.extent  # straight down on the level's centre (+z forward = world -z)
+                top = dict(wxyz=(0.0, 1.0, 0.0, 0.0), position=(0.0, 0.0, 1.3 * e), fov=0.9, transport_format="png",
+                           timeout=60)
+                # A's own routes, before a live route can lie over them (robots drive the same roads,
+                # so the live line may cover the coarse one wherever they share an edge).
+                own = a.client.get_render(420, 420, **top)
                 # A robot's query on the shared live feed reaches both pages.
                 r = {**a.build_request("the loading dock"), "client_id": "amr-07"}
                 backend.publish(r, backend.answer(r))
                 assert viewer.wait_live(10)
                 for s in (a, b):
                     _wait(lambda s=s: "amr-07" in s.layers.live.tags, 10, "the live layer")
-                a.heatmap_panel.opacity.value = 1.0  # exact viridis colours in A's frame
                 a_page.wait_for_timeout(700)
-                e = a.frame.extent  # straight down on the level's centre (+z forward = world -z)
-                renders = [s.client.get_render(420, 420, wxyz=(0.0, 1.0, 0.0, 0.0), position=(0.0, 0.0, 1.3 * e),
-                                               fov=0.9, transport_format="png", timeout=60) for s in (a, b)]
+                renders = [s.client.get_render(420, 420, **top) for s in (a, b)]
             finally:
                 browser.close()
     finally:
@@ -123,7 +128,7 @@ def test_two_pages_own_queries_and_a_shared_live_layer():
     from PIL import Image
     dump = os.environ.get("LAMP_RENDER_DUMP")
     if dump:
-        Image.fromarray(np.concatenate(renders, 1)).save(dump, format="png")
+        Image.fromarray(np.concatenate([own, *renders], 1)).save(dump, format="png")
     img_a, img_b = renders
     assert img_a.shape == img_b.shape == (420, 420, 4)
     # B never searched: the robot's route is all it shows in the live colour's hue (A has it too, under
@@ -133,7 +138,7 @@ def test_two_pages_own_queries_and_a_shared_live_layer():
     t, dist = C.viridis_scalar(img_a[img_a[..., 3] > 0])
     vir = dist < 12
     assert vir.sum() > 3000 and (t[vir] < 0.35).sum() > 100 and (t[vir] > 0.65).sum() > 100
-    assert _near(img_a, C.COARSE_PATH_COLOR, 40).sum() > 50 and _near(img_a, C.FINE_PATH_COLOR, 40).sum() > 5
+    assert _near(own, C.COARSE_PATH_COLOR, 40).sum() > 50 and _near(own, C.FINE_PATH_COLOR, 40).sum() > 5
     assert _near(img_b, C.COARSE_PATH_COLOR, 40).sum() == 0 and _near(img_b, C.FINE_PATH_COLOR, 40).sum() == 0
     _, dist_b = C.viridis_scalar(img_b[img_b[..., 3] > 0])
     assert (dist_b < 12).mean() < 0.05, "B shows a heatmap it never asked for"
