@@ -32,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", required=True)
     ap.add_argument("--fractions", default="0,0.0025,0.005,0.01,0.02,0.04,0.08,1")
     ap.add_argument("--margins", default="-0.05,0,0.05")
+    ap.add_argument("--planner", default="{}", help="JSON of further PlannerConfig fields for every row "
+                                                    "(e.g. the splat region)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
@@ -81,14 +83,14 @@ def main(argv: list[str] | None = None) -> int:
         idx = select_keyframes(fit, count)
         kf = (cap.poses[idx], emb[idx]) if count else None
         for mg in (margins if count else [0.0]) + ([-1e9] if f >= 1 else []):
-            res = run(kf, PlannerConfig(keyframe_margin=mg))
+            res = run(kf, PlannerConfig(keyframe_margin=mg, **json.loads(args.planner)))
             rows.append({"fraction": f, "keyframes": count, "bytes_fp16": count * (cap.poses.shape[1] * 4 + emb.shape[1] * 2 + 2),
                          "margin": mg, **res})
             print(f"keyframes {count:6d} ({f:.2%}) margin {mg:+.2f}: easy {res['easy']['sr']:.3f} "
                   f"hard {res['hard']['sr']:.3f}", flush=True)
 
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    meta = {"name": args.name, "capture": str(args.capture), "bundle": str(args.bundle), "poses": len(cap.poses),
+    meta = {"name": args.name, "planner": json.loads(args.planner), "capture": str(args.capture), "bundle": str(args.bundle), "poses": len(cap.poses),
             "fit_cos": {"mean": float(fit.mean()), "q01": float(np.quantile(fit, 0.01)),
                         "q05": float(np.quantile(fit, 0.05)), "median": float(np.median(fit))},
             "queries": len(queries) * len(start_poses), "field_bytes": int(base.meta["sizes"]["field.safetensors"])}
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
              f"(simulated sensor); field fit (cosine of the field's mean direction to each pose's embedding): mean "
              f"{meta['fit_cos']['mean']:.3f}, 1% quantile {meta['fit_cos']['q01']:.3f}, 5% {meta['fit_cos']['q05']:.3f}. "
              f"{meta['queries']} present queries (first two phrasings × 3 starts), coarse stage only, success within "
-             f"{truth['success_radius_m']} m. Keyframes: the worst-fitted poses; a keyframe is the goal when its "
+             f"{truth['success_radius_m']} m; planner options {args.planner}. Keyframes: the worst-fitted poses; a keyframe is the goal when its "
              "cosine to the goal beats the field's best coarse score by more than the margin. Margin −inf with "
              "every pose = the dense node map (no field).", "",
              "| keyframes | share of poses | bytes (fp16) | margin | SR easy | SR hard | median GDist easy (m) "
