@@ -125,6 +125,23 @@ def wait_ready(base: str, proc: subprocess.Popen, timeout: float) -> float:
     raise TimeoutError(f"server not ready after {timeout:.0f} s")
 
 
+def wait_all_workers(base: str, site_id: str, level: str, workers: int, timeout: float) -> None:
+    """Until ``/healthz`` (a new connection each time: the kernel hands it to any worker) has shown
+    every slot serving ``site_id/level`` at its newest version."""
+    deadline = time.monotonic() + timeout
+    newest, seen = 0, {}
+    while time.monotonic() < deadline:
+        h = httpx.get(f"{base}/healthz", timeout=30).json()
+        v = max([m["version"] for m in h.get("maps", []) if (m["site_id"], m["level_name"]) == (site_id, level)]
+                or [0])
+        newest = max(newest, v)
+        seen[(h.get("worker") or {}).get("slot")] = v
+        if len(seen) >= workers and all(x == newest for x in seen.values()):
+            return
+        time.sleep(0.1)
+    raise TimeoutError(f"not every worker serves {site_id}/{level} after {timeout:.0f} s: {seen}")
+
+
 def import_bundle(base: str, data_dir: Path, bundle: Path) -> dict:
     """Copy ``bundle`` into the data dir (server-side imports must lie there) and PUT it."""
     meta = json.loads((bundle / "bundle.json").read_text())
@@ -340,6 +357,10 @@ def main(argv: list[str] | None = None) -> int:
             truth = json.loads(args.truth.read_text()) if args.truth else None
         else:
             site_id, level, truth = demo_target(base, data_dir, args.preset, args.seed)
+        if (args.server_workers or 1) > 1:  # every worker serving the map, not only the one that imported it
+            t = time.monotonic()
+            wait_all_workers(base, site_id, level, args.server_workers, args.ready_timeout)
+            ready_s += time.monotonic() - t
         print(f"bench: ready after {ready_s:.1f} s", flush=True)
         site = httpx.get(f"{base}/v1/sites/{site_id}", timeout=30).json()
         nodes = sum(lv.get("node_count", 0) for lv in site.get("levels", []))
