@@ -191,6 +191,10 @@ class QueryOptions(_Strict):
                              description="Seed of fine-stage sampling (queries are deterministic).")
     found_threshold: float | None = Field(
         None, ge=0, le=1, description="Confidence below which the answer says `found: false` (planner default).")
+    keyframes: bool | None = Field(None, strict=True, description="Score the map's keyframe memory beside the "
+                                                               "field in the coarse stage (omitted: on).")
+    keyframe_margin: float | None = Field(None, ge=-2, le=2, description="A keyframe is the goal when its cosine "
+                                          "beats the field's best coarse score by more than this (default 0).")
     return_node_scores: bool = Field(False, strict=True,
                                      description="Include the cosine of every graph node (`node_scores`).")
     nav_path_spacing_m: float | None = Field(

@@ -234,6 +234,25 @@ def test_option_errors(tiny_client, tiny_query, problem):
     problem(tiny_client.post("/v1/query", json={**tiny_query, "options": {"frobnicate": 1}}), 400, "BAD_REQUEST")
 
 
+def test_keyframe_options(tiny_client, tiny_query, tiny_bundle, problem):
+    """``options.keyframes`` / ``keyframe_margin`` reach the planner: with the memory off, or outbid
+    by a margin no cosine can pass, the goal is the field's; the map does have a keyframe memory."""
+    from lamp_core.bundle import read_meta
+
+    assert read_meta(tiny_bundle)["keyframes"]["count"] > 0
+
+    def goal(options):
+        r = tiny_client.post("/v1/query", json={**tiny_query, "options": options})
+        assert r.status_code == 200, r.text
+        return r.json()["goal"]["pose"]["position"]
+
+    assert goal({"keyframes": False}) == goal({"keyframe_margin": 2.0})
+    goal({"keyframes": True, "keyframe_margin": -0.5})  # accepted: the memory may win more often
+    problem(tiny_client.post("/v1/query", json={**tiny_query, "options": {"keyframes": "no"}}), 400, "BAD_REQUEST")
+    problem(tiny_client.post("/v1/query", json={**tiny_query, "options": {"keyframe_margin": 5}}), 400,
+            "BAD_REQUEST")
+
+
 def test_no_valid_route(fresh_tiny_client, tiny_bundle, tmp_path, clone, auth, problem):
     """A map whose graph has no edges cannot route between distinct nodes."""
     from lamp_core.graph import TopoGraph
