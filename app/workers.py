@@ -89,8 +89,8 @@ def worker_settings(settings: Settings, slot: int) -> Settings:
     update: dict[str, Any] = {"worker_slot": slot}
     if slot != 0:
         update["viewer"] = False
-    if f"{ENV_PREFIX}SYNC_INTERVAL_S" not in os.environ:
-        update["sync_interval_s"] = min(settings.sync_interval_s, WORKER_SYNC_INTERVAL_S)
+    if "sync_interval_s" not in settings.model_fields_set:  # not given (LAMP_SYNC_INTERVAL_S unset)
+        update["sync_interval_s"] = WORKER_SYNC_INTERVAL_S
     return settings.model_copy(update=update)
 
 

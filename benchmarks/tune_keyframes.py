@@ -38,12 +38,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
 
-    from lamp_core.threads import ThreadChoice, apply_threads, available_cores
+    from lamp_core.threads import apply_threads, choose_threads
 
-    apply_threads(ThreadChoice(args.threads, "flag", "bench", available_cores()))
+    apply_threads(choose_threads("bench", args.threads))
     from lamp_core.bundle import load_bundle
     from lamp_core.capture import read_capture
-    from lamp_core.encoders import get_encoder
+    from lamp_core.encoders import get_encoder, normalize_rows
     from lamp_core.evaluate import Scorer, truth_starts
     from lamp_core.keyframes import field_fit, select_keyframes
     from lamp_core.lampmap import LampMap
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     truth = json.loads((args.capture / "truth.json").read_text())
     base = load_bundle(args.bundle)
     cap = read_capture(args.capture, require_embeddings=True)
-    emb = cap.embeddings / np.linalg.norm(cap.embeddings, axis=1, keepdims=True)
+    emb = normalize_rows(cap.embeddings)
     fit = field_fit(base.field, cap.poses, emb)
     enc = get_encoder(base.encoder_id)
     starts, start_poses = truth_starts(truth, 3)

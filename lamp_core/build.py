@@ -235,7 +235,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         with stages("keyframes", f"{cfg.keyframe_fraction:.1%} of {len(capture)} poses"):
             fit = field_fit(field_model, capture.poses, emb)
             idx = select_keyframes(fit, int(round(cfg.keyframe_fraction * len(capture))))
-            keyframes = (capture.poses[idx], emb[idx], fit[idx])
+            keyframes = (capture.poses[idx], emb[idx])
             kf_meta = {"count": int(len(idx)), "fraction": float(cfg.keyframe_fraction),
                        "fit_cos_mean": float(fit.mean()),
                        "fit_cos_max_kept": float(fit[idx].max()) if len(idx) else None}

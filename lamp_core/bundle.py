@@ -65,11 +65,11 @@ def sha256_file(path: Path) -> str:
 
 def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, graph,
                 explicit: np.ndarray | None = None, traversal: np.ndarray | None = None,
-                floorplan=None, keyframes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Path:
+                floorplan=None, keyframes: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
     """Write a bundle atomically. ``meta`` holds site, level, elevation, encoder, embedding_dim and
     any summaries; format, field description, file hashes, map id and creation time are added.
     ``floorplan`` (a :class:`lamp_core.floorplan.FloorPlan`) is stored as a Nav2 map;
-    ``keyframes`` ``(poses, embeddings, fit)`` as the keyframe memory (:mod:`lamp_core.keyframes`)."""
+    ``keyframes`` ``(poses, embeddings)`` as the keyframe memory (:mod:`lamp_core.keyframes`)."""
     from .field import save_field
 
     for key in ("site", "level", "encoder", "embedding_dim"):

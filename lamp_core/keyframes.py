@@ -16,19 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .encoders import normalize_rows
+
 KEYFRAMES_FILE = "keyframes.safetensors"
 
 
-def field_fit(field_model, poses: np.ndarray, embeddings: np.ndarray, batch: int = 8192) -> np.ndarray:
-    """Cosine between the field's mean direction and the embedding at every pose ``[N]``."""
-    out = np.empty(len(poses), dtype=np.float32)
-    for s in range(0, len(poses), batch):
-        mu, _ = field_model.predict(poses[s:s + batch])
-        e = np.asarray(embeddings[s:s + batch], dtype=np.float32)
-        mu = mu / np.maximum(np.linalg.norm(mu, axis=1, keepdims=True), 1e-12)
-        e = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
-        out[s:s + batch] = (mu * e).sum(1)
-    return out
+def field_fit(field_model, poses: np.ndarray, embeddings: np.ndarray, batch: int = 16384) -> np.ndarray:
+    """Cosine between the field's mean direction and the embedding at every pose ``[N]`` (the field
+    evaluated ``batch`` poses at a time)."""
+    mu, _ = field_model.predict(poses, batch_size=batch)
+    return (normalize_rows(mu) * normalize_rows(embeddings)).sum(1)
 
 
 def select_keyframes(fit: np.ndarray, count: int) -> np.ndarray:
@@ -40,14 +37,12 @@ def select_keyframes(fit: np.ndarray, count: int) -> np.ndarray:
     return np.sort(idx)
 
 
-def save_keyframes(path: Path, poses: np.ndarray, embeddings: np.ndarray, fit: np.ndarray) -> None:
+def save_keyframes(path: Path, poses: np.ndarray, embeddings: np.ndarray) -> None:
+    """Poses (float32) and unit embeddings (fp16) as ``safetensors``."""
     from safetensors.numpy import save_file
 
-    e = np.asarray(embeddings, dtype=np.float32)
-    e = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
     save_file({"poses": np.ascontiguousarray(poses, dtype=np.float32),
-               "embeddings": np.ascontiguousarray(e.astype(np.float16)),
-               "fit": np.ascontiguousarray(fit, dtype=np.float16)}, str(path))
+               "embeddings": np.ascontiguousarray(normalize_rows(embeddings).astype(np.float16))}, str(path))
 
 
 def load_keyframes(path: Path, dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -66,5 +61,4 @@ def load_keyframes(path: Path, dim: int) -> tuple[np.ndarray, np.ndarray]:
             not (np.all(np.isfinite(poses)) and np.all(np.isfinite(emb))):
         raise BundleError(f"{path}: keyframes must be poses [M, 7] and embeddings [M, {dim}] of finite numbers, "
                           f"got {poses.shape} and {emb.shape}")
-    emb /= np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
-    return poses, emb
+    return poses, normalize_rows(emb)

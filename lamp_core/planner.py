@@ -452,6 +452,16 @@ class Planner:
         inner = pl[(cum > 1e-9) & (cum < along - 1e-9)]
         return end, inner
 
+    def best_coarse_score(self, z: np.ndarray) -> float:
+        """The best score this planner's coarse stage can reach for unit ``z [d]``: nodes at the
+        coarse headings, edge support points, and keyframes less ``keyframe_margin``."""
+        best = float(self.heading_similarities(z).max())
+        if len(self.sup_pos):
+            best = max(best, float((self.sup_mu @ z).max()))
+        if self.config.keyframes and len(self.kf_emb):
+            best = max(best, float((self.kf_emb @ z).max()) - self.config.keyframe_margin)
+        return best
+
     @staticmethod
     def found_features(hs: np.ndarray, ss: np.ndarray) -> tuple[float, float]:
         """The inputs of :meth:`confidence` from one query's coarse scores ``hs`` (nodes × headings)

@@ -281,16 +281,14 @@ def ros_pose(position, quat) -> dict[str, Any]:
 
 
 def base_pose(position, yaw: float, elevation: float) -> dict[str, Any]:
-    """A REP 103 ``base_link`` pose at ground height ``elevation`` with heading ``yaw``
-    (the quaternion of ``geometry.base_quat_from_yaw``, written out: this runs per answered pose)."""
-    h = 0.5 * float(yaw)
-    return {"position": {"x": float(position[0]), "y": float(position[1]), "z": float(elevation)},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(h), "w": math.cos(h)}}
+    """A REP 103 ``base_link`` pose at ground height ``elevation`` with heading ``yaw``."""
+    return base_poses([list(position)[:2]], [yaw], elevation)[0]
 
 
 def base_poses(points, yaws, elevation: float) -> list[dict[str, Any]]:
-    """:func:`base_pose` of each of ``points [P, >=2]`` with headings ``yaws [P]`` (one numpy pass
-    for the trigonometry, then plain dicts: a city route has thousands of waypoints)."""
+    """REP 103 ``base_link`` poses at ground height ``elevation`` of ``points [P, >=2]`` with
+    headings ``yaws [P]`` (the quaternion of ``geometry.base_quat_from_yaw``, written out; one numpy
+    pass for the trigonometry, then plain dicts: a city route has thousands of waypoints)."""
     pts = np.asarray(points, dtype=np.float64).reshape(len(yaws), -1)
     h = 0.5 * np.asarray(yaws, dtype=np.float64).reshape(-1)
     z = float(elevation)

@@ -686,19 +686,9 @@ class Site:
         return level
 
     def level_scores(self, z: np.ndarray) -> dict[str, float]:
-        """Best coarse cosine of unit ``z [d]`` on every level: nodes at the planner's headings, the
-        edge support points and the keyframe memory (what each level's coarse stage maximises; a
-        keyframe counts less its ``keyframe_margin``)."""
-        out = {}
-        for lv in self.levels:
-            p = self.maps[lv].planner
-            best = float(p.heading_similarities(z).max())
-            if len(p.sup_pos):
-                best = max(best, float((p.sup_mu @ z).max()))
-            if p.config.keyframes and len(p.kf_emb):
-                best = max(best, float((p.kf_emb @ z).max()) - p.config.keyframe_margin)
-            out[lv] = best
-        return out
+        """Best coarse score of unit ``z [d]`` on every level (``Planner.best_coarse_score``: what
+        each level's coarse stage maximises)."""
+        return {lv: self.maps[lv].planner.best_coarse_score(z) for lv in self.levels}
 
     def door_start_pose(self, level: str, pose: DoorPose) -> np.ndarray:
         """A camera pose ``[7]`` at a door: the level's median camera height, facing the door's yaw

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..baselines import (BaselineResult, GridConfig, GridMap, NodeMap, Router, graph_file_nbytes,
                          match_grid_cells, match_node_count, resident_nbytes)
-from ..bundle import sha256_file
+from ..bundle import PART_ROLES, sha256_file
 from ..errors import ConfigError
 from ..evaluate import Scorer, truth_starts
 from .config import BENCH_PRESETS, BenchPreset, Variant, canonical, default_variants
@@ -114,13 +114,17 @@ def cached_bundle(cache: Path, capture, cap_dir: Path, cfg, progress: bool) -> t
     return out, time.perf_counter() - t
 
 
+ANSWERING_ROLES = ("field", "graph", "traversal", "keyframes")
+"""Bundle part roles (``lamp_core.bundle.PART_ROLES``) that answer a query."""
+
+
 def implicit_bytes(lamp_map, graph_bytes: int | None = None) -> int:
-    """Bytes at rest of what the implicit map answers with: field, graph, traversal (the fine
-    stage's visited positions), the keyframe memory if any, and bundle.json (normalisation, rig); no evaluation or display
-    files. ``graph_bytes`` replaces the bundle graph's (a re-sampled graph)."""
+    """Bytes at rest of what the implicit map answers with: the bundle's parts of the roles in
+    :data:`ANSWERING_ROLES` (field, graph, traversal: the fine stage's visited positions, the
+    keyframe memory) and bundle.json (normalisation, rig); no evaluation or display files.
+    ``graph_bytes`` replaces the bundle graph's (a re-sampled graph)."""
     sizes = lamp_map.meta.get("sizes") or {}
-    b = int(sizes.get("field.safetensors", 0)) + int(sizes.get("traversal.npy", 0))
-    b += int(sizes.get("keyframes.safetensors", 0))  # the keyframe memory answers queries too
+    b = sum(int(n) for f, n in sizes.items() if PART_ROLES.get(f) in ANSWERING_ROLES and f != "graph.npz")
     b += int(sizes.get("graph.npz", 0)) if graph_bytes is None else int(graph_bytes)
     if lamp_map.path is not None and (Path(lamp_map.path) / "bundle.json").is_file():
         b += (Path(lamp_map.path) / "bundle.json").stat().st_size

@@ -40,7 +40,7 @@ def test_keyframes_round_trip_in_fp16_and_old_bundles_load(tmp_path, toy_field, 
     emb = _unit(rng.normal(size=(4, 32)))
     poses = toy_graph.poses[:4]
     out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph,
-                      keyframes=(poses, emb, np.full(4, 0.5)))
+                      keyframes=(poses, emb))
     meta = json.loads((out / "bundle.json").read_text())
     assert meta["format"] == "lamp-bundle/2" and meta["parts"][KEYFRAMES_FILE]["role"] == "keyframes"
     assert meta["served_bytes"] == sum((out / f).stat().st_size for f in meta["files"])
