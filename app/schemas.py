@@ -177,14 +177,18 @@ class QueryOptions(_Strict):
     """Planner options; omitted ones take the map's defaults (``PlannerConfig``)."""
 
     top_k: int = Field(5, ge=1, description="Number of candidate goals returned (distinct places).")
-    fine: bool | None = Field(None, strict=True, description="Run the fine stage (omitted: the planner's default).")
+    fine: bool | None = Field(None, strict=True, description="Run the fine stage's field search (omitted: the "
+                                                           "planner's default, off); the approach step runs either way.")
     lambda_dist: float | None = Field(None, ge=0, le=1000,
                                       description="Distance penalty (per m) of the fine stage (paper: 5).")
     n_candidates: int | None = Field(None, ge=1, le=4096, description="Candidate poses of the fine stage.")
     candidate_radius_m: float | None = Field(None, gt=0, le=100, description="Radius of fine candidates (m).")
     refine_steps: int | None = Field(None, ge=0, le=500, description="Adam steps of the fine stage.")
     max_offset_from_visited_m: float | None = Field(
-        None, ge=0, le=100, description="How far (m) the refined goal may be from a visited position.")
+        None, ge=0, le=100, description="How far (m) the refined and approached goal may be from a visited position.")
+    approach_m: float | None = Field(
+        None, ge=0, le=100, description="The goal's last step (m) along its camera's optical axis, towards what it "
+                                        "sees (default 2; 0: the goal is the pose the target is seen from).")
     candidate_separation_m: float | None = Field(None, ge=0, le=1000,
                                                  description="Minimum distance (m) between top-k candidates.")
     seed: int | None = Field(None, ge=0, le=2**32 - 1,

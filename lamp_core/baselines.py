@@ -1,7 +1,8 @@
 """Explicit language maps the implicit map is compared against (the paper's baselines).
 
 * **Node maps** (LM-Nav / HOV-SG style, :class:`NodeMap`): an embedding stored at each of a
-  set of poses; a query picks the pose whose stored embedding is most similar to the goal.
+  set of poses; a query picks the pose whose stored embedding is most similar to the goal and
+  goes on ``approach_m`` along its optical axis, as the implicit map's fine stage does.
   Variants: *dense* (every capture pose), *sparse, memory-matched* (the node count whose
   bytes equal the implicit bundle's, :func:`match_node_count`) and *sparse, count-matched*
   (the implicit map's own sampled nodes, :class:`ExplicitNodeMap`).
@@ -36,7 +37,8 @@ from scipy.spatial import cKDTree
 
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
-from .planner import Planner
+from .geometry import yaw_from_camera_quat
+from .planner import Planner, PlannerConfig
 
 
 @dataclass
@@ -152,7 +154,7 @@ class NodeMap:
     """
 
     def __init__(self, poses: np.ndarray, emb: np.ndarray, router: Router, *, rows_are_nodes: bool = False,
-                 graph_bytes: int | None = None):
+                 graph_bytes: int | None = None, approach_m: float | None = None):
         emb = np.asarray(emb, dtype=np.float32)
         if emb.ndim != 2 or len(emb) != len(poses) or len(emb) == 0:
             raise QueryError(f"node map needs [M, d] embeddings for its {len(poses)} poses, got {emb.shape}",
@@ -166,6 +168,8 @@ class NodeMap:
             raise QueryError(f"{len(poses)} rows but the graph has {router.graph.num_nodes} nodes", code="NO_BASELINE")
         self.row_node = np.arange(len(poses)) if rows_are_nodes else router.nearest(self.poses[:, :3])  # [M]
         self._graph_bytes = graph_bytes
+        self.approach_m = PlannerConfig.approach_m if approach_m is None else float(approach_m)
+        require(self.approach_m >= 0, "NodeMap", "approach_m", approach_m, "must be >= 0")
 
     def nbytes(self) -> int:
         """Bytes of the stored vectors (float32)."""
@@ -190,9 +194,13 @@ class NodeMap:
         sims = self.emb @ z  # [M]
         best = int(np.argmax(sims))
         node = int(self.row_node[best])
-        nodes, pts, length = self.router.path(start_pose, node, None if self.rows_are_nodes else self.poses[best, :3])
-        return BaselineResult(self.poses[best].copy(), node, float(sims[best]), nodes, length,
-                              (time.perf_counter() - t0) * 1e3, pts)
+        # The same approach step as the implicit map's fine stage: on along the best pose's optical axis.
+        goal = self.poses[best].copy()
+        yaw = float(yaw_from_camera_quat(goal[3:]))
+        goal[:2] += self.approach_m * np.array([np.cos(yaw), np.sin(yaw)])
+        nodes, pts, length = self.router.path(start_pose, node, goal[:3] if self.approach_m > 0 or
+                                              not self.rows_are_nodes else None)
+        return BaselineResult(goal, node, float(sims[best]), nodes, length, (time.perf_counter() - t0) * 1e3, pts)
 
 
 class ExplicitNodeMap(NodeMap):

@@ -7,7 +7,8 @@ on the graph, the paths A* would find) from the node nearest the start.
 Fine: sample candidate poses around that pose (kept near positions the robot visited),
 take the best ``x_best``, then run Adam on a pose offset ``dx`` (x, y, yaw) maximising
 ``sim(F(x_best + dx), z) - λ·‖t_best - t‖`` (metres, λ = 5 as in the paper). The refined
-goal stays within ``max_offset_from_visited_m`` of a visited position.
+goal stays within ``max_offset_from_visited_m`` of a visited position. Last, the goal moves
+``approach_m`` along its camera's optical axis, towards what it sees (``approach_view``).
 """
 
 from __future__ import annotations
@@ -53,15 +54,25 @@ class PlannerConfig:
     refine_lr: float = 0.03
     """Adam learning rate (metres for the position offset, radians for the yaw offset)."""
     max_offset_from_visited_m: float = 2.0
-    """The refined goal is kept within this distance of a position the robot visited."""
+    """The refined and the approached goal are kept within this distance of a position the robot visited."""
+    approach_m: float = 2.0
+    """The fine stage's last step (runs with ``fine`` on or off): the goal moves this far (m, on the
+    floor plane) along its camera's optical axis, towards what that camera sees best, and stays
+    within ``max_offset_from_visited_m`` of a visited position. The pose that scored best is where
+    the target is seen from, not where it is; the target lies ahead of it. (The grid baselines go
+    the same 2 m from their route's end towards their best cell.) 0: the goal is the viewing pose.
+    Measured on the tuning seed (campus seed 0, benchmarks/results/approach_campus_seed0.md):
+    median goal distance on successes, large 5.38 → 3.42 m, small 4.90 → 2.99 m, success unchanged;
+    letting the field choose how far along the ray (best cosine at 0–3 m) gave only 4.67 / 4.06 m:
+    it extrapolates off the driven line."""
     top_k: int = 5
     """Number of candidate goals returned (distinct places, see ``candidate_separation_m``)."""
     candidate_separation_m: float = 3.0
     """Top-k candidate goals are at least this far apart (non-maximum suppression)."""
     fine: bool = False
-    """Run the fine stage (sampled local search around the coarse goal, then ``refine_steps`` of Adam);
-    when False the goal is the coarse stage's best pose (a node or edge support point at a rig
-    heading). Off by default: on the tuning seed it gained no success and no consistent goal
+    """Run the field search of the fine stage (sampled local search around the coarse goal, then
+    ``refine_steps`` of Adam); when False the viewing pose is the coarse stage's best pose (a node,
+    edge support point or keyframe at a rig heading). Either way ``approach_m`` follows. Off by default: on the tuning seed it gained no success and no consistent goal
     distance (campus: SR easy 62.5% → 60%, hard 30% → 27.5%, median GDist easy +4%, hard −5%;
     small with the grid field: easy 65% → 60%), at 5–20× the query time; see
     benchmarks/results/tune_small_seed0.md and tune_campus_seed0.md."""
@@ -105,7 +116,7 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
-                       "edge_support_m", "coarse_splat_cell_m")
+                       "edge_support_m", "coarse_splat_cell_m", "approach_m")
         require_positive(self, "coarse_splat_range_m")
         require_positive(self, "candidate_radius_m", "refine_lr")
         require(isinstance(self.found_threshold, (int, float)) and 0.0 <= self.found_threshold <= 1.0,
@@ -541,15 +552,32 @@ class Planner:
             for i, x in zip(idx, np.split(out, np.cumsum([len(x0[i]) for i in idx])[:-1])):
                 xs[i] = x
         for x, (*_, cfg) in zip(xs, jobs):  # keep the refined goals near visited positions
-            d, idx = self._visited_tree.query(x[:, :3])
-            far = d > cfg.max_offset_from_visited_m
-            if far.any():
-                v = self.visited[idx[far]]
-                x[far, :3] = v + (x[far, :3] - v) * (cfg.max_offset_from_visited_m / d[far])[:, None]
+            x[:, :3] = self.near_visited(x[:, :3], cfg.max_offset_from_visited_m)
         out = []
         for x, s, k in zip(xs, *self._scores(xs, goals, with_kappa=True)):
             j = int(np.argmax(s))
             out.append((x[j], float(s[j]), float(k[j])))
+        return out
+
+    def near_visited(self, xyz: np.ndarray, max_offset: float) -> np.ndarray:
+        """Positions ``xyz [N, 3]`` pulled back to within ``max_offset`` m of a visited position."""
+        xyz = np.array(xyz, dtype=np.float64)
+        d, idx = self._visited_tree.query(xyz)
+        far = d > max_offset
+        if far.any():
+            v = self.visited[idx[far]]
+            xyz[far] = v + (xyz[far] - v) * (max_offset / d[far])[:, None]
+        return xyz
+
+    def approach_view(self, pose: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
+        """``pose [7]`` moved ``cfg.approach_m`` along its optical axis on the floor plane (same
+        orientation and height), kept within ``cfg.max_offset_from_visited_m`` of a visited position."""
+        out = np.array(pose, dtype=np.float64)
+        if cfg.approach_m <= 0:
+            return out
+        yaw = float(yaw_from_camera_quat(out[3:]))
+        step = np.array([math.cos(yaw), math.sin(yaw), 0.0]) * cfg.approach_m
+        out[:3] = self.near_visited((out[:3] + step)[None], cfg.max_offset_from_visited_m)[0]
         return out
 
     def _refine(self, Z: np.ndarray, x0: np.ndarray, steps: int, lr: float, lam: float) -> np.ndarray:
@@ -725,9 +753,13 @@ class Planner:
                     coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
         else:
             gpose, gscore, gkappa = base_pose.copy(), co["base_score"], co["base_kappa"]
+        view = gpose
+        gpose = self.approach_view(view, cfg)  # the score and κ stay those of the viewing pose
         node_pose = self.graph.poses[goal_node]
-        # Fine path: along the traversed polyline to the base pose, then to the refined goal.
-        pts = np.concatenate([node_pose[None, :3], approach, base_pose[None, :3], gpose[None, :3]], 0)
+        # Fine path: along the traversed polyline to the base pose, then to the refined (viewing)
+        # pose, then along its optical axis to the goal.
+        pts = np.concatenate([node_pose[None, :3], approach, base_pose[None, :3], view[None, :3],
+                              gpose[None, :3]], 0)
         keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
         keep[-1] = True
         pts = pts[keep]

@@ -10,7 +10,7 @@ plus overrides. Adding a variant is one line in :func:`default_variants`:
 * ``sampling``: :class:`lamp_core.sampling.SamplingConfig` fields (``method``, ``weights``):
   the graph is re-sampled from the same trained field;
 * ``baseline``: node maps ``{"nodes": "count" | "memory" | "dense" | "fraction", "select":
-  <sampling method>[, "fraction": <share of the keyframes>]}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
+  <sampling method>[, "fraction": <share of the keyframes>][, "approach_m": <m, default the planner's>]}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
   :class:`lamp_core.baselines.GridConfig` field.
 
 Variants whose overrides come to the same configuration are evaluated once.
@@ -139,6 +139,8 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
     out += [V(f"Grid ({c:g} m)", "sizes", "grid", baseline={"cell_m": float(c)}) for c in preset.grid_sizes_m]
     out += [V(f"Node sparse ({f:g} of the keyframes, random)", "sizes", "node",
               baseline={"nodes": "fraction", "fraction": f, "select": "random_node"}) for f in (0.25, 0.5)]
+    out += [V("Node dense, goal at the stored pose (no approach step)", "sizes", "node",
+              baseline={"nodes": "dense", "approach_m": 0.0})]
     k = BuildConfig.preset(preset.build_preset).sampling.n_nodes
     if k:
         out += [V(f"Implicit (x{r:g} nodes)", "sizes", "implicit", sampling={"n_nodes": int(k * r)}) for r in (0.5, 2)]
@@ -152,7 +154,8 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V("without the keyframe memory", "coarse", "implicit", planner={"keyframes": False}),
         V("+ splat region (2 m cells, 10 m)", "coarse", "implicit",
           planner={"coarse_splat_cell_m": 2.0, "coarse_splat_range_m": 10.0}),
-        V("fine off (default)", "fine", "implicit", planner={"fine": False}),
+        V("coarse pose (no approach step, no field search)", "fine", "implicit", planner={"approach_m": 0.0}),
+        V("approach 2 m, field search off (default)", "fine", "implicit", planner={"fine": False}),
         V("fine: sampled local search only", "fine", "implicit", planner={"fine": True, "refine_steps": 0}),
     ]
     # The paper's fine stage: the sampled search, then 15 Adam steps on sim − λ·dist.

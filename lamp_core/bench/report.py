@@ -241,7 +241,7 @@ def absent_table(doc: dict, agg: dict) -> list[str]:
 GROUP_TITLES = {
     "sizes": "Success against memory (more sizes of each method, beside the main rows)",
     "coarse": "Ablation: coarse stage",
-    "fine": "Ablation: fine stage (λ per metre of offset)",
+    "fine": "Ablation: fine stage (the approach step along the optical axis; the field search, λ per metre of offset)",
     "prior": "Ablation: prior on the concentration (field retrained per row)",
     "field": "Ablation: field size presets (field retrained per row)",
 }

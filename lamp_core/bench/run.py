@@ -230,9 +230,10 @@ class SeedRun:
             return lm, info
         if v.kind == "node":
             mode = v.baseline.get("nodes", "count")
+            ap = v.baseline.get("approach_m")  # None: the implicit map's default approach step
             if mode == "count":
                 g = self.graph(build, sampling)
-                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True)
+                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, approach_m=ap)
             elif mode == "memory":
                 target = implicit_bytes(m)
                 samp = {**sampling, "method": v.baseline.get("select", "lamp")}
@@ -243,14 +244,14 @@ class SeedRun:
 
                 k, got = match_node_count(bytes_of, target, self.full.num_nodes)
                 g = self.graph(build, samp, k)
-                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True)
+                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, approach_m=ap)
                 info.update(target_bytes=target, matched_bytes=got)
             elif mode == "fraction":
                 k = max(1, int(round(float(v.baseline.get("fraction", 0.5)) * self.full.num_nodes)))
                 g = self.graph(build, {**sampling, "method": v.baseline.get("select", "random_node")}, k)
-                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True)
+                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, approach_m=ap)
             elif mode == "dense":
-                nm = NodeMap(self.capture.poses, self.emb, Router(m.graph))
+                nm = NodeMap(self.capture.poses, self.emb, Router(m.graph), approach_m=ap)
             else:
                 raise ConfigError(f"node baseline 'nodes' must be count, memory, fraction or dense, got {mode!r}",
                                   pointer="baseline.nodes")

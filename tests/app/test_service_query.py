@@ -253,6 +253,24 @@ def test_keyframe_options(tiny_client, tiny_query, tiny_bundle, problem):
             "BAD_REQUEST")
 
 
+def test_approach_option(tiny_client, tiny_query, problem):
+    """``options.approach_m`` reaches the planner: the goal moves that far (floor plane) along its
+    heading from the pose the target is seen from, and the fine path ends at it; bad values are 400."""
+    def answer(options):
+        r = tiny_client.post("/v1/query", json={**tiny_query, "options": options})
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    view, one = answer({"approach_m": 0}), answer({"approach_m": 1.0})
+    p0, p1 = (np.array([a["goal"]["pose"]["position"][k] for k in "xy"]) for a in (view, one))
+    yaw = view["goal"]["yaw"]
+    assert one["goal"]["yaw"] == pytest.approx(yaw) and one["goal"]["score"] == pytest.approx(view["goal"]["score"])
+    np.testing.assert_allclose(p1, p0 + np.array([np.cos(yaw), np.sin(yaw)]), atol=1e-4)
+    assert one["fine_path"]["poses"][-1]["pose"]["position"] == one["goal"]["pose"]["position"]
+    problem(tiny_client.post("/v1/query", json={**tiny_query, "options": {"approach_m": -1}}), 400, "BAD_REQUEST")
+    problem(tiny_client.post("/v1/query", json={**tiny_query, "options": {"approach_m": "far"}}), 400, "BAD_REQUEST")
+
+
 def test_no_valid_route(fresh_tiny_client, tiny_bundle, tmp_path, clone, auth, problem):
     """A map whose graph has no edges cannot route between distinct nodes."""
     from lamp_core.graph import TopoGraph

@@ -97,7 +97,9 @@ def test_grid_cells_hold_the_mean_of_the_cameras_that_saw_them(site):
 def test_node_map_picks_the_brute_force_best(site):
     cap, m = site["cap"], site["map"]
     router = Router(m.graph)
-    dense = NodeMap(cap.poses, cap.embeddings, router)
+    dense = NodeMap(cap.poses, cap.embeddings, router, approach_m=0.0)
+    ahead = NodeMap(cap.poses, cap.embeddings, router)  # the default approach step (2 m)
+    assert ahead.approach_m == 2.0
     rng = np.random.default_rng(2)
     for _ in range(10):
         z = rng.standard_normal(cap.embeddings.shape[1]).astype(np.float32)
@@ -105,6 +107,15 @@ def test_node_map_picks_the_brute_force_best(site):
         best = int(np.argmax(sims))
         res = dense.query(z, cap.poses[0])
         np.testing.assert_allclose(res.goal_pose, cap.poses[best])
+        # With the approach step: 2 m on along the best pose's optical axis, same orientation and height,
+        # and the route's last point is that goal.
+        a = ahead.query(z, cap.poses[0])
+        yaw = float(yaw_from_camera_quat(cap.poses[best, 3:]))
+        np.testing.assert_allclose(a.goal_pose[:2], cap.poses[best, :2] + 2.0 * np.array([np.cos(yaw), np.sin(yaw)]))
+        np.testing.assert_allclose(a.goal_pose[2:], cap.poses[best, 2:])
+        np.testing.assert_allclose(a.path[-1], a.goal_pose[:3])
+        np.testing.assert_allclose(a.path[:-1], res.path[:-1])  # the same route, then straight to the goal
+        assert a.length_m == pytest.approx(np.linalg.norm(np.diff(a.path, axis=0), axis=1).sum())
         assert res.goal_score == pytest.approx(sims[best], abs=1e-5)
         assert res.goal_node == int(router.nearest(cap.poses[best, :3])[0])
     # On the graph's own nodes the route ends exactly at the chosen node.

@@ -78,7 +78,11 @@ def test_a_keyframe_that_matches_better_is_the_goal_and_the_route_reaches_it(toy
     res = _planner(toy_field, toy_graph, kf).query(z, start)
     assert plain.goal_score < 0.99  # the field alone does not hold this embedding
     assert res.goal_score == pytest.approx(1.0, abs=1e-5) and plain.goal_score < res.goal_score
-    np.testing.assert_allclose(res.goal_pose, kf_pose, atol=1e-9)  # coarse only: the keyframe's own pose
+    # coarse only: the keyframe's own pose, then the approach step along its optical axis
+    np.testing.assert_allclose(_planner(toy_field, toy_graph, kf, approach_m=0.0).query(z, start).goal_pose,
+                               kf_pose, atol=1e-9)
+    np.testing.assert_allclose(res.goal_pose, _planner(toy_field, toy_graph, kf).approach_view(kf_pose, PlannerConfig()),
+                               atol=1e-9)
     np.testing.assert_allclose(res.candidates[0].pose, kf_pose, atol=1e-9)
     assert np.linalg.norm(res.coarse_waypoints[-1][:2] - kf_pose[:2]) < 1.5  # the route ends beside it
     # Switched off per query, or outbid by the margin: the field's answer.

@@ -81,7 +81,7 @@ def test_query_is_deterministic_and_no_fine(toy_field, toy_graph):
     a = p.query(z, start_pose(1, 1))
     b = p.query(z, start_pose(1, 1))
     np.testing.assert_allclose(a.goal_pose, b.goal_pose)
-    c = p.query(z, start_pose(1, 1), PlannerConfig(fine=False))
+    c = p.query(z, start_pose(1, 1), PlannerConfig(fine=False, approach_m=0.0))
     np.testing.assert_allclose(c.goal_pose[:3], toy_graph.poses[c.goal_node, :3])
     assert c.goal_score == pytest.approx(c.node_scores[c.goal_node])
 
@@ -91,7 +91,7 @@ def test_single_heading_uses_stored_poses(toy_field, toy_graph):
     z = np.random.default_rng(5).normal(size=32).astype(np.float32)
     z /= np.linalg.norm(z)
     mu, _ = toy_field.predict(toy_graph.poses)
-    res = p.query(z, start_pose(0, 0), PlannerConfig(coarse_headings=1, fine=False))
+    res = p.query(z, start_pose(0, 0), PlannerConfig(coarse_headings=1, fine=False, approach_m=0.0))
     assert res.goal_node == int(np.argmax(mu @ z))
     np.testing.assert_allclose(res.goal_pose, toy_graph.poses[res.goal_node])
 
@@ -147,7 +147,7 @@ def test_edge_support_points_between_nodes(toy_field, toy_graph):
     for _ in range(10):
         z = rng.normal(size=32).astype(np.float32)
         z /= np.linalg.norm(z)
-        res = p.query(z, start_pose(0, 0), PlannerConfig(edge_support_m=0.5, fine=False))
+        res = p.query(z, start_pose(0, 0), PlannerConfig(edge_support_m=0.5, fine=False, approach_m=0.0))
         best_support = float((p.sup_mu @ z).max())
         best_node = float(res.node_scores.max())
         # The coarse goal is the best of nodes and support points (brute force over both caches).
@@ -201,7 +201,7 @@ def test_gradient_refinement_moves_toward_known_optimum(toy_graph):
     peak = node[:2] + np.array([1.5, 0.0])  # 1.5 m from the node, within max_offset_from_visited_m
     field = _PeakField(peak.tolist())
     base = dict(fine=True, n_candidates=1, candidate_radius_m=1e-3, refine_top=1, max_offset_from_visited_m=5.0,
-                edge_support_m=0.0, coarse_headings=1, candidate_yaws=1)
+                edge_support_m=0.0, coarse_headings=1, candidate_yaws=1, approach_m=0.0)
     z = np.eye(32, dtype=np.float32)[1]
     start = start_pose(*toy_graph.poses[0, :2])
     p = make_planner(field, toy_graph, rig=[0.0], **base)
@@ -239,7 +239,7 @@ def test_found_accepts_present_and_rejects_synthetic_absent_goal(tiny_site):
 def test_splat_region_restricts_the_goal_to_the_best_cell(toy_field, toy_graph):
     """With a load-time splat grid, the goal is the best coarse pose within range of the goal's best
     splat cell; every pose of that region is within ``coarse_splat_range_m`` of the cell."""
-    p = make_planner(toy_field, toy_graph, coarse_splat_cell_m=1.0, coarse_splat_range_m=3.0)
+    p = make_planner(toy_field, toy_graph, coarse_splat_cell_m=1.0, coarse_splat_range_m=3.0, approach_m=0.0)
     assert p.splat is not None and p.splat.n_cells > 0
     rng = np.random.default_rng(7)
     for _ in range(5):
@@ -254,3 +254,35 @@ def test_splat_region_restricts_the_goal_to_the_best_cell(toy_field, toy_graph):
         sims = p.heading_similarities(z).max(1)
         assert res.goal_score >= sims[mn].max() - 1e-6  # the best of the region (a support point may beat it)
     assert make_planner(toy_field, toy_graph).splat is None  # off by default
+
+
+def test_approach_step_moves_the_goal_along_its_optical_axis(toy_field, toy_graph):
+    """The fine stage's last step: the goal goes ``approach_m`` on along its camera's optical axis,
+    keeps its orientation, height, score and κ, stays within ``max_offset_from_visited_m`` of a
+    visited position, and the fine path ends there."""
+    from lamp_core.geometry import yaw_from_camera_quat
+
+    p = make_planner(toy_field, toy_graph)
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        z = rng.normal(size=32).astype(np.float32)
+        z /= np.linalg.norm(z)
+        view = p.query(z, start_pose(0, 0), PlannerConfig(approach_m=0.0))
+        res = p.query(z, start_pose(0, 0))  # default: 2 m
+        assert PlannerConfig().approach_m == 2.0
+        yaw = float(yaw_from_camera_quat(view.goal_pose[3:]))
+        want = view.goal_pose[:2] + 2.0 * np.array([np.cos(yaw), np.sin(yaw)])
+        d_vis = np.min(np.linalg.norm(p.visited - np.array([*want, view.goal_pose[2]]), axis=1))
+        if d_vis <= 2.0:  # the step is not cut short by the visited-space bound
+            np.testing.assert_allclose(res.goal_pose[:2], want, atol=1e-9)
+        np.testing.assert_allclose(res.goal_pose[2:], view.goal_pose[2:])
+        assert np.min(np.linalg.norm(p.visited - res.goal_pose[:3], axis=1)) <= 2.0 + 1e-9
+        assert (res.goal_score, res.goal_kappa, res.goal_node) == (view.goal_score, view.goal_kappa, view.goal_node)
+        np.testing.assert_allclose(res.fine_poses[-1], res.goal_pose)
+        assert res.fine_length_m == pytest.approx(view.fine_length_m + np.linalg.norm(res.goal_pose[:2] - view.goal_pose[:2]))
+    # Far from every visited position the step is pulled back to the bound.
+    out = p.approach_view(np.concatenate([[5.0, -1.0, 1.2], camera_quat_from_yaw(-np.pi / 2)]),
+                          PlannerConfig(approach_m=10.0, max_offset_from_visited_m=1.5))
+    assert np.min(np.linalg.norm(p.visited - out[:3], axis=1)) == pytest.approx(1.5)
+    with pytest.raises(ValueError, match="approach_m"):
+        PlannerConfig(approach_m=-1.0)
