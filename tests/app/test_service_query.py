@@ -96,15 +96,16 @@ def test_fine_off_returns_coarse_goal(tiny_client, tiny_query):
     from lamp_core.encoders import get_encoder
     from lamp_core.geometry import camera_quat_from_yaw
 
-    body = {**tiny_query, "options": {"top_k": 2, "fine": False}}
+    body = {**tiny_query, "options": {"top_k": 2, "fine": False, "approach_m": 0}}
     d = tiny_client.post("/v1/query", json=body).json()
     m = _map(tiny_client)
     z = get_encoder(m.encoder_id).embed_text([body["goal"]["text"]])[0]
     p = body["start"]["position"]
     start = np.concatenate([[p["x"], p["y"], p["z"]], camera_quat_from_yaw(body["start"]["yaw"])])
-    res = m.query(z, start, top_k=2, fine=False)
+    res = m.query(z, start, top_k=2, fine=False, approach_m=0.0)
     gp = d["goal"]["camera_pose"]
-    # Without the fine stage the goal is the coarse goal: a node, or a support point on an edge.
+    # Without the fine stage's search and approach step the goal is the coarse goal: a node, or a
+    # support point on an edge.
     assert [gp["position"][k] for k in "xyz"] == pytest.approx(res.candidates[0].pose[:3].tolist(), abs=1e-5)
     assert d["goal"]["score"] == pytest.approx(res.candidates[0].score, abs=1e-5)
     assert d["goal"]["score"] >= float(m.node_similarities(z).max()) - 1e-6
