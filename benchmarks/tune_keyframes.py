@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
 
     def run(keyframes, cfg: PlannerConfig) -> dict:
-        m = LampMap(base.meta, base.field, base.graph, traversal=base.traversal, path=base.path,
+        m = LampMap(base.meta, base.field, base.graph, traversal=base.traversal, path=base.path, atoms=base.atoms,
                     keyframes=keyframes, planner_config=cfg)
         scored = []
         for obj, _, z in queries:

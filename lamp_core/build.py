@@ -10,6 +10,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .atoms import SITE_ATOMS
 from .capture import Capture
 from .config import require
 from .errors import CaptureError
@@ -45,6 +46,9 @@ class BuildConfig:
     keyframe_fraction: float = KEYFRAME_FRACTION
     """Fraction of the capture's poses kept as the keyframe memory: those the trained field fits
     worst, with their own embeddings (fp16; ``lamp_core.keyframes``). 0: none."""
+    site_atoms: int = SITE_ATOMS
+    """Atoms of the site dictionary fitted to the capture's embeddings, for the "not on this map"
+    confidence (fp16; ``lamp_core.atoms``). 0: none (the confidence uses the coarse scores alone)."""
 
     def __post_init__(self) -> None:
         from .field import FIELD_PRESETS
@@ -54,6 +58,8 @@ class BuildConfig:
         require(self.traversal_step_m > 0, "BuildConfig", "traversal_step_m", self.traversal_step_m, "must be > 0")
         require(isinstance(self.keyframe_fraction, (int, float)) and 0.0 <= self.keyframe_fraction <= 1.0,
                 "BuildConfig", "keyframe_fraction", self.keyframe_fraction, "must be a number in [0, 1]")
+        require(isinstance(self.site_atoms, int) and not isinstance(self.site_atoms, bool) and self.site_atoms >= 0,
+                "BuildConfig", "site_atoms", self.site_atoms, "must be an integer >= 0")
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> "BuildConfig":
@@ -239,6 +245,12 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
             kf_meta = {"count": int(len(idx)), "fraction": float(cfg.keyframe_fraction),
                        "fit_cos_mean": float(fit.mean()),
                        "fit_cos_max_kept": float(fit[idx].max()) if len(idx) else None}
+    atoms = None
+    if cfg.site_atoms > 0:
+        from .atoms import fit_atoms
+
+        with stages("atoms", f"{cfg.site_atoms} atoms of {len(capture)} embeddings"):
+            atoms = fit_atoms(emb, cfg.site_atoms)
     traversal = downsample_path(robot_positions(capture), cfg.traversal_step_m)
     meta = {
         "site": capture.site, "level": capture.level, "elevation": capture.elevation,
@@ -253,6 +265,8 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     }
     if kf_meta is not None:
         meta["keyframes"] = kf_meta
+    if atoms is not None:
+        meta["atoms"] = {"count": int(len(atoms))}
     t3 = time.perf_counter()
     floorplan = None
     plan_yaml = find_nav2_map(capture.root) if capture.root is not None else None
@@ -261,7 +275,7 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     say("saving", 0.97)
     with stages("saving", str(out_dir)):
         out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,
-                          traversal=traversal, floorplan=floorplan, keyframes=keyframes)
+                          traversal=traversal, floorplan=floorplan, keyframes=keyframes, atoms=atoms)
     say("saved", 1.0)
     t4 = time.perf_counter()
     timing = {"train_s": t1 - t0, "graph_s": t2 - t1, "save_s": t4 - t3, "total_s": t4 - t0,

@@ -37,12 +37,14 @@ import numpy as np
 from .errors import BundleError, LampError
 from .fsio import replace_dir, staging_dir
 
-FORMAT = "lamp-bundle/2"
-"""Written by this version: /1 plus the optional keyframe memory (``keyframes.safetensors``)."""
-READABLE_FORMATS = ("lamp-bundle/1", FORMAT)
-"""Formats this version loads (a /1 bundle is a /2 bundle without keyframes)."""
+FORMAT = "lamp-bundle/3"
+"""Written by this version: /1 plus the optional keyframe memory (``keyframes.safetensors``, /2) and
+the optional site atoms (``atoms.safetensors``, /3)."""
+READABLE_FORMATS = ("lamp-bundle/1", "lamp-bundle/2", FORMAT)
+"""Formats this version loads (a /1 bundle is a /3 bundle without keyframes and atoms, a /2 one
+without atoms: its "not on this map" confidence uses the coarse scores alone)."""
 REQUIRED_FILES = ("field.safetensors", "graph.npz")
-OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "keyframes.safetensors", "floorplan.yaml", "floorplan.png",
+OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "keyframes.safetensors", "atoms.safetensors", "floorplan.yaml", "floorplan.png",
                   "floorplan.pgm")
 FLOORPLAN_FILES = ("floorplan.yaml", "floorplan.png")
 """What a bundle's floor plan is written as (``floorplan.pgm``: bundles of the first version)."""
@@ -50,7 +52,7 @@ FLOORPLAN_FILES = ("floorplan.yaml", "floorplan.png")
 EVALUATION_FILES = ("explicit.npy",)
 """Parts used by evaluation only (``evaluation_files`` in bundle.json); never served."""
 PART_ROLES = {"field.safetensors": "field", "graph.npz": "graph", "traversal.npy": "traversal",
-              "keyframes.safetensors": "keyframes",
+              "keyframes.safetensors": "keyframes", "atoms.safetensors": "atoms",
               "explicit.npy": "evaluation", "floorplan.yaml": "floorplan", "floorplan.png": "floorplan",
               "floorplan.pgm": "floorplan"}
 
@@ -65,11 +67,13 @@ def sha256_file(path: Path) -> str:
 
 def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, graph,
                 explicit: np.ndarray | None = None, traversal: np.ndarray | None = None,
-                floorplan=None, keyframes: tuple[np.ndarray, np.ndarray] | None = None) -> Path:
+                floorplan=None, keyframes: tuple[np.ndarray, np.ndarray] | None = None,
+                atoms: np.ndarray | None = None) -> Path:
     """Write a bundle atomically. ``meta`` holds site, level, elevation, encoder, embedding_dim and
     any summaries; format, field description, file hashes, map id and creation time are added.
     ``floorplan`` (a :class:`lamp_core.floorplan.FloorPlan`) is stored as a Nav2 map;
-    ``keyframes`` ``(poses, embeddings)`` as the keyframe memory (:mod:`lamp_core.keyframes`)."""
+    ``keyframes`` ``(poses, embeddings)`` as the keyframe memory (:mod:`lamp_core.keyframes`),
+    ``atoms [A, d]`` as the site atoms (:mod:`lamp_core.atoms`)."""
     from .field import save_field
 
     for key in ("site", "level", "encoder", "embedding_dim"):
@@ -88,6 +92,10 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
             from .keyframes import KEYFRAMES_FILE, save_keyframes
 
             save_keyframes(tmp / KEYFRAMES_FILE, *keyframes)
+        if atoms is not None and len(atoms):
+            from .atoms import ATOMS_FILE, save_atoms
+
+            save_atoms(tmp / ATOMS_FILE, atoms)
         if floorplan is not None:
             _write_floorplan(floorplan, tmp)
             meta = {**meta, "floorplan": floorplan.to_meta()}
@@ -249,6 +257,9 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
 
     if KEYFRAMES_FILE in meta["files"]:
         keyframes = load_keyframes(root / KEYFRAMES_FILE, int(meta["embedding_dim"]))
+    from .atoms import ATOMS_FILE, load_atoms
+
+    atoms = load_atoms(root / ATOMS_FILE, int(meta["embedding_dim"])) if ATOMS_FILE in meta["files"] else None
     floorplan = None
     if FLOORPLAN_FILES[0] in meta["files"]:
         from .floorplan import read_nav2_map
@@ -257,6 +268,7 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
             floorplan = read_nav2_map(root / FLOORPLAN_FILES[0])
         except LampError as e:
             raise BundleError(f"{root}: cannot read the floor plan: {e}") from None
-    lamp_map = LampMap(meta, field, graph, explicit=explicit, traversal=traversal, path=root, keyframes=keyframes)
+    lamp_map = LampMap(meta, field, graph, explicit=explicit, traversal=traversal, path=root, keyframes=keyframes,
+                       atoms=atoms)
     lamp_map.floorplan = floorplan
     return lamp_map

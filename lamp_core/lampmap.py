@@ -31,7 +31,7 @@ class LampMap:
     def __init__(self, meta: dict[str, Any], field, graph, *, explicit: np.ndarray | None = None,
                  traversal: np.ndarray | None = None, path: Path | None = None,
                  planner_config: PlannerConfig | None = None,
-                 keyframes: tuple[np.ndarray, np.ndarray] | None = None):
+                 keyframes: tuple[np.ndarray, np.ndarray] | None = None, atoms: np.ndarray | None = None):
         self.meta = meta
         self.field = field.eval()
         self.graph = graph
@@ -41,6 +41,8 @@ class LampMap:
         """Downsampled positions of the full traversal ``[T, 3]`` (display only)."""
         self.keyframes = keyframes
         """The keyframe memory ``(poses [M, 7], unit embeddings [M, d])`` or None (lamp_core.keyframes)."""
+        self.atoms = atoms
+        """The site atoms ``[A, d]`` (unit rows) or None (lamp_core.atoms)."""
         self.path = path
         self.floorplan = None
         """The level's floor plan (:class:`lamp_core.floorplan.FloorPlan`, a Nav2 map) or None."""
@@ -83,7 +85,7 @@ class LampMap:
                     self._planner = Planner(self.field, self.graph, mu, kappa, self._planner_config,
                                             visited=self.traversal, rig_offsets=self.rig_offsets,
                                             found_calibration=self.meta.get("found_calibration"),
-                                            keyframes=self.keyframes)
+                                            keyframes=self.keyframes, atoms=self.atoms)
         return self._planner
 
     @property

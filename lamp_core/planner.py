@@ -141,8 +141,14 @@ class PlannerConfig:
 
 
 FOUND_CALIBRATION: dict[str, float] = {"b": -2.328, "w_max": 3.164, "w_prom": 0.626}
-"""Fitted by benchmarks/calibrate_found.py on seed 0 (the tuning seed) of the simulated sites."""
-"""Logistic weights of ``Planner.confidence`` (bias ``b``, best score ``w_max``, prominence ``w_prom``)."""
+"""Logistic weights of ``Planner.confidence`` for a bundle without site atoms (bias ``b``, best score
+``w_max``, prominence ``w_prom``); fitted by benchmarks/calibrate_found.py on seed 0 (the tuning seed)
+of the simulated sites."""
+FOUND_CALIBRATION_ATOMS: dict[str, float] = {"b": -2.935, "w_max": -1.681, "w_prom": 0.150, "w_atom": 10.099}
+"""The same with the best site-atom match (``w_atom``, ``lamp_core.atoms``), for bundles with site atoms;
+fitted with ``--atoms`` on the tuning seeds campus 0 and 4 and small 0. Each of those sites held out in
+turn (fit on the other two): AUC 0.711 / 0.771 / 0.811 against 0.648 / 0.708 / 0.671 without the atom
+feature (benchmarks/results/found_calibration_atoms.md)."""
 
 
 @dataclass
@@ -225,9 +231,15 @@ class Planner:
                  config: PlannerConfig | None = None, visited: np.ndarray | None = None,
                  rig_offsets: np.ndarray | list[float] | None = None,
                  found_calibration: dict[str, float] | None = None,
-                 keyframes: tuple[np.ndarray, np.ndarray] | None = None):
+                 keyframes: tuple[np.ndarray, np.ndarray] | None = None, atoms: np.ndarray | None = None):
         self.field = field_model
-        self.found_calibration = dict(found_calibration or FOUND_CALIBRATION)
+        self.atoms = np.zeros((0, 1), np.float32) if atoms is None else np.ascontiguousarray(atoms, dtype=np.float32)
+        """The site atoms ``[A, d]`` (``lamp_core.atoms``), empty without them."""
+        default = FOUND_CALIBRATION_ATOMS if len(self.atoms) else FOUND_CALIBRATION
+        cal = dict(found_calibration or default)
+        if "w_atom" in cal and not len(self.atoms):
+            cal = dict(FOUND_CALIBRATION)  # a bundle's own calibration that needs atoms it does not have
+        self.found_calibration = cal
         self.graph = graph
         self.config = config or PlannerConfig()
         self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d] at the stored poses
@@ -483,17 +495,24 @@ class Planner:
         k = int(0.99 * (len(s) - 1))
         return mx, (mx - float(np.partition(s, k)[k])) / max(float(s.std()), 1e-6)
 
-    def confidence(self, hs: np.ndarray, ss: np.ndarray) -> float:
-        """Probability (0–1) that the goal is on this map, from the coarse scores of one query.
+    def confidence(self, hs: np.ndarray, ss: np.ndarray, z: np.ndarray | None = None) -> float:
+        """Probability (0–1) that the goal ``z`` is on this map, from the coarse scores of one query
+        and, when the bundle has site atoms, how well ``z`` matches its best atom.
 
         A present target stands out of the rest of the map; an absent one's best pose is one of many
-        alike. A logistic model of :meth:`found_features` gives the probability; its weights
-        (``found_calibration`` in the bundle, else ``FOUND_CALIBRATION``) were fitted on the
-        simulator's tuning seed (see ``benchmarks/calibrate_found.py``).
+        alike, and matches no recurring component of the site's views well. A logistic model of
+        :meth:`found_features` (and :func:`lamp_core.atoms.atom_match`) gives the probability; its
+        weights (``found_calibration`` in the bundle, else ``FOUND_CALIBRATION_ATOMS`` with atoms,
+        ``FOUND_CALIBRATION`` without) were fitted on the simulator's tuning seeds (see
+        ``benchmarks/calibrate_found.py``).
         """
         mx, prom = self.found_features(hs, ss)
         w = self.found_calibration
         logit = w["b"] + w["w_max"] * mx + w["w_prom"] * prom
+        if "w_atom" in w:
+            from .atoms import atom_match
+
+            logit += w["w_atom"] * (atom_match(self.atoms, z) if z is not None else 0.0)
         return float(1.0 / (1.0 + math.exp(-max(min(logit, 50.0), -50.0))))
 
     # ---------------------------------------------------------------- fine
@@ -730,7 +749,7 @@ class Planner:
         return {"sims": sims, "goal_node": goal_node, "start_node": start_node, "base_pose": base_pose,
                 "base_score": base_score, "base_kappa": base_kappa, "approach": approach, "nodes": nodes,
                 "waypoints": waypoints, "coarse_len": coarse_len, "cands": cands,
-                "confidence": self.confidence(hs, ss)}
+                "confidence": self.confidence(hs, ss, z)}
 
     def _finish(self, start: np.ndarray, cfg: PlannerConfig, co: dict, fine: list | None,
                 timing: dict[str, float]) -> QueryResult:

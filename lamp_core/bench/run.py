@@ -114,14 +114,14 @@ def cached_bundle(cache: Path, capture, cap_dir: Path, cfg, progress: bool) -> t
     return out, time.perf_counter() - t
 
 
-ANSWERING_ROLES = ("field", "graph", "traversal", "keyframes")
+ANSWERING_ROLES = ("field", "graph", "traversal", "keyframes", "atoms")
 """Bundle part roles (``lamp_core.bundle.PART_ROLES``) that answer a query."""
 
 
 def implicit_bytes(lamp_map, graph_bytes: int | None = None) -> int:
     """Bytes at rest of what the implicit map answers with: the bundle's parts of the roles in
     :data:`ANSWERING_ROLES` (field, graph, traversal: the fine stage's visited positions, the
-    keyframe memory) and bundle.json (normalisation, rig); no evaluation or display files.
+    keyframe memory, the site atoms) and bundle.json (normalisation, rig); no evaluation or display files.
     ``graph_bytes`` replaces the bundle graph's (a re-sampled graph)."""
     sizes = lamp_map.meta.get("sizes") or {}
     b = sum(int(n) for f, n in sizes.items() if PART_ROLES.get(f) in ANSWERING_ROLES and f != "graph.npz")
@@ -222,7 +222,7 @@ class SeedRun:
         info: dict[str, Any] = {}
         if v.kind == "implicit":
             g = self.graph(build, sampling)
-            lm = LampMap(m.meta, m.field, g, traversal=m.traversal, path=m.path, keyframes=m.keyframes,
+            lm = LampMap(m.meta, m.field, g, traversal=m.traversal, path=m.path, keyframes=m.keyframes, atoms=m.atoms,
                          planner_config=PlannerConfig().replace(**planner))
             _ = lm.planner  # the coarse-stage caches, outside the query timings
             info.update(bytes_at_rest=implicit_bytes(m, None if g is m.graph else graph_file_nbytes(g)),

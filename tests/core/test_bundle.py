@@ -23,7 +23,7 @@ def test_roundtrip_same_answers(tmp_path, toy_field, toy_graph):
     np.testing.assert_allclose(k1, k0, rtol=2e-2)
     np.testing.assert_array_equal(m.explicit, explicit)
     meta = json.loads((out / "bundle.json").read_text())
-    assert meta["format"] == "lamp-bundle/2" and set(meta["files"]) == {"field.safetensors", "graph.npz"}
+    assert meta["format"] == "lamp-bundle/3" and set(meta["files"]) == {"field.safetensors", "graph.npz"}
     assert set(meta["evaluation_files"]) == {"explicit.npy"}
 
 

@@ -42,7 +42,7 @@ def test_keyframes_round_trip_in_fp16_and_old_bundles_load(tmp_path, toy_field, 
     out = save_bundle(tmp_path / "b", meta=META, field=toy_field, graph=toy_graph,
                       keyframes=(poses, emb))
     meta = json.loads((out / "bundle.json").read_text())
-    assert meta["format"] == "lamp-bundle/2" and meta["parts"][KEYFRAMES_FILE]["role"] == "keyframes"
+    assert meta["format"] == "lamp-bundle/3" and meta["parts"][KEYFRAMES_FILE]["role"] == "keyframes"
     assert meta["served_bytes"] == sum((out / f).stat().st_size for f in meta["files"])
     kp, ke = load_bundle(out).keyframes
     np.testing.assert_allclose(kp, poses, atol=1e-5)  # poses in float32
