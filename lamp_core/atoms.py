@@ -37,9 +37,10 @@ def fit_atoms(embeddings: np.ndarray, count: int = SITE_ATOMS, *, sample: int = 
     if x.ndim != 2 or len(x) == 0:
         raise ValueError(f"site atoms need embeddings [N, d], got {x.shape}")
     count = int(min(count, len(x)))
-    xc = normalize_rows(normalize_rows(x) - normalize_rows(x).mean(0))
+    unit = normalize_rows(x)
     rng = np.random.default_rng(seed)
-    sub = xc[np.sort(rng.choice(len(xc), min(sample, len(xc)), replace=False))]
+    pick = np.sort(rng.choice(len(unit), min(sample, len(unit)), replace=False))
+    sub = normalize_rows(unit[pick] - unit.mean(0))  # centred on the mean of every view, then sampled
     dl = MiniBatchDictionaryLearning(n_components=count, alpha=alpha, batch_size=256, max_iter=iterations,
                                      random_state=seed)
     return normalize_rows(dl.fit(sub).components_.astype(np.float32))
