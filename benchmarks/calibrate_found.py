@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from scipy.optimize import minimize
 
+from lamp_core.atoms import atom_match
 from lamp_core.bench.report import auc
 
 
@@ -37,8 +38,6 @@ def absent_queries(truth: dict) -> list[str]:
 
 def features(planner, z: np.ndarray, atoms: np.ndarray | None = None) -> tuple[float, ...]:
     """The inputs of ``Planner.confidence`` for goal ``z`` (with ``atoms``: the best atom match too)."""
-    from lamp_core.atoms import atom_match
-
     f = planner.found_features(planner.heading_mu @ z, planner.sup_mu @ z)
     return f if atoms is None else (*f, atom_match(atoms, z))
 

@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     apply_threads(choose_threads("bench", args.threads))
     from lamp_core.bundle import load_bundle
     from lamp_core.encoders import get_encoder
-    from lamp_core.evaluate import Scorer, truth_starts
+    from lamp_core.evaluate import Scorer, summarize, truth_starts
     from lamp_core.planner import PlannerConfig
 
     truth = json.loads((args.capture / "truth.json").read_text())
@@ -60,16 +60,6 @@ def main(argv: list[str] | None = None) -> int:
     starts, start_poses = truth_starts(truth, 3)
     scorer = Scorer(truth, starts)
     queries = [(obj, enc.embed_text([text])[0]) for obj in truth["objects"] for text in obj["queries"][:2]]
-
-    def summary(scored: list[dict], ms: float) -> dict:
-        out = {"ms_per_query": ms}
-        for cls, key in (("large", "easy"), ("small", "hard")):
-            s = [x for x in scored if x["size_class"] == cls]
-            ok = [x["dist"] for x in s if x["success"]]
-            out[key] = {"sr": float(np.mean([x["success"] for x in s])), "spl": float(np.mean([x["spl"] for x in s])),
-                        "median_gdist_m": float(np.median(ok)) if ok else None,
-                        "mean_gdist_m": float(np.mean(ok)) if ok else None, "n": len(s)}
-        return out
 
     def run(cfg: PlannerConfig, ray: bool = False) -> dict:
         scored, t = [], 0.0
@@ -86,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                     g = cands[j]
                 t += time.perf_counter() - t0
                 scored.append(scorer.score(obj, si, g[:2], length))
-        return summary(scored, 1e3 * t / len(scored))
+        return {"ms_per_query": 1e3 * t / len(scored), **summarize(scored)}
 
     rows = []
     for name, opts in ROWS:
@@ -94,8 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     rows.append({"name": "field picks the distance along the axis (0–3 m)", "planner": {"approach_m": 0.0},
                  **run(PlannerConfig(approach_m=0.0), ray=True)})
     for r in rows:
-        print(f"{r['name']}: easy SR {r['easy']['sr']:.3f} GDist {r['easy']['median_gdist_m']:.2f} | "
-              f"hard SR {r['hard']['sr']:.3f} GDist {r['hard']['median_gdist_m']:.2f} | {r['ms_per_query']:.1f} ms",
+        print(f"{r['name']}: easy SR {r['easy']['success_rate']:.3f} GDist {r['easy']['median_gdist_m']:.2f} | "
+              f"hard SR {r['hard']['success_rate']:.3f} GDist {r['hard']['median_gdist_m']:.2f} | "
+              f"{r['ms_per_query']:.1f} ms",
               flush=True)
 
     args.out_dir.mkdir(parents=True, exist_ok=True)
@@ -112,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         e, h = r["easy"], r["hard"]
         f = [("—" if x is None else f"{x:.2f}") for x in (e["median_gdist_m"], h["median_gdist_m"])]
-        lines.append(f"| {r['name']} | {e['sr']:.1%} | {e['spl']:.3f} | {f[0]} | {h['sr']:.1%} | {h['spl']:.3f} | "
+        lines.append(f"| {r['name']} | {e['success_rate']:.1%} | {e['spl']:.3f} | {f[0]} | {h['success_rate']:.1%} | "
+                     f"{h['spl']:.3f} | "
                      f"{f[1]} | {r['ms_per_query']:.1f} |")
     (args.out_dir / f"approach_{args.name}.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out_dir / f'approach_{args.name}.md'}")

@@ -21,9 +21,10 @@ from .encoders import normalize_rows
 
 ATOMS_FILE = "atoms.safetensors"
 SITE_ATOMS = 128
-"""Default atom count. On the tuning seeds (campus seeds 0 and 4, small seed 0; benchmarks/results/
-found_calibration.md) the best atom alone separated present from absent targets better than the
-best coarse score (AUC 0.73–0.77 against 0.60–0.66); 64 atoms: 0.71 / 0.76 on campus / small seed 0."""
+"""Default atom count. Pooled over the tuning seeds (campus seeds 0 and 4, small seed 0;
+benchmarks/results/found_calibration_atoms.md) the best atom alone separates present from absent
+targets with AUC 0.751, the best coarse score with 0.643. 64 against 128 atoms was compared in an
+exploration on campus / small seed 0 that is not a committed script: 0.71 / 0.76 against 0.73 / 0.81."""
 
 
 def fit_atoms(embeddings: np.ndarray, count: int = SITE_ATOMS, *, sample: int = 8000, alpha: float = 0.1,
@@ -48,7 +49,7 @@ def fit_atoms(embeddings: np.ndarray, count: int = SITE_ATOMS, *, sample: int = 
 
 def atom_match(atoms: np.ndarray, z: np.ndarray) -> float:
     """How well unit goal ``z [d]`` matches its best atom: ``max |atoms · z|`` (an atom's sign is arbitrary)."""
-    return float(np.abs(atoms @ z).max()) if len(atoms) else 0.0
+    return float(np.abs(atoms @ z).max())
 
 
 def save_atoms(path: Path, atoms: np.ndarray) -> None:

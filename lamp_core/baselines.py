@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
-from .geometry import yaw_from_camera_quat
+from .geometry import step_along_view
 from .planner import Planner, PlannerConfig
 
 
@@ -195,9 +195,7 @@ class NodeMap:
         best = int(np.argmax(sims))
         node = int(self.row_node[best])
         # The same approach step as the implicit map's fine stage: on along the best pose's optical axis.
-        goal = self.poses[best].copy()
-        yaw = float(yaw_from_camera_quat(goal[3:]))
-        goal[:2] += self.approach_m * np.array([np.cos(yaw), np.sin(yaw)])
+        goal = step_along_view(self.poses[best], self.approach_m)
         nodes, pts, length = self.router.path(start_pose, node, goal[:3] if self.approach_m > 0 or
                                               not self.rows_are_nodes else None)
         return BaselineResult(goal, node, float(sims[best]), nodes, length, (time.perf_counter() - t0) * 1e3, pts)

@@ -46,12 +46,13 @@ class EvalConfig:
 
 def _summ(rows: list[dict]) -> dict[str, Any]:
     if not rows:
-        return {"n": 0, "success_rate": None, "spl": None, "gdist_m": None}
+        return {"n": 0, "success_rate": None, "spl": None, "gdist_m": None, "median_gdist_m": None}
     s = np.array([r["success"] for r in rows], dtype=float)
     spl = np.array([r["spl"] for r in rows])
     d = np.array([r["dist"] for r in rows])
     return {"n": len(rows), "success_rate": float(s.mean()), "spl": float(spl.mean()),
             "gdist_m": float(d[s > 0].mean()) if s.any() else None,
+            "median_gdist_m": float(np.median(d[s > 0])) if s.any() else None,
             "mean_dist_m": float(d.mean())}
 
 

@@ -85,6 +85,15 @@ def yaw_from_camera_quat(q: np.ndarray) -> np.ndarray:
     return np.arctan2(y * z - w * x, x * z + w * y)
 
 
+def step_along_view(pose: np.ndarray, distance: float) -> np.ndarray:
+    """Camera ``pose [7]`` moved ``distance`` m along its optical axis projected on the floor plane
+    (same height and orientation): the approach step of the planner and the node baselines."""
+    out = np.array(pose, dtype=np.float64)
+    yaw = float(yaw_from_camera_quat(out[3:]))
+    out[:2] += distance * np.array([np.cos(yaw), np.sin(yaw)])
+    return out
+
+
 def base_quat_from_yaw(yaw: np.ndarray | float) -> np.ndarray:
     """Quaternion (xyzw) of a REP 103 body frame (x forward, z up) with heading ``yaw``."""
     yaw = np.asarray(yaw, dtype=np.float64)

@@ -25,7 +25,8 @@ from scipy.spatial import cKDTree
 
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
-from .geometry import canonicalize_quat, quat_to_matrix, yaw_from_camera_quat
+from .atoms import atom_match
+from .geometry import canonicalize_quat, quat_to_matrix, step_along_view, yaw_from_camera_quat
 
 if TYPE_CHECKING:  # pragma: no cover
     from .graph import TopoGraph
@@ -233,13 +234,13 @@ class Planner:
                  found_calibration: dict[str, float] | None = None,
                  keyframes: tuple[np.ndarray, np.ndarray] | None = None, atoms: np.ndarray | None = None):
         self.field = field_model
-        self.atoms = np.zeros((0, 1), np.float32) if atoms is None else np.ascontiguousarray(atoms, dtype=np.float32)
-        """The site atoms ``[A, d]`` (``lamp_core.atoms``), empty without them."""
-        default = FOUND_CALIBRATION_ATOMS if len(self.atoms) else FOUND_CALIBRATION
-        cal = dict(found_calibration or default)
-        if "w_atom" in cal and not len(self.atoms):
-            cal = dict(FOUND_CALIBRATION)  # a bundle's own calibration that needs atoms it does not have
-        self.found_calibration = cal
+        self.atoms = None if atoms is None or not len(atoms) else np.ascontiguousarray(atoms, dtype=np.float32)
+        """The site atoms ``[A, d]`` (``lamp_core.atoms``) or None."""
+        if self.atoms is not None:
+            cal = found_calibration or FOUND_CALIBRATION_ATOMS
+        else:  # without atoms, a calibration that needs them falls back to the coarse scores alone
+            cal = found_calibration if found_calibration and "w_atom" not in found_calibration else FOUND_CALIBRATION
+        self.found_calibration = dict(cal)
         self.graph = graph
         self.config = config or PlannerConfig()
         self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d] at the stored poses
@@ -495,7 +496,7 @@ class Planner:
         k = int(0.99 * (len(s) - 1))
         return mx, (mx - float(np.partition(s, k)[k])) / max(float(s.std()), 1e-6)
 
-    def confidence(self, hs: np.ndarray, ss: np.ndarray, z: np.ndarray | None = None) -> float:
+    def confidence(self, hs: np.ndarray, ss: np.ndarray, z: np.ndarray) -> float:
         """Probability (0–1) that the goal ``z`` is on this map, from the coarse scores of one query
         and, when the bundle has site atoms, how well ``z`` matches its best atom.
 
@@ -509,10 +510,8 @@ class Planner:
         mx, prom = self.found_features(hs, ss)
         w = self.found_calibration
         logit = w["b"] + w["w_max"] * mx + w["w_prom"] * prom
-        if "w_atom" in w:
-            from .atoms import atom_match
-
-            logit += w["w_atom"] * (atom_match(self.atoms, z) if z is not None else 0.0)
+        if "w_atom" in w:  # only with atoms (see __init__)
+            logit += w["w_atom"] * atom_match(self.atoms, z)
         return float(1.0 / (1.0 + math.exp(-max(min(logit, 50.0), -50.0))))
 
     # ---------------------------------------------------------------- fine
@@ -591,12 +590,10 @@ class Planner:
     def approach_view(self, pose: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
         """``pose [7]`` moved ``cfg.approach_m`` along its optical axis on the floor plane (same
         orientation and height), kept within ``cfg.max_offset_from_visited_m`` of a visited position."""
-        out = np.array(pose, dtype=np.float64)
         if cfg.approach_m <= 0:
-            return out
-        yaw = float(yaw_from_camera_quat(out[3:]))
-        step = np.array([math.cos(yaw), math.sin(yaw), 0.0]) * cfg.approach_m
-        out[:3] = self.near_visited((out[:3] + step)[None], cfg.max_offset_from_visited_m)[0]
+            return np.array(pose, dtype=np.float64)
+        out = step_along_view(pose, cfg.approach_m)
+        out[:3] = self.near_visited(out[None, :3], cfg.max_offset_from_visited_m)[0]
         return out
 
     def _refine(self, Z: np.ndarray, x0: np.ndarray, steps: int, lr: float, lam: float) -> np.ndarray:
@@ -706,14 +703,14 @@ class Planner:
         return out
 
     def _coarse(self, start: np.ndarray, cfg: PlannerConfig, hs: np.ndarray, ss: np.ndarray,
-                z: np.ndarray | None = None, ks: np.ndarray | None = None) -> dict:
+                z: np.ndarray, ks: np.ndarray | None = None) -> dict:
         """The coarse stage of one query from its scores ``hs [K, H]`` (nodes), ``ss [S, H]`` (edge
         support points) and ``ks [M]`` (keyframes): goal node, base pose, route, top-k candidates,
         confidence. With a splat grid (and the goal ``z``), the goal pose is the best within the
         goal's splat region."""
         best_h = hs.argmax(1)
         sims = hs[np.arange(len(hs)), best_h]
-        region = self.splat_region(z) if z is not None else None
+        region = self.splat_region(z)
         pick_n, pick_s = (sims, ss) if region is None else \
             (np.where(region[0], sims, -np.inf), np.where(region[1][:, None], ss, -np.inf))
         goal_node = int(np.argmax(rank_key(pick_n)))

@@ -79,3 +79,12 @@ def test_camera_yaw_closed_form_matches_the_rotation_matrix():
         d = np.angle(np.exp(1j * (g.yaw_from_camera_quat(qq) - ref)))
         assert np.abs(d).max() < 1e-12
     assert g.yaw_from_camera_quat(q[0]).shape == ()
+
+
+def test_step_along_view_moves_on_the_floor_along_the_optical_axis():
+    for yaw in (0.0, 0.7, -2.5):
+        pose = np.concatenate([[1.0, 2.0, 1.2], g.camera_quat_from_yaw(yaw, pitch=0.1)])
+        out = g.step_along_view(pose, 2.0)
+        np.testing.assert_allclose(out[:2], [1.0 + 2.0 * np.cos(yaw), 2.0 + 2.0 * np.sin(yaw)], atol=1e-9)
+        np.testing.assert_allclose(out[2:], pose[2:])  # height and orientation kept
+        assert out is not pose and pose[0] == 1.0  # the input is not modified
