@@ -20,7 +20,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 from pydantic_core import PydanticCustomError
 
 
@@ -89,23 +89,47 @@ def _well_formed_text(v: str | None) -> str | None:
     return v
 
 
-def _one_goal_schema(schema: dict) -> None:
-    schema["oneOf"] = [{"required": [k], "properties": {k: {"type": t}}}
-                       for k, t in (("text", "string"), ("embedding", "array"), ("image", "string"))]
+_TEXT_DOC = "Natural-language goal, embedded with the map's encoder (non-blank, valid Unicode)."
+_EMBEDDING_DOC = "A goal embedding of the map's dimension (normalised by the service)."
+_IMAGE_DOC = "Base64 image (PNG/JPEG); only on maps whose encoder embeds images (open_clip)."
+
+
+class TextGoal(_Strict):
+    """A goal given as text (one of the three forms of ``Goal``)."""
+
+    text: str = Field(description=_TEXT_DOC, json_schema_extra={"pattern": r"\S"})
+
+
+class EmbeddingGoal(_Strict):
+    """A goal given as an embedding (one of the three forms of ``Goal``)."""
+
+    embedding: list[float] = Field(description=_EMBEDDING_DOC)
+
+
+class ImageGoal(_Strict):
+    """A goal given as an image (one of the three forms of ``Goal``)."""
+
+    image: str = Field(description=_IMAGE_DOC)
 
 
 class Goal(_Strict):
-    """What to look for: exactly one of ``text``, ``embedding`` or ``image``."""
+    """What to look for: exactly one of ``text``, ``embedding`` or ``image``.
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra=_one_goal_schema)
+    The service validates a goal with this one model, so every malformed goal gets the same
+    ``BAD_GOAL`` / ``EMPTY_TEXT`` problem. Its JSON schema is the ``oneOf`` of ``TextGoal``,
+    ``EmbeddingGoal`` and ``ImageGoal``: named objects with no shared property, which generators
+    such as openapi-python-client turn into a typed union (a ``oneOf`` of partial objects beside
+    nullable ``properties`` dropped ``POST /v1/query`` from generated clients)."""
 
-    text: Annotated[str | None, AfterValidator(_well_formed_text)] = Field(
-        None, description="Natural-language goal, embedded with the map's encoder (non-blank, valid Unicode).",
-        json_schema_extra={"pattern": r"\S"})
-    embedding: list[float] | None = Field(
-        None, description="A goal embedding of the map's dimension (normalised by the service).")
-    image: str | None = Field(
-        None, description="Base64 image (PNG/JPEG); only on maps whose encoder embeds images (open_clip).")
+    text: Annotated[str | None, AfterValidator(_well_formed_text)] = Field(None, description=_TEXT_DOC)
+    embedding: list[float] | None = Field(None, description=_EMBEDDING_DOC)
+    image: str | None = Field(None, description=_IMAGE_DOC)
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, core_schema, handler) -> dict[str, Any]:
+        return {"title": "Goal", "description": "What to look for: exactly one of `text` (TextGoal), `embedding` "
+                                                "(EmbeddingGoal) or `image` (ImageGoal).",
+                "oneOf": handler(TypeAdapter(TextGoal | EmbeddingGoal | ImageGoal).core_schema)["anyOf"]}
 
     @model_validator(mode="after")
     def _exactly_one(self) -> "Goal":

@@ -302,10 +302,11 @@ def test_d10_exactly_one_goal(tiny_client, tiny_query, problem, goal):
 
 def test_d10_spec_states_the_rules(tiny_client):
     spec = tiny_client.get("/openapi.json").json()
-    goal = spec["components"]["schemas"]["Goal"]
-    assert len(goal["oneOf"]) == 3 and {tuple(b["required"]) for b in goal["oneOf"]} == {
-        ("text",), ("embedding",), ("image",)}
-    assert goal["properties"]["text"]["pattern"] == r"\S"
+    schemas = spec["components"]["schemas"]
+    forms = [schemas[b["$ref"].rsplit("/", 1)[1]] for b in schemas["Goal"]["oneOf"]]
+    assert len(forms) == 3 and {tuple(f["required"]) for f in forms} == {("text",), ("embedding",), ("image",)}
+    assert all(f["additionalProperties"] is False and len(f["properties"]) == 1 for f in forms)
+    assert schemas["TextGoal"]["properties"]["text"]["pattern"] == r"\S"
     opts = spec["components"]["schemas"]["QueryOptions"]["properties"]
     assert opts["return_node_scores"]["type"] == "boolean" and opts["lambda_dist"]["anyOf"][0]["maximum"] == 1000
     heat = {p["name"]: p for p in spec["paths"][HEATMAP.replace("sim-tiny", "{site_id}").replace("L1", "{level_name}")]
