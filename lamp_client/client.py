@@ -1,18 +1,22 @@
-"""``LampClient``: the HTTP calls, with timeouts and retries on ``503`` + ``Retry-After``."""
+"""``LampClient`` and ``AsyncLampClient``: the HTTP calls, with timeouts and bounded retries.
+
+Both share the request bodies, the answer parsing and the retry decisions (:mod:`lamp_client.retry`);
+only the transport call differs.
+"""
 
 from __future__ import annotations
 
-import email.utils
-import logging
-import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import httpx
+import stamina
 
+from ._version import __version__
 from .models import Answer, Site, problem_of
+from .retry import RetryableStatus, RetryBudget, RetryEvent, RetryPolicy, RETRY_STATUSES
 
-log = logging.getLogger("lamp_client")
+USER_AGENT = f"lamp-client/{__version__} httpx/{httpx.__version__}"
 
 
 class LampApiError(Exception):
@@ -26,41 +30,74 @@ class LampApiError(Exception):
         self.errors = list(self.problem.get("errors") or [])
 
 
-def retry_after_seconds(value: str | None, now: float | None = None) -> float | None:
-    """``Retry-After`` (RFC 9110: delay seconds or an HTTP date) in seconds, or None."""
-    if not value:
-        return None
-    value = value.strip()
-    if value.isdigit():
-        return float(value)
+def query_body(site_id: str, *, start: Mapping[str, Any], text: str | None = None,
+               embedding: list[float] | None = None, image: str | None = None,
+               options: Mapping[str, Any] | None = None, client_id: str | None = None) -> dict[str, Any]:
+    """The ``POST /v1/query`` body: exactly one of ``text``, ``embedding`` or ``image`` (base64)."""
+    goal = {k: v for k, v in (("text", text), ("embedding", embedding), ("image", image)) if v is not None}
+    if len(goal) != 1:
+        raise ValueError("give exactly one of text, embedding or image")
+    body: dict[str, Any] = {"site_id": site_id, "goal": goal, "start": dict(start)}
+    if options:
+        body["options"] = dict(options)
+    if client_id is not None:
+        body["client_id"] = client_id
+    return body
+
+
+def decode(r: httpx.Response) -> Any:
+    """The JSON body of a success, or :class:`LampApiError` from the problem."""
     try:
-        when = email.utils.parsedate_to_datetime(value)
-    except (TypeError, ValueError):
-        return None
-    return max(0.0, when.timestamp() - (time.time() if now is None else now))
+        body = r.json()
+    except ValueError:
+        body = None
+    if r.is_success:
+        return body
+    p = problem_of(body)
+    raise LampApiError(r.status_code, str(p.get("code", "HTTP_ERROR")), str(p.get("detail", r.text[:500])), p)
 
 
-class LampClient:
-    """A client of one LAMP service.
+class _Base:
+    """Settings shared by both clients.
 
-    ``timeout``: seconds per request (connect, read, write, pool). ``retries``: how many times a
-    ``503`` (maps still loading, encoder busy) is retried, waiting what its ``Retry-After`` says
-    (at most ``max_retry_wait`` s each; ``backoff`` s doubling when there is no header). Other
-    errors raise :class:`LampApiError` at once. ``transport``/``headers`` go to ``httpx.Client``.
+    ``timeout``: seconds per request (connect, read, write, pool). ``retry``: a :class:`RetryPolicy`;
+    or the shorthands ``retries`` (retries after the first try), ``backoff`` (first wait, s),
+    ``max_retry_wait`` (cap of a ``Retry-After``) and ``retry_total_s`` (all tries and waits of one
+    call). ``on_retry`` gets a :class:`RetryEvent` before each wait. ``api_key`` is sent as
+    ``Authorization: Bearer``; ``headers``/``transport`` go to httpx.
     """
 
-    def __init__(self, base_url: str, *, timeout: float = 10.0, retries: int = 3, max_retry_wait: float = 30.0,
-                 backoff: float = 0.5, headers: Mapping[str, str] | None = None,
-                 transport: httpx.BaseTransport | None = None, sleep: Callable[[float], None] = time.sleep):
-        if retries < 0 or timeout <= 0 or max_retry_wait < 0 or backoff < 0:
-            raise ValueError(f"bad client settings: retries={retries}, timeout={timeout}, "
-                             f"max_retry_wait={max_retry_wait}, backoff={backoff}")
-        self.retries, self.max_retry_wait, self.backoff = retries, max_retry_wait, backoff
-        self._sleep = sleep
-        self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout, headers=dict(headers or {}),
-                                  transport=transport)
+    def __init__(self, base_url: str, *, timeout: float = 10.0, retries: int = 3, backoff: float = 0.5,
+                 max_retry_wait: float = 30.0, retry_total_s: float = 30.0, retry: RetryPolicy | None = None,
+                 api_key: str | None = None, headers: Mapping[str, str] | None = None,
+                 on_retry: Callable[[RetryEvent], None] | None = None):
+        if timeout <= 0 or retries < 0:
+            raise ValueError(f"bad client settings: timeout={timeout}, retries={retries}")
+        self.retry = retry or RetryPolicy(attempts=retries + 1, wait_initial=backoff, max_retry_after=max_retry_wait,
+                                          total_s=retry_total_s)
+        self.on_retry = on_retry
+        hdrs = {"User-Agent": USER_AGENT, **dict(headers or {})}
+        if api_key:
+            hdrs["Authorization"] = f"Bearer {api_key}"
+        self._http_kw = {"base_url": base_url.rstrip("/"), "timeout": timeout, "headers": hdrs}
 
-    # ------------------------------------------------------------------ plumbing
+    def _budget(self, method: str, path: str) -> RetryBudget:
+        return RetryBudget(self.retry, method, path, self.on_retry)
+
+
+def _check(r: httpx.Response) -> httpx.Response:
+    if r.status_code in RETRY_STATUSES:
+        raise RetryableStatus(r)
+    return r
+
+
+class LampClient(_Base):
+    """A blocking client of one LAMP service (see :class:`_Base` for the settings)."""
+
+    def __init__(self, base_url: str, *, transport: httpx.BaseTransport | None = None, **kw):
+        super().__init__(base_url, **kw)
+        self._http = httpx.Client(transport=transport, **self._http_kw)
+
     def __enter__(self) -> "LampClient":
         return self
 
@@ -71,43 +108,20 @@ class LampClient:
         self._http.close()
 
     def request(self, method: str, path: str, **kw) -> Any:
-        """One call, retried on 503; returns the decoded JSON body or raises LampApiError."""
-        for attempt in range(self.retries + 1):
-            r = self._http.request(method, path, **kw)
-            if r.status_code == 503 and attempt < self.retries:
-                wait = retry_after_seconds(r.headers.get("retry-after"))
-                wait = self.backoff * 2 ** attempt if wait is None else wait
-                wait = min(wait, self.max_retry_wait)
-                log.info("%s %s: 503, retry %d/%d in %.2f s", method, path, attempt + 1, self.retries, wait)
-                self._sleep(wait)
-                continue
-            break
+        """One call, retried per :attr:`retry`; the decoded JSON body, or LampApiError / an httpx error."""
         try:
-            body = r.json()
-        except ValueError:
-            body = None
-        if r.is_success:
-            return body
-        p = problem_of(body)
-        raise LampApiError(r.status_code, str(p.get("code", "HTTP_ERROR")), str(p.get("detail", r.text[:500])), p)
+            for attempt in stamina.retry_context(**self._budget(method, path).stamina_kw()):
+                with attempt:
+                    r = _check(self._http.request(method, path, **kw))
+        except RetryableStatus as e:  # out of tries: the last answer's problem
+            r = e.response
+        return decode(r)
 
-    # ------------------------------------------------------------------ API
-    def query(self, site_id: str, *, start: Mapping[str, Any], text: str | None = None,
-              embedding: list[float] | None = None, image: str | None = None,
-              options: Mapping[str, Any] | None = None, client_id: str | None = None) -> Answer:
-        """``POST /v1/query``: exactly one of ``text``, ``embedding`` or ``image`` (base64).
-
-        ``start`` is any start the service takes: ``{"position": {x, y, z}, "yaw": rad}``, a
-        ``{"pose": ...}``, or a ``geometry_msgs/PoseStamped`` dict in ``map``
-        (:func:`lamp_client.pose_stamped_start`), with ``level_name`` on multi-level sites.
-        """
-        goal = {k: v for k, v in (("text", text), ("embedding", embedding), ("image", image)) if v is not None}
-        body: dict[str, Any] = {"site_id": site_id, "goal": goal, "start": dict(start)}
-        if options:
-            body["options"] = dict(options)
-        if client_id is not None:
-            body["client_id"] = client_id
-        return Answer.model_validate(self.request("POST", "/v1/query", json=body))
+    def query(self, site_id: str, *, start: Mapping[str, Any], **kw) -> Answer:
+        """``POST /v1/query`` (arguments of :func:`query_body`). ``start`` is any start the service
+        takes, e.g. a ``geometry_msgs/PoseStamped`` dict in ``map`` (:func:`lamp_client.pose_stamped_start`),
+        with ``level_name`` on multi-level sites."""
+        return Answer.model_validate(self.request("POST", "/v1/query", json=query_body(site_id, start=start, **kw)))
 
     def sites(self) -> list[Site]:
         """``GET /v1/sites``: the served sites and their levels."""
@@ -120,3 +134,42 @@ class LampClient:
     def ready(self) -> bool:
         """``GET /readyz`` once, without retries: True when maps are loaded."""
         return self._http.get("/readyz").status_code == 200
+
+
+class AsyncLampClient(_Base):
+    """The same calls for asyncio (``async with AsyncLampClient(url) as lamp: await lamp.query(...)``)."""
+
+    def __init__(self, base_url: str, *, transport: httpx.AsyncBaseTransport | None = None, **kw):
+        super().__init__(base_url, **kw)
+        self._http = httpx.AsyncClient(transport=transport, **self._http_kw)
+
+    async def __aenter__(self) -> "AsyncLampClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def request(self, method: str, path: str, **kw) -> Any:
+        try:
+            async for attempt in stamina.retry_context(**self._budget(method, path).stamina_kw()):
+                with attempt:
+                    r = _check(await self._http.request(method, path, **kw))
+        except RetryableStatus as e:
+            r = e.response
+        return decode(r)
+
+    async def query(self, site_id: str, *, start: Mapping[str, Any], **kw) -> Answer:
+        body = query_body(site_id, start=start, **kw)
+        return Answer.model_validate(await self.request("POST", "/v1/query", json=body))
+
+    async def sites(self) -> list[Site]:
+        return [Site.model_validate(s) for s in (await self.request("GET", "/v1/sites"))["data"]]
+
+    async def site(self, site_id: str) -> Site:
+        return Site.model_validate(await self.request("GET", f"/v1/sites/{site_id}"))
+
+    async def ready(self) -> bool:
+        return (await self._http.get("/readyz")).status_code == 200

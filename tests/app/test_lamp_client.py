@@ -78,7 +78,7 @@ def test_query_sites_and_nav2(live):
         ps = pose_stamped_start(start["position"]["x"], start["position"]["y"], start["yaw"], level_name="L1")
         answer = lamp.query("sim-tiny", text=example["goal"]["text"], start=ps, options={"top_k": 2},
                             client_id="amr-07")
-    assert answer.site_id == "sim-tiny" and len(answer.candidates) <= 2
+    assert answer.site_id == "sim-tiny" and len(answer.candidates or []) <= 2
     poses = to_nav2(answer)
     assert poses and all(p["header"]["frame_id"] == "map" for p in poses)
     assert poses[-1]["pose"] == answer.goal.pose.model_dump(mode="json")
@@ -98,26 +98,26 @@ def test_errors_raise_with_code(live):
 
 def test_retries_503_with_retry_after(live):
     base, flaky, example = live
-    waits: list[float] = []
-    with LampClient(base, retries=3, sleep=waits.append) as lamp:
+    events = []
+    with LampClient(base, retries=3, on_retry=events.append) as lamp:
         flaky.n, flaky.refused = 2, 0
         assert lamp.sites()[0].site_id == "sim-tiny"
-    assert flaky.refused == 2 and waits == [1.0, 1.0]
+    assert flaky.refused == 2 and [(e.reason, e.wait_s) for e in events] == [("503", 1.0), ("503", 1.0)]
     # Out of retries: the 503 problem is raised, and Retry-After waits are capped.
-    waits.clear()
-    with LampClient(base, retries=1, max_retry_wait=0.25, sleep=waits.append) as lamp:
+    events.clear()
+    with LampClient(base, retries=1, max_retry_wait=0.25, on_retry=events.append) as lamp:
         flaky.n = 5
         with pytest.raises(LampApiError) as e:
             lamp.sites()
         assert e.value.status == 503 and e.value.code == "NOT_READY"
-    assert waits == [0.25]
+    assert [e.wait_s for e in events] == [0.25]
     flaky.n = 0
 
 
 def test_timeout(live):
     base, _, _ = live
     with LampClient(base, timeout=1e-4, retries=0) as lamp:
-        with pytest.raises(httpx.TimeoutException):
+        with pytest.raises(httpx.TimeoutException):  # retries=0: the timeout itself
             lamp.query("sim-tiny", text="a bench", start={"position": {"x": 29.0, "y": 8.0}, "yaw": 0.0})
 
 
@@ -125,19 +125,28 @@ def _props(spec: dict, name: str) -> dict:
     return spec["components"]["schemas"][name]["properties"]
 
 
+# Fields of answer shape 2 (service 0.2.0) that a 0.1 service does not have yet.
+SHAPE2 = {("Answer", "detail"), ("CoarsePath", "node_ids")}
+
+
 def test_models_match_the_openapi(live):
-    """Every field the client models declare exists in the service's schema of the same thing."""
+    """The client models every field of the service's schemas, declares no field the service does not
+    have (but answer shape 2's, against a 0.1 service), and requires none the service may omit."""
     from lamp_client import models as M
 
     spec = httpx.get(f"{live[0]}/openapi.json", timeout=10).json()
+    old = tuple(int(x) for x in spec["info"]["version"].split(".")[:2]) < (0, 2)
     pairs = {M.Answer: "QueryResponse", M.Goal: "GoalOut", M.Candidate: "CandidateOut", M.Start: "StartOut",
              M.CoarsePath: "CoarsePath", M.FinePath: "FinePath", M.NavPath: "NavPath", M.Leg: "Leg",
-             M.PathNode: "PathNode", M.PoseStamped: "PoseStamped", M.Site: "SitePublic",
-             M.SiteLevel: "LevelPublic"}
+             M.PathNode: "PathNode", M.PoseStamped: "PoseStamped", M.Transition: "Transition",
+             M.DoorPose: "DoorPose", M.Timing: "Timing", M.Site: "SitePublic", M.SiteLevel: "LevelPublic"}
+    site_only = {"SitePublic", "LevelPublic"}  # the client reads what a robot needs of a site
     for model, schema in pairs.items():
         service = _props(spec, schema)
-        missing = set(model.model_fields) - set(service)
-        assert not missing, (model.__name__, missing)
+        extra = {f for f in set(model.model_fields) - set(service) if not (old and (model.__name__, f) in SHAPE2)}
+        assert not extra, (model.__name__, extra)
+        if schema not in site_only:
+            assert not set(service) - set(model.model_fields), (model.__name__, set(service) - set(model.model_fields))
         required = set(spec["components"]["schemas"][schema].get("required", []))
         for f, info in model.model_fields.items():
             if info.is_required():

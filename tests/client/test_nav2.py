@@ -1,29 +1,94 @@
-"""lamp_client without a server: it imports without the service's dependencies, Retry-After
-parsing, and the message building the example rclpy node shares with it."""
+"""lamp_client's Nav2 side without ROS: the leg walker on both answer shapes, each distribution's
+NavigateThroughPoses goal checked as a real message of the ROS 2 type store (rosbags, CDR round
+trip), the filler for rclpy messages, and starts."""
 
 from __future__ import annotations
 
-import json
+import copy
 import math
-import subprocess
-import sys
 
-from lamp_client import fill_message, pose_stamped_start, to_nav2
-from lamp_client.client import retry_after_seconds
+import pytest
 
-
-def test_imports_without_server_dependencies():
-    code = ("import sys, lamp_client; bad = [m for m in ('fastapi', 'torch', 'numpy', 'lamp_core', 'app', "
-            "'sqlalchemy', 'viser', 'uvicorn') if m in sys.modules]; print(bad)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout.replace("'", '"')) == []
+from lamp_client import Answer, fill_message, legs_of, pose_stamped_start, to_nav2, to_nav2_legs
+from lamp_client.nav2 import door_pose, goal_poses
+from lamp_answers import shape1, shape2_multi, shape2_one
+from ros_shapes import NTP_GOAL, roundtrip
 
 
-def test_retry_after_forms():
-    assert retry_after_seconds("5") == 5.0
-    assert retry_after_seconds("Wed, 21 Oct 2015 07:28:00 GMT", now=1445412470.0) == 10.0
-    assert retry_after_seconds(None) is None and retry_after_seconds("soon") is None
+@pytest.mark.parametrize("shape", ["2", "1"])
+def test_walker_drives_each_level_in_order_with_the_transition_after_it(shape):
+    a = shape2_multi() if shape == "2" else shape1(shape2_multi())
+    legs = list(to_nav2_legs(Answer.model_validate(a), stamp={"sec": 42, "nanosec": 7}))
+    assert [lg.level_name for lg in legs] == ["L1", "L2", "L3"] and [lg.index for lg in legs] == [0, 1, 2]
+    assert [(lg.transition.type, lg.transition.to_level) if lg.transition else None for lg in legs] == \
+        [("stairs", "L2"), ("lift", "L3"), None]
+    assert legs[-1].last and not legs[0].last
+    # Each leg's poses are that level's (z at its elevation), the last one at the transition's door.
+    for lg, src in zip(legs, a["legs"]):
+        assert [p["pose"] for p in lg.poses] == [p["pose"] for p in src["nav_path"]["poses"]]
+        assert {p["pose"]["position"]["z"] for p in lg.poses} == {src["elevation_m"]}
+        assert all(p["header"] == {"frame_id": "map", "stamp": {"sec": 42, "nanosec": 7}} for p in lg.poses)
+        if lg.transition:
+            end = lg.poses[-1]["pose"]["position"]
+            assert (end["x"], end["y"]) == (lg.transition.from_pose.x, lg.transition.from_pose.y)
+    assert legs[-1].poses[-1]["pose"] == a["goal"]["pose"]
+    # The top-level paths of shape 1 (the goal level's) are never what the walker sends for L1.
+    assert legs[0].poses[0]["pose"]["position"]["x"] == 1.0
+
+
+@pytest.mark.parametrize("shape", ["2", "1"])
+def test_one_level_answer_is_one_leg(shape):
+    a = shape2_one() if shape == "2" else shape1(shape2_one())
+    (lg,) = to_nav2_legs(a)
+    assert lg.level_name == "L1" and lg.transition is None and lg.poses[-1]["pose"] == a["goal"]["pose"]
+    assert lg.poses[0]["header"]["stamp"] == {"sec": 1700000000, "nanosec": 5}  # the answer's when not restamped
+    assert to_nav2(a) == to_nav2(a, leg=0) == lg.poses
+    assert len(legs_of(a)) == 1
+
+
+def test_multi_level_needs_a_leg_and_transitions_must_join():
+    a = shape2_multi()
+    with pytest.raises(ValueError, match="leg by leg"):
+        to_nav2(a)
+    assert to_nav2(a, leg=1)[0]["pose"]["position"]["z"] == 4.0
+    bad = copy.deepcopy(a)
+    bad["transitions"][1]["from_level"] = "L1"
+    with pytest.raises(ValueError, match="does not join"):
+        list(to_nav2_legs(bad))
+    bad = copy.deepcopy(a)
+    bad["transitions"].pop()
+    with pytest.raises(ValueError, match="need 2 transitions"):
+        list(to_nav2_legs(bad))
+    bad = copy.deepcopy(a)
+    bad["legs"][1]["nav_path"] = None
+    with pytest.raises(ValueError, match="no nav_path"):
+        list(to_nav2_legs(bad))
+
+
+@pytest.mark.parametrize("distro", ["humble", "jazzy", "kilted"])
+def test_goal_shape_of_each_distribution_is_a_real_message(distro):
+    a = shape2_multi()
+    for lg in to_nav2_legs(a, stamp={"sec": 3, "nanosec": 4}):
+        msg = roundtrip(distro, NTP_GOAL, {"poses": goal_poses(lg.poses, distro), "behavior_tree": ""})
+        poses = msg.poses.goals if distro == "kilted" else msg.poses
+        assert [p.pose.position.x for p in poses] == [p["pose"]["position"]["x"] for p in lg.poses]
+        assert all(p.header.frame_id == "map" and p.header.stamp.sec == 3 for p in poses)
+        if distro == "kilted":
+            assert msg.poses.header.frame_id == "map" and msg.poses.header.stamp.nanosec == 4
+    with pytest.raises(ValueError, match="unknown ROS 2 distribution"):
+        goal_poses([], "melodic")
+
+
+def test_door_pose_and_start_are_pose_stamped():
+    t = shape2_multi()["transitions"][1]
+    d = door_pose(t["to_pose"], z=8.0, stamp={"sec": 1, "nanosec": 2})
+    assert roundtrip("jazzy", "geometry_msgs/msg/PoseStamped", d).pose.position.z == 8.0
+    s = pose_stamped_start(3.0, 4.0, math.pi, level_name="L2")
+    assert s["header"]["frame_id"] == "map" and s["level_name"] == "L2"
+    q = s["pose"]["orientation"]
+    assert math.isclose(q["z"], 1.0) and abs(q["w"]) < 1e-12
+    m = roundtrip("humble", "geometry_msgs/msg/PoseStamped", {k: v for k, v in s.items() if k != "level_name"})
+    assert m.pose.position.y == 4.0
 
 
 # Stand-ins for rclpy message classes: __slots__ fields, nested messages default-constructed.
@@ -32,7 +97,7 @@ class _Msg:
 
     def __init__(self):
         for f, t in self._fields.items():
-            setattr(self, f, t() if isinstance(t, type) and issubclass(t, _Msg) else t)
+            setattr(self, f, t() if isinstance(t, type) and issubclass(t, _Msg) else copy.copy(t))
 
 
 class Time(_Msg):
@@ -65,34 +130,16 @@ class PoseStamped(_Msg):
     _fields = {"header": Header, "pose": Pose}
 
 
-def _answer() -> dict:
-    hdr = {"frame_id": "map", "stamp": {"sec": 17, "nanosec": 5}}
-    pts = [(1.0, 0.0, 0.0), (2.0, 0.0, math.pi / 2), (2.0, 1.5, math.pi / 2)]
-    poses = [{"header": hdr, "pose": {"position": {"x": x, "y": y, "z": 0.0},
-                                      "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(a / 2), "w": math.cos(a / 2)}}}
-             for x, y, a in pts]
-    return {"nav_path": {"header": hdr, "poses": poses}, "legs": [{"nav_path": {"header": hdr, "poses": poses}}]}
+class Goals(_Msg):
+    __slots__ = ("header", "goals")
+    _fields = {"header": Header, "goals": []}
 
 
-def test_to_nav2_and_fill_message():
-    poses = to_nav2(_answer())
-    msgs = [fill_message(PoseStamped(), p) for p in poses]
-    assert [m.pose.position.x for m in msgs] == [1.0, 2.0, 2.0]
-    assert msgs[1].header.frame_id == "map" and msgs[1].header.stamp.sec == 17 and msgs[1].header.stamp.nanosec == 5
-    assert math.isclose(2 * math.atan2(msgs[2].pose.orientation.z, msgs[2].pose.orientation.w), math.pi / 2)
-    assert to_nav2(_answer(), leg=0) == poses
-    try:
+def test_fill_message_lists_and_unknown_fields():
+    a = shape2_one()
+    msgs = [fill_message(PoseStamped(), p) for p in to_nav2(a)]
+    assert [m.pose.position.x for m in msgs] == [1.0, 10.0, 20.0] and msgs[1].header.stamp.nanosec == 5
+    g = fill_message(Goals(), to_nav2(a, distro="kilted"), item_types={"goals": PoseStamped})
+    assert [m.pose.position.x for m in g.goals] == [1.0, 10.0, 20.0] and g.header.frame_id == "map"
+    with pytest.raises(AttributeError, match="frame"):
         fill_message(PoseStamped(), {"header": {"frame": "map"}})
-    except AttributeError as e:
-        assert "frame" in str(e)
-    else:
-        raise AssertionError("an unknown field must fail")
-
-
-def test_pose_stamped_start():
-    s = pose_stamped_start(3.0, 4.0, math.pi, level_name="L2")
-    assert s["header"]["frame_id"] == "map" and s["level_name"] == "L2"
-    q = s["pose"]["orientation"]
-    assert math.isclose(q["z"], 1.0) and abs(q["w"]) < 1e-12
-    msg = fill_message(PoseStamped(), {k: v for k, v in s.items() if k != "level_name"})
-    assert msg.pose.position.y == 4.0
