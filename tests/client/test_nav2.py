@@ -143,3 +143,34 @@ def test_fill_message_lists_and_unknown_fields():
     assert [m.pose.position.x for m in g.goals] == [1.0, 10.0, 20.0] and g.header.frame_id == "map"
     with pytest.raises(AttributeError, match="frame"):
         fill_message(PoseStamped(), {"header": {"frame": "map"}})
+
+
+def building_answer() -> dict:
+    """A real answer of the building demo: L1 -> lift -> L2 -> stairs -> L3 (make_building_answer.py)."""
+    import json
+    from pathlib import Path
+
+    return json.loads((Path(__file__).parent / "data" / "building_answer.json").read_text())
+
+
+def test_walker_on_the_building_demo_answer():
+    a = building_answer()
+    legs = list(to_nav2_legs(a))
+    assert [lg.level_name for lg in legs] == ["L1", "L2", "L3"]
+    assert [(lg.transition.type, lg.transition.from_level, lg.transition.to_level) for lg in legs[:2]] == \
+        [("lift", "L1", "L2"), ("stairs", "L2", "L3")]
+    for lg in legs:
+        assert {p["pose"]["position"]["z"] for p in lg.poses} == {lg.elevation_m}
+        assert all(p["header"]["frame_id"] == "map" for p in lg.poses)
+    # Each leg ends at its transition's door and the next one starts near the other end of the ride.
+    for lg, nxt in zip(legs, legs[1:]):
+        t, end, first = lg.transition, lg.poses[-1]["pose"]["position"], nxt.poses[0]["pose"]["position"]
+        assert math.dist((end["x"], end["y"]), (t.from_pose.x, t.from_pose.y)) < 0.5
+        assert math.dist((first["x"], first["y"]), (t.to_pose.x, t.to_pose.y)) < 3.0
+    assert legs[-1].poses[-1]["pose"] == a["goal"]["pose"]
+    start = legs[0].poses[0]["pose"]["position"]
+    assert math.dist((start["x"], start["y"]), (a["start"]["pose"]["position"]["x"],
+                                                a["start"]["pose"]["position"]["y"])) < 3.0
+    for distro in ("humble", "kilted"):
+        msg = roundtrip(distro, NTP_GOAL, {"poses": to_nav2(a, leg=1, distro=distro), "behavior_tree": ""})
+        assert len(msg.poses.goals if distro == "kilted" else msg.poses) == len(legs[1].poses)
