@@ -206,6 +206,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 def _install_openapi(app: FastAPI) -> None:
     """OpenAPI whose query examples name the served demo site (regenerated when it changes)."""
+    from .api.routes.common import BODY_SCHEMAS
     from .api.routes.query import query_examples
 
     cache: dict[str, Any] = {}
@@ -219,6 +220,7 @@ def _install_openapi(app: FastAPI) -> None:
         schema = get_openapi(title=app.title, version=app.version, description=app.description,
                              routes=app.routes, tags=app.openapi_tags)
         _problem_responses_only(schema)
+        schema.setdefault("components", {}).setdefault("schemas", {}).update(BODY_SCHEMAS)
         examples = query_examples(example)
         for path in ("/v1/query", "/query"):
             op = schema.get("paths", {}).get(path, {}).get("post")

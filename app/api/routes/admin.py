@@ -23,7 +23,7 @@ from ...errors import ApiError, validation_errors
 from ...models import Level, Site
 from ...schemas import MapImportPath, MapPublic, MapsPublic
 from ..deps import AdminDep, ServicesDep, SessionDep
-from .common import LevelName, SiteId, problems
+from .common import LevelName, SiteId, body_schema, file_upload, problems
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"], responses=problems(401, 403))
 
@@ -33,14 +33,20 @@ ARCHIVE_TYPES = ("application/gzip", "application/x-gzip", "application/x-tar", 
 _BODY_DOC = {
     "requestBody": {
         "required": True,
+        "description": "The bundle: a server-side directory (`application/json` `{\"path\": ...}`), an archive "
+                       "(`.tar.gz`, `.tar` or `.zip`) as the `file` part of `multipart/form-data` (what generated "
+                       "clients send), or the archive as the raw body. The raw body is documented as "
+                       "`application/octet-stream`; the route takes the same bytes as " +
+                       ", ".join(f"`{t}`" for t in ARCHIVE_TYPES if t != "application/octet-stream") +
+                       " too (`curl --data-binary @b.tar.gz -H 'Content-Type: application/gzip'`). Those media "
+                       "types are left out of `content` because client generators cannot build a body for them "
+                       "(openapi-python-client: 'Unsupported content type'); docs/api.md.",
         "content": {
-            "application/json": {"schema": MapImportPath.model_json_schema(),
+            "application/json": {"schema": body_schema("MapImportPath", MapImportPath.model_json_schema()),
                                  "example": {"path": "bundles/campus-L1"}},
-            "multipart/form-data": {"schema": {"type": "object", "properties": {
-                "file": {"type": "string", "format": "binary", "description": "bundle .tar.gz or .zip"}},
-                "required": ["file"]}},
-            "application/gzip": {"schema": {"type": "string", "format": "binary"}},
-            "application/zip": {"schema": {"type": "string", "format": "binary"}},
+            "multipart/form-data": {"schema": file_upload("MapUpload", "bundle .tar.gz, .tar or .zip")},
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary",
+                                                    "description": "bundle .tar.gz, .tar or .zip"}},
         },
     }
 }

@@ -19,6 +19,24 @@ def problems(*statuses: int) -> dict[int | str, dict[str, Any]]:
 PROBLEM_RESPONSES = problems(400, 404, 413, 415, 422, 503)
 
 
+BODY_SCHEMAS: dict[str, dict[str, Any]] = {}
+"""Schemas of request bodies that routes read themselves (uploads), added to the document's
+``components`` (``app.main``) so generated clients get one named model each."""
+
+
+def body_schema(name: str, schema: dict[str, Any]) -> dict[str, str]:
+    """Register ``schema`` as ``components.schemas[name]``; returns the ``$ref`` to it."""
+    BODY_SCHEMAS[name] = {"title": name, **schema}
+    return {"$ref": f"#/components/schemas/{name}"}
+
+
+def file_upload(name: str, what: str) -> dict[str, str]:
+    """A ``multipart/form-data`` body of one required binary part, ``file``."""
+    return body_schema(name, {"type": "object", "properties": {"file": {"type": "string", "format": "binary",
+                                                                          "description": what}},
+                              "required": ["file"]})
+
+
 SiteId = Annotated[str, Path(min_length=1, max_length=128, description="Site id (1-128 characters).")]
 LevelName = Annotated[str, Path(min_length=1, max_length=128, description="Level name (1-128 characters).")]
 """Path parameters: bounded like the names a map may have (``app.store.NAME_RE``), so no URL
