@@ -135,7 +135,12 @@ def test_models_match_the_openapi(live):
     from lamp_client import models as M
 
     spec = httpx.get(f"{live[0]}/openapi.json", timeout=10).json()
-    old = tuple(int(x) for x in spec["info"]["version"].split(".")[:2]) < (0, 2)
+    api = tuple(int(x) for x in spec["info"]["version"].split(".")[:2])
+    old = api < (0, 2)
+    if not old:  # the client's version is in step with the API's
+        import lamp_client
+
+        assert tuple(int(x) for x in lamp_client.__version__.split(".")[:2]) == api
     pairs = {M.Answer: "QueryResponse", M.Goal: "GoalOut", M.Candidate: "CandidateOut", M.Start: "StartOut",
              M.CoarsePath: "CoarsePath", M.FinePath: "FinePath", M.NavPath: "NavPath", M.Leg: "Leg",
              M.PathNode: "PathNode", M.PoseStamped: "PoseStamped", M.Transition: "Transition",

@@ -243,7 +243,8 @@ class Navigator:
                 "leg": self.leg + 1 if lg else None, "legs": len(self.legs) or None,
                 "leg_level": lg.level_name if lg else None,
                 "query_id": self.answer.query_id if self.answer else None,
-                "found": self.answer.found if self.answer else None, "stamp": self.ports.now()}
+                "found": self.answer.found if self.answer else None, "feedback": self.feedback or None,
+                "stamp": self.ports.now()}
 
 
 def state_json(state: dict[str, Any]) -> str:

@@ -78,7 +78,7 @@ class LampNav2Node(Node):
         self.create_subscription(String, "~/goal", lambda m: self.logic.on_goal(m.data), 10)
         self.create_subscription(String, "~/operator", lambda m: self.logic.on_operator(m.data), 10)
         if p.level_topic:
-            self.create_subscription(String, p.level_topic, lambda m: self.logic.on_level(m.data), latched)
+            self.create_subscription(String, p.level_topic, lambda m: self.logic.on_level(m.data), 10)
         self.create_service(Trigger, "~/cancel", self._cancel)
         self.create_timer(0.5, self.logic.tick)
         self.publish_state(self.logic.snapshot())
