@@ -13,6 +13,7 @@ from lamp_client import Answer, fill_message, legs_of, pose_stamped_start, to_na
 from lamp_client.nav2 import door_pose, goal_poses
 from lamp_answers import shape1, shape2_multi, shape2_one
 from ros_shapes import NTP_GOAL, roundtrip
+from ros_stubs import Goals, PoseStamped  # rclpy-like messages: __slots__, nested defaults
 
 
 @pytest.mark.parametrize("shape", ["2", "1"])
@@ -89,50 +90,6 @@ def test_door_pose_and_start_are_pose_stamped():
     assert math.isclose(q["z"], 1.0) and abs(q["w"]) < 1e-12
     m = roundtrip("humble", "geometry_msgs/msg/PoseStamped", {k: v for k, v in s.items() if k != "level_name"})
     assert m.pose.position.y == 4.0
-
-
-# Stand-ins for rclpy message classes: __slots__ fields, nested messages default-constructed.
-class _Msg:
-    __slots__: tuple[str, ...] = ()
-
-    def __init__(self):
-        for f, t in self._fields.items():
-            setattr(self, f, t() if isinstance(t, type) and issubclass(t, _Msg) else copy.copy(t))
-
-
-class Time(_Msg):
-    __slots__ = ("sec", "nanosec")
-    _fields = {"sec": 0, "nanosec": 0}
-
-
-class Header(_Msg):
-    __slots__ = ("stamp", "frame_id")
-    _fields = {"stamp": Time, "frame_id": ""}
-
-
-class Point(_Msg):
-    __slots__ = ("x", "y", "z")
-    _fields = {"x": 0.0, "y": 0.0, "z": 0.0}
-
-
-class Quaternion(_Msg):
-    __slots__ = ("x", "y", "z", "w")
-    _fields = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-
-
-class Pose(_Msg):
-    __slots__ = ("position", "orientation")
-    _fields = {"position": Point, "orientation": Quaternion}
-
-
-class PoseStamped(_Msg):
-    __slots__ = ("header", "pose")
-    _fields = {"header": Header, "pose": Pose}
-
-
-class Goals(_Msg):
-    __slots__ = ("header", "goals")
-    _fields = {"header": Header, "goals": []}
 
 
 def test_fill_message_lists_and_unknown_fields():

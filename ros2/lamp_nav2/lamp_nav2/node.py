@@ -57,8 +57,8 @@ class LampNav2Node(Node):
         super().__init__("lamp_nav2")
         for name, default in DEFAULTS.items():
             self.declare_parameter(name, default)
-        self.params = Params.from_values({n: self.get_parameter(n).value for n in DEFAULTS})
-        p = self.params
+        self.cfg = Params.from_values({n: self.get_parameter(n).value for n in DEFAULTS})
+        p = self.cfg
         self.lamp = LampClient(p.lamp_url, timeout=p.query_timeout_s, retry_total_s=p.retry_total_s,
                                api_key=p.api_key or None)
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lamp-query")
@@ -67,7 +67,7 @@ class LampNav2Node(Node):
         self.tf = Buffer()
         self.tf_listener = TransformListener(self.tf, self)
         self.nav = ActionClient(self, NavigateThroughPoses, p.nav_action)
-        self.handles: dict = {}
+        self.goal_handles: dict = {}
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.state_pub = self.create_publisher(String, "~/state", latched)
         self.transition_pub = self.create_publisher(String, "~/transition", latched)
@@ -92,7 +92,7 @@ class LampNav2Node(Node):
         return time.monotonic()
 
     def robot_start(self) -> dict:
-        t = self.tf.lookup_transform(self.params.map_frame, self.params.base_frame, Time())
+        t = self.tf.lookup_transform(self.cfg.map_frame, self.cfg.base_frame, Time())
         q, tr = t.transform.rotation, t.transform.translation
         yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
         st = t.header.stamp
@@ -136,23 +136,23 @@ class LampNav2Node(Node):
         if not self.logic.on_goal_response(token, True):  # replaced while Nav2 was answering
             handle.cancel_goal_async()
             return
-        self.handles[token] = handle
+        self.goal_handles[token] = handle
         handle.get_result_async().add_done_callback(lambda f: self._result(token, f.result()))
 
     def _result(self, token, res) -> None:
-        self.handles.pop(token, None)
+        self.goal_handles.pop(token, None)
         err = getattr(res.result, "error_msg", "") or ""
         self.logic.on_result(token, RESULT.get(res.status, f"status {res.status}"), err)
 
     def cancel_goal(self, token) -> None:
-        handle = self.handles.pop(token, None)
+        handle = self.goal_handles.pop(token, None)
         if handle is not None:
             handle.cancel_goal_async()
 
     def call_transition(self, token, transition) -> None:
         self.transition_pub.publish(String(data=json.dumps(transition)))
         if not self.hook.service_is_ready():
-            self.logic.on_transition_done(token, False, f"{self.params.transition_service} is not available")
+            self.logic.on_transition_done(token, False, f"{self.cfg.transition_service} is not available")
             return
         fut = self.hook.call_async(Trigger.Request())
         fut.add_done_callback(lambda f: self.logic.on_transition_done(token, f.result().success, f.result().message))
