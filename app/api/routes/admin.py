@@ -23,7 +23,7 @@ from ...errors import ApiError, validation_errors
 from ...models import Level, Site
 from ...schemas import MapImportPath, MapPublic, MapsPublic
 from ..deps import AdminDep, ServicesDep, SessionDep
-from .common import LevelName, SiteId, body_schema, file_upload, problems
+from .common import UPLOAD_BODY_REQUIRED, LevelName, SiteId, body_schema, file_upload, problems
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"], responses=problems(401, 403))
 
@@ -32,7 +32,7 @@ ARCHIVE_TYPES = ("application/gzip", "application/x-gzip", "application/x-tar", 
 
 _BODY_DOC = {
     "requestBody": {
-        "required": True,
+        "required": UPLOAD_BODY_REQUIRED,
         "description": "The bundle: a server-side directory (`application/json` `{\"path\": ...}`), an archive "
                        "(`.tar.gz`, `.tar` or `.zip`) as the `file` part of `multipart/form-data` (what generated "
                        "clients send), or the archive as the raw body. The raw body is documented as "

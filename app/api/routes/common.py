@@ -30,6 +30,14 @@ def body_schema(name: str, schema: dict[str, Any]) -> dict[str, str]:
     return {"$ref": f"#/components/schemas/{name}"}
 
 
+UPLOAD_BODY_REQUIRED = False
+"""``requestBody.required`` of the uploads, whose bodies have several media types. The service
+needs a body (none: 415 UNSUPPORTED_MEDIA_TYPE), but openapi-python-client 0.29.1 annotates a
+required body of several media types ``| Unset`` without importing ``Unset`` (upstream issue
+#1451): the generated module raises NameError on import before Python 3.14. Declared optional
+until the generator is fixed (docs/api.md, "Generated clients")."""
+
+
 def file_upload(name: str, what: str) -> dict[str, str]:
     """A ``multipart/form-data`` body of one required binary part, ``file``."""
     return body_schema(name, {"type": "object", "properties": {"file": {"type": "string", "format": "binary",

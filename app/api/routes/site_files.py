@@ -16,7 +16,7 @@ from fastapi.concurrency import run_in_threadpool
 from ...errors import ApiError
 from ...site_plans import MAX_SITE_FILE_BYTES
 from ..deps import AdminDep, ServicesDep
-from .common import file_upload, body_schema, problems
+from .common import UPLOAD_BODY_REQUIRED, body_schema, file_upload, problems
 
 router = APIRouter(prefix="/v1/admin/sites", tags=["admin"], responses=problems(401, 403))
 
@@ -24,7 +24,7 @@ SITE_FILE_TYPES = ("application/yaml", "application/x-yaml", "text/yaml", "text/
                    "text/plain", "application/octet-stream")
 _EXAMPLE = "format: lamp-site/1\nsite: sim-building\nlevels: {...}\n"
 _BODY_DOC = {"requestBody": {
-    "required": True,
+    "required": UPLOAD_BODY_REQUIRED,
     "description": "The site file (YAML or JSON, docs/sites.md): the `file` part of `multipart/form-data` (what "
                    "generated clients send), a JSON object (`application/json`), or the raw file "
                    "(`application/octet-stream`). The route takes the raw file as " +
