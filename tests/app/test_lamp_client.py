@@ -1,5 +1,5 @@
 """lamp_client against a live service (uvicorn on 127.0.0.1, the tiny demo site): query, sites,
-to_nav2, errors, retries on 503 + Retry-After, and its models against the service's OpenAPI."""
+to_nav2, the async client, errors, retries on 503 + Retry-After, and its models against the service's OpenAPI."""
 
 from __future__ import annotations
 
@@ -83,6 +83,26 @@ def test_query_sites_and_nav2(live):
     assert poses and all(p["header"]["frame_id"] == "map" for p in poses)
     assert poses[-1]["pose"] == answer.goal.pose.model_dump(mode="json")
     assert to_nav2(answer, leg=0) == poses
+
+
+def test_async_client_against_the_service(live):
+    import asyncio
+
+    from lamp_client import USER_AGENT, AsyncLampClient
+
+    base, _, example = live
+
+    async def go():
+        async with AsyncLampClient(base, timeout=30) as lamp:
+            assert await lamp.ready()
+            sites = await lamp.sites()
+            answer = await lamp.query("sim-tiny", text=example["goal"]["text"], start=example["start"])
+            return sites, answer
+
+    sites, answer = asyncio.run(go())
+    assert sites[0].site_id == "sim-tiny" and answer.site_id == "sim-tiny"
+    assert to_nav2(answer)[-1]["pose"] == answer.goal.pose.model_dump(mode="json")
+    assert USER_AGENT.startswith("lamp-client/")
 
 
 def test_errors_raise_with_code(live):
