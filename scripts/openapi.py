@@ -28,6 +28,7 @@ import json
 import os
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -179,6 +180,7 @@ def breaking_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
         where = f"{method.upper()} {path}"
         if path in gone:
             continue
+        walk.seen.clear()  # each operation lists what it breaks
         nop = new_ops.get((path, method))
         if nop is None:
             walk.found.append(f"{where}: operation removed")
@@ -262,6 +264,11 @@ def check(base: str | None) -> int:
         print("\n".join(diff[:60] + ([f"... {len(diff) - 60} more diff lines"] if len(diff) > 60 else [])))
         print(f"openapi.py: {REL} differs from the served document: run `python scripts/openapi.py write` "
               f"and commit it", file=sys.stderr)
+        failed = True
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    if doc.get("info", {}).get("version") != declared:
+        print(f"openapi.py: the served info.version {doc.get('info', {}).get('version')!r} is not pyproject's "
+              f"{declared!r}: reinstall the package (pip install -e .), then write", file=sys.stderr)
         failed = True
     problem = validation_problem(doc)
     if problem:

@@ -153,3 +153,60 @@ def test_the_served_document_is_valid_openapi():
     doc = openapi.served_document()
     assert openapi.validation_problem(copy.deepcopy(doc)) is None
     assert openapi.validation_problem({**doc, "paths": {"/x": {"get": {"responses": {"200": 5}}}}})
+
+
+def _repo(tmp_path, monkeypatch, version: str):
+    """A git repository with pyproject.toml at ``version``, docs/openapi.json committed as _doc()."""
+    import subprocess
+
+    def git(*args):
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True,
+                       capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "pyproject.toml").write_text(f'[project]\nname = "x"\nversion = "{version}"\n')
+    (tmp_path / "docs" / "openapi.json").write_text(openapi.dumps(_doc()))
+    git("add", ".")
+    git("commit", "-q", "-m", "v1")
+    monkeypatch.setattr(openapi, "ROOT", tmp_path)
+    monkeypatch.setattr(openapi, "DOC", tmp_path / "docs" / "openapi.json")
+    monkeypatch.setattr(openapi, "validation_problem", lambda doc: None)
+    return git
+
+
+def test_check_against_the_previous_committed_version(tmp_path, monkeypatch, capsys):
+    git = _repo(tmp_path, monkeypatch, "0.1.0")
+    served = _doc()
+    monkeypatch.setattr(openapi, "served_document", lambda: served)
+    assert openapi.check(None) == 0  # current, and no earlier version to compare with
+    served["paths"].pop("/v1/sites")
+    assert openapi.check(None) == 1 and "differs from the served document" in capsys.readouterr().err
+    openapi.main(["write"])
+    assert openapi.check(None) == 1  # written, not committed: still a removed path against HEAD
+    assert "/v1/sites: path removed" in capsys.readouterr().out
+    git("commit", "-qam", "v2")
+    assert openapi.check(None) == 1  # committed: the previous version is the base
+    assert openapi.check("HEAD") == 0  # or the base named
+    capsys.readouterr()
+
+
+def test_a_breaking_version_bump_announces_the_change(tmp_path, monkeypatch, capsys):
+    git = _repo(tmp_path, monkeypatch, "0.1.0")
+    served = _doc()
+    served["paths"].pop("/v1/sites")
+    served["info"]["version"] = "0.2.0"
+    (tmp_path / "pyproject.toml").write_text('[project]\nname = "x"\nversion = "0.2.0"\n')
+    monkeypatch.setattr(openapi, "served_document", lambda: served)
+    openapi.main(["write"])
+    git("commit", "-qam", "v2")
+    capsys.readouterr()
+    assert openapi.check(None) == 0
+    out = capsys.readouterr().out
+    assert "breaking: /v1/sites: path removed" in out and "announced by version 0.1.0 -> 0.2.0" in out
+
+
+def test_check_wants_the_installed_version_to_be_pyprojects(tmp_path, monkeypatch, capsys):
+    _repo(tmp_path, monkeypatch, "0.3.0")
+    monkeypatch.setattr(openapi, "served_document", _doc)
+    assert openapi.check(None) == 1 and "pip install -e ." in capsys.readouterr().err
