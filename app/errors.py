@@ -109,6 +109,10 @@ _TYPES = [
     ProblemType("HEATMAP_BUSY", 503, "Heatmaps busy",
                 "As many heatmaps as `LAMP_HEATMAP_CONCURRENCY` allows are being computed; retry after "
                 "`Retry-After` seconds."),
+    ProblemType("DATABASE_UNAVAILABLE", 503, "Database unavailable",
+                "The database cannot be reached (restarting, or the network to it is down). Queries on "
+                "loaded maps keep answering from memory; imports, deletes, site files and listings need the "
+                "database: retry after `Retry-After` seconds."),
     ProblemType("INTERNAL", 500, "Internal error",
                 "An unexpected error; the response carries the request id to find it in the logs."),
 ]
@@ -145,6 +149,28 @@ class ApiError(StarletteHTTPException):
 def not_ready(detail: str = "maps are still loading; retry shortly", retry_after: int = 5) -> ApiError:
     """503 ``NOT_READY`` with ``Retry-After``: the one place that says maps are still loading."""
     return ApiError("NOT_READY", detail, headers={"Retry-After": str(retry_after)})
+
+
+DATABASE_RETRY_AFTER_S = 5
+"""``Retry-After`` of a ``DATABASE_UNAVAILABLE`` answer (a restart of PostgreSQL takes seconds)."""
+
+
+def database_unavailable() -> ApiError:
+    """503 ``DATABASE_UNAVAILABLE`` with ``Retry-After`` for a lost database connection (the
+    driver's message, which names hosts, goes to the log, not to the client)."""
+    return ApiError("DATABASE_UNAVAILABLE", f"the database cannot be reached; retry in {DATABASE_RETRY_AFTER_S} s "
+                                            f"(queries on loaded maps keep answering)",
+                    headers={"Retry-After": str(DATABASE_RETRY_AFTER_S)})
+
+
+def is_database_outage(exc: BaseException) -> bool:
+    """True for SQLAlchemy errors that mean the database cannot be reached (connection refused or
+    cut, pool exhausted while it is away) rather than a bug in a statement."""
+    from sqlalchemy import exc as sa
+
+    if isinstance(exc, (sa.OperationalError, sa.InterfaceError, sa.DisconnectionError, sa.TimeoutError)):
+        return True
+    return isinstance(exc, sa.DBAPIError) and bool(exc.connection_invalidated)
 
 
 def api_error_from_lamp(e: LampError) -> ApiError:
@@ -323,6 +349,10 @@ class UnhandledErrorMiddleware:
 
 async def unhandled_error_handler(request: Request, exc: Exception) -> JSONResponse:
     rid = getattr(request.state, "request_id", None)
+    if is_database_outage(exc):  # an operational state, not a bug: 503 with Retry-After, no traceback
+        log.warning("database unavailable on %s %s (request %s): %s: %s", request.method, request.url.path, rid,
+                    type(exc).__name__, str(exc).splitlines()[0][:200] if str(exc) else "")
+        return await api_error_handler(request, database_unavailable())
     log.error("unhandled error on %s %s (request %s)", request.method, request.url.path, rid, exc_info=exc)
     metrics = getattr(getattr(request.app.state, "services", None), "metrics", None)
     if metrics is not None:

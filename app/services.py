@@ -134,6 +134,8 @@ class Services:
             self._apply_torch_threads()
             rd.set("loading", "loading the text encoders of the loaded maps")
             self.warm_encoders()
+            for site_id in sorted({e.site_id for e in self.registry.entries()}):
+                self.engine.sites.current(site_id)  # cached now: queries never wait on the database for it
             if self.sync is not None:
                 self.sync.start()
             rd.set("ready", f"{len(self.registry)} map(s) loaded" +

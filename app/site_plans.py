@@ -18,13 +18,14 @@ import time
 from typing import Any
 
 from sqlalchemy import func, select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from lamp_core.errors import LampError
 from lamp_core.site import Site, SiteError, SiteSpec, parse_site, read_site_text, run_site_query
 
 from .db import session_scope
-from .errors import ApiError, api_error_from_lamp
+from .errors import ApiError, api_error_from_lamp, database_unavailable, is_database_outage
 from .models import SitePlan
 from .registry import MapRegistry
 
@@ -34,11 +35,16 @@ MAX_SITE_FILE_BYTES = 1 << 20
 """Largest accepted site file (1 MiB: a site file lists transitions, not maps)."""
 REFRESH_S = 5.0
 """A cached site file is re-read from the database after this many seconds, so a replica sees a site
-file another replica imported (one indexed SELECT per site every few seconds)."""
+file another replica imported (one indexed SELECT per site every few seconds, off the query path)."""
 
 
 class SitePlans:
-    """Current site file of every site (cached), and the joined site built on the served maps."""
+    """Current site file of every site (cached), and the joined site built on the served maps.
+
+    Queries read the cache only: once a site's plan is known, an expired entry keeps answering while
+    one background thread re-reads it, so a query never waits on (or fails with) the database. Only
+    the first look-up of a site reads the database in the request (503 ``DATABASE_UNAVAILABLE`` when
+    it cannot be reached)."""
 
     def __init__(self, sessions: sessionmaker[Session], registry: MapRegistry, refresh_s: float = REFRESH_S) -> None:
         self.sessions = sessions
@@ -47,16 +53,39 @@ class SitePlans:
         self._lock = threading.Lock()
         self._plans: dict[str, tuple[float, tuple[int, SiteSpec] | None]] = {}
         self._sites: dict[str, tuple[tuple, Site]] = {}
+        self._refreshing: set[str] = set()
+        self._generation = 0
+        """Bumped by :meth:`forget`: a read that started before it does not overwrite the cache."""
+        self.refresh_errors = 0
+        """Background re-reads that failed (the database was away); the cached plan kept answering."""
 
     # ------------------------------------------------------------------ storage
     def current(self, site_id: str) -> tuple[int, SiteSpec] | None:
-        """``(version, spec)`` of the site's current site file, or None (cached: refreshed on import and
-        every ``refresh_s`` seconds; the document is parsed again only when the version changed)."""
-        now = time.monotonic()
+        """``(version, spec)`` of the site's current site file, or None (cached: refreshed on import and,
+        in the background, every ``refresh_s`` seconds; the document is parsed again only when the
+        version changed)."""
         with self._lock:
             cached = self._plans.get(site_id)
-        if cached is not None and now - cached[0] < self.refresh_s:
-            return cached[1]
+            stale = cached is not None and time.monotonic() - cached[0] >= self.refresh_s
+            start = stale and site_id not in self._refreshing
+            if start:
+                self._refreshing.add(site_id)
+        if cached is None:
+            try:
+                return self._read(site_id, None)
+            except SQLAlchemyError as e:
+                if is_database_outage(e):
+                    raise database_unavailable() from e
+                raise
+        if start:
+            threading.Thread(target=self._refresh, args=(site_id, cached), name=f"lamp-site-plan-{site_id}",
+                             daemon=True).start()
+        return cached[1]
+
+    def _read(self, site_id: str, cached: tuple[float, tuple[int, SiteSpec] | None] | None):
+        now = time.monotonic()
+        with self._lock:
+            generation = self._generation
         with session_scope(self.sessions) as s:
             version = s.scalar(select(func.max(SitePlan.version)).where(SitePlan.site_id == site_id))
             if version is None:
@@ -67,12 +96,28 @@ class SitePlans:
                 row = s.get(SitePlan, (site_id, version))
                 hit = (version, parse_site(row.document, f"site_plans {site_id} v{version}"))
         with self._lock:
-            self._plans[site_id] = (now, hit)
+            if self._generation == generation:  # not forgotten (an import) meanwhile
+                self._plans[site_id] = (now, hit)
         return hit
+
+    def _refresh(self, site_id: str, cached) -> None:
+        try:
+            self._read(site_id, cached)
+        except Exception as e:  # noqa: BLE001 - the database may be away: keep the cached plan, retry later
+            self.refresh_errors += 1
+            with self._lock:
+                if self._plans.get(site_id) is cached:
+                    self._plans[site_id] = (time.monotonic(), cached[1])
+            log.warning("site file of %s not re-read (%s: %s); serving the cached one", site_id, type(e).__name__,
+                        str(e).splitlines()[0][:200] if str(e) else "")
+        finally:
+            with self._lock:
+                self._refreshing.discard(site_id)
 
     def forget(self, site_id: str | None = None) -> None:
         """Drop cached plans (all, or one site's), e.g. after another replica imported one."""
         with self._lock:
+            self._generation += 1
             if site_id is None:
                 self._plans.clear()
                 self._sites.clear()
