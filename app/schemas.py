@@ -228,8 +228,18 @@ class QueryOptions(_Strict):
     nav_path_spacing_m: float | None = Field(
         None, ge=0.05, le=1000, description="Longest gap (m) between `nav_path` via-points (default 2).")
     max_start_distance_m: float | None = Field(
-        None, gt=0, le=100_000, description="A start farther (m) from every graph node is refused with "
-                                            "START_OFF_MAP (default `LAMP_MAX_START_DISTANCE_M`, 25).")
+        None, gt=0, le=100_000, description="A start farther (m) from everything the robot drove (graph nodes, "
+                                            "edge polylines, the kept traversal) is refused with START_OFF_MAP "
+                                            "(default `LAMP_MAX_START_DISTANCE_M`, 25).")
+    detail: Literal["lean", "full"] = Field(
+        "lean", description="`lean` (default): what a robot drives and a fleet decides on, paths simplified to "
+                            "`path_tolerance_m`. `full`: adds `candidates`, the coarse path's node poses and the "
+                            "unsimplified polylines (the viewer asks for it).")
+    path_tolerance_m: float | None = Field(
+        None, gt=0, le=100, description="Lean answers keep coarse waypoints and fine poses within this distance "
+                                        "(m) of the full polylines (default 0.25).")
+    allow_stairs: bool | None = Field(None, strict=True, description="On a site of several levels, let the route "
+                                      "take stairs (default: the site's setting, off). Ignored on one level.")
 
 
 class QueryRequest(_Strict):
@@ -267,8 +277,10 @@ class PlacedPose(PoseOnLevel):
 
 
 class StartOut(PoseOnLevel):
-    node_id: int = Field(description="Graph node the route starts from.")
-    distance_to_graph_m: float = Field(description="Distance (m, floor plane) from the start to the nearest node.")
+    node_id: int = Field(description="Graph node the route first passes (the start itself may be mid-edge).")
+    distance_to_graph_m: float | None = Field(
+        description="Distance (m, floor plane) from the start to the driven graph (nodes, edge polylines, "
+                    "the kept traversal).")
 
 
 class GoalOut(PlacedPose):
@@ -290,15 +302,19 @@ class PathNode(PlacedPose):
 
 class CoarsePath(_Strict):
     level_name: str
-    nodes: list[PathNode] = Field(description="Graph nodes of the route (shortest path, Dijkstra), start node first.")
+    node_ids: list[int] = Field(description="Graph nodes the route passes (shortest path, Dijkstra), in order.")
+    nodes: list[PathNode] | None = Field(None, description="`detail: full` only: those nodes with their poses.")
     waypoints: list[PoseOnLevel] = Field(
-        description="Traversed polyline from the start through the route, base_link headings along the path.")
-    length_m: float
+        description="Driven polyline from the start, onto the graph at its point nearest the start, along the "
+                    "route to the graph's point nearest the goal; base_link headings along the path. Simplified "
+                    "to `options.path_tolerance_m` unless `detail: full`.")
+    length_m: float = Field(description="Metres of the unsimplified polyline.")
 
 
 class FinePath(_Strict):
     level_name: str
-    poses: list[PlacedPose] = Field(description="From the coarse goal node to the refined goal.")
+    poses: list[PlacedPose] = Field(description="From the end of the coarse path (the graph's point nearest the "
+                                                "goal) to the goal: a few metres. Simplified unless `detail: full`.")
     length_m: float
 
 
@@ -365,13 +381,19 @@ class QueryResponse(_Strict):
     frame_id: Literal["map"] = "map"
     found: bool = Field(description="The goal is judged present on this map (`confidence` >= the threshold).")
     confidence: float | None = Field(None, description="0..1: how sure the service is that the goal is on this map.")
+    detail: Literal["lean", "full"] = Field("lean", description="The answer's detail (`options.detail`).")
     start: StartOut
     goal: GoalOut
-    candidates: list[CandidateOut]
-    coarse_path: CoarsePath
-    fine_path: FinePath
-    nav_path: NavPath
-    legs: list[Leg] = Field(description="One leg per level, in driving order (one on a one-level route).")
+    candidates: list[CandidateOut] | None = Field(None, description="`detail: full` only: the best distinct "
+                                                  "places, best first.")
+    coarse_path: CoarsePath | None = Field(description="The route on the goal's level; null on a route over "
+                                                       "several levels (see `legs`).")
+    fine_path: FinePath | None = Field(description="Null on a route over several levels (see `legs`).")
+    nav_path: NavPath | None = Field(description="Via-points to drive (nav_msgs/Path); null on a route over "
+                                                 "several levels, where each leg has its own.")
+    legs: list[Leg] = Field(description="On a route over several levels: one leg per level, in driving order, "
+                                        "each with its own paths. Empty on a one-level route (the top-level "
+                                        "paths are the route; legs never repeat them).")
     transitions: list[Transition] = Field(default_factory=list, description="Between consecutive legs: "
                                           "`transitions[i]` joins `legs[i]` to `legs[i + 1]` (empty on one level).")
     level_scores: dict[str, float] | None = Field(None, description="On a site with a site file: the goal's best "
@@ -425,7 +447,11 @@ class SitesPublic(BaseModel):
 class NodePublic(BaseModel):
     node_id: int
     level_name: str
-    pose: Pose
+    pose: Pose = Field(deprecated=True, description="Deprecated (v1 keeps it): the node's camera pose, the same "
+                                                    "as `camera_pose`; in query answers `pose` means base_link.")
+    base_pose: Pose = Field(description="REP 103 base_link pose at the level's ground height, heading `yaw` (as "
+                                        "`pose` in query answers).")
+    camera_pose: Pose = Field(description="Camera pose T_map_camera (OpenCV optical axes), as stored.")
     yaw: float
     scores: dict[str, float]
 

@@ -176,6 +176,7 @@ def demo_target(base: str, data_dir: Path, preset: str, seed: int) -> tuple[str,
 async def run_level(base: str, bodies: list[dict], clients: int, seconds: float, warmup: float,
                     server_pid: int) -> dict:
     lat: list[float] = []
+    sizes: list[int] = []  # answer bytes (200s)
     server: dict[str, list[float]] = {"total": [], "coarse": [], "fine": []}
     errors: dict[str, int] = {}
     counter = 0
@@ -211,6 +212,7 @@ async def run_level(base: str, bodies: list[dict], clients: int, seconds: float,
                     continue  # only requests wholly inside the measured window count
                 if key is None:
                     lat.append(dt * 1e3)
+                    sizes.append(len(raw))
                     for k in server:
                         if k in timing:
                             server[k].append(float(timing[k]))
@@ -236,6 +238,8 @@ async def run_level(base: str, bodies: list[dict], clients: int, seconds: float,
         "server_ms_p50": {k: round(percentile(v, 0.5), 2) for k, v in server.items() if v},
         "cpu_ms_per_query": {"server": round(cpu["server"] * 1e3 / n, 2), "client": round(cpu["client"] * 1e3 / n, 2)},
         "server_cpu_share": round(cpu["server"] / seconds, 2),
+        "answer_bytes": {"median": int(statistics.median(sizes)) if sizes else None,
+                         "max": max(sizes) if sizes else None},
     }
 
 
@@ -258,6 +262,12 @@ def heatmap_timing(base: str, site_id: str, level: str, texts: list[str]) -> dic
             "status": sorted({o[1] for o in out}), "cells": cells, "bytes": out[-1][2]}
 
 
+def _kb(b: dict | None) -> str:
+    if not b or b.get("median") is None:
+        return "—"
+    return f"{b['median'] / 1e3:.1f} / {b['max'] / 1e3:.1f}"
+
+
 def markdown(res: dict) -> str:
     m = res["machine"]
     lines = [
@@ -276,15 +286,15 @@ def markdown(res: dict) -> str:
         f"Ready after {res['ready_s']:.1f} s.",
         "",
         "| clients | completed | errors | queries/s | p50 ms | p90 ms | p99 ms | server total p50 ms "
-        "| coarse p50 | fine p50 | server CPU ms/query | cores the server got |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| coarse p50 | fine p50 | server CPU ms/query | cores the server got | answer KB median / max |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for lv in res["levels"]:
         lat, srv = lv["latency_ms"], lv["server_ms_p50"]
         lines.append(f"| {lv['clients']} | {lv['completed']} | {sum(lv['errors'].values())} | "
                      f"{lv['queries_per_s']} | {lat['p50']} | {lat['p90']} | {lat['p99']} | "
                      f"{srv.get('total', '—')} | {srv.get('coarse', '—')} | {srv.get('fine', '—')} | "
-                     f"{lv['cpu_ms_per_query']['server']} | {lv['server_cpu_share']} |")
+                     f"{lv['cpu_ms_per_query']['server']} | {lv['server_cpu_share']} | {_kb(lv.get('answer_bytes'))} |")
     cold, mem, hm = res["cold_text_embed_ms"], res["memory"], res["heatmap"]
     lines += ["", f"Cold text embedding (first use of a text, server side): median {cold['p50']} ms over "
                   f"{cold['n']} texts.",

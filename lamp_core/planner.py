@@ -3,7 +3,9 @@
 Coarse: evaluate the field at every sampled graph node (cached; each node turned to the
 rig's headings) and at support points along the traversed edges, take the pose of highest
 cosine similarity to the goal embedding and plan the shortest traversable route (Dijkstra
-on the graph, the paths A* would find) from the node nearest the start.
+on the graph, the paths A* would find) over the *driven* graph: from the point of the graph
+(a node or a point on a traversed edge) nearest the start to the point nearest the goal
+(``lamp_core.driven``). The fine path is only the step from there to the goal.
 Fine: sample candidate poses around that pose (kept near positions the robot visited),
 take the best ``x_best``, then run Adam on a pose offset ``dx`` (x, y, yaw) maximising
 ``sim(F(x_best + dx), z) - λ·‖t_best - t‖`` (metres, λ = 5 as in the paper). The refined
@@ -26,7 +28,9 @@ from scipy.spatial import cKDTree
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
 from .atoms import atom_match
-from .geometry import canonicalize_quat, quat_to_matrix, step_along_view, yaw_from_camera_quat
+from .driven import EdgeLocator, GraphPoint, Route, route_between
+from .geometry import (camera_quat_from_yaw, canonicalize_quat, quat_to_matrix, step_along_view,
+                       yaw_from_camera_quat)
 
 if TYPE_CHECKING:  # pragma: no cover
     from .graph import TopoGraph
@@ -265,12 +269,15 @@ class Planner:
         self._init_support(self.config.edge_support_m, h)
         self.splat = self._init_splat(self.config)
         self._node_tree = cKDTree(self.node_pos)
+        self.locator = EdgeLocator(self.node_pos, graph.edges, graph.polylines)
+        """Nearest points of the driven graph (nodes and edge polylines) for starts and goals."""
         self._init_keyframes(keyframes)
         pts = [self.node_pos] + [np.asarray(p, dtype=np.float64) for p in graph.polylines if len(p)]
         if visited is not None and len(visited):
             pts.append(np.asarray(visited, dtype=np.float64)[:, :3])
         self.visited = np.unique(np.concatenate(pts, 0).round(3), axis=0)
         self._visited_tree = cKDTree(self.visited)
+        self._visited_tree_xy = cKDTree(self.visited[:, :2])
         self._adj = graph.adjacency(weighted=True, eps=1e-9)  # [K, K] edge lengths
         self._edge_index = graph.edge_lookup()
         self._sp_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -397,6 +404,34 @@ class Planner:
     def nearest_node(self, position: np.ndarray) -> int:
         return int(self._node_tree.query(np.asarray(position, dtype=np.float64)[:3])[1])
 
+    def locate(self, position: np.ndarray) -> GraphPoint:
+        """The point of the driven graph (a node, or a point on a traversed edge) nearest ``position``
+        in the floor plane."""
+        return self.locator.locate(position)
+
+    def distance_to_map(self, position: np.ndarray) -> float:
+        """Distance (m, floor plane) from ``position`` to what the robot drove: the graph's nodes and
+        edge polylines and the traversal the map keeps."""
+        xy = np.asarray(position, dtype=np.float64).reshape(-1)[:2]
+        return min(self.locate(xy).distance_m, float(self._visited_tree_xy.query(xy)[0]))
+
+    def route_points(self, a: GraphPoint, b: GraphPoint) -> Route:
+        """The shortest driven route from graph point ``a`` to graph point ``b``; NO_VALID_ROUTE when
+        they lie on parts of the graph that do not connect."""
+        r = route_between(self.locator, self.graph.polylines, self.shortest_paths, self.route_polyline, a, b,
+                          self.route)
+        if r is None:
+            raise QueryError(f"no traversable route from ({a.point[0]:.1f}, {a.point[1]:.1f}) to "
+                             f"({b.point[0]:.1f}, {b.point[1]:.1f}) on this level", code="NO_VALID_ROUTE")
+        return r
+
+    def edge_end(self, gp: GraphPoint) -> int:
+        """The node at graph point ``gp``, or the end of its edge nearer along the edge."""
+        if gp.node >= 0 or gp.edge < 0:
+            return int(gp.node)
+        u, v = (int(x) for x in self.graph.edges[gp.edge])
+        return u if gp.arc <= float(self.locator.lengths[gp.edge]) - gp.arc else v
+
     def shortest_paths(self, start: int) -> tuple[np.ndarray, np.ndarray]:
         """Shortest traversed distance from ``start`` to every node and the predecessor tree
         (``[K]``, ``[K]``), cached per start node. scipy's Dijkstra runs in C: on the campus
@@ -455,26 +490,6 @@ class Planner:
             if m >= n:
                 return chosen
             m = min(n, 8 * m)
-
-    def _approach(self, start_node: int, j: int) -> tuple[int, np.ndarray]:
-        """For support point ``j``: the edge end reached more cheaply from ``start_node`` and the
-        traversed points from that end to the support point (ends excluded)."""
-        e = int(self.sup_edge[j])
-        u, v = (int(x) for x in self.graph.edges[e])
-        L = float(self.graph.lengths[e])
-        arc = float(self.sup_arc[j])
-        dist, _ = self.shortest_paths(start_node)
-        best = None
-        for end, along in ((u, arc), (v, L - arc)):
-            if np.isfinite(dist[end]) and (best is None or dist[end] + along < best[0]):
-                best = (dist[end] + along, end, along)
-        if best is None:
-            raise QueryError(f"no traversable route from node {start_node} to edge {e}", code="NO_VALID_ROUTE")
-        _, end, along = best
-        pl = self.graph.polyline(e, end)
-        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pl, axis=0), axis=1))])
-        inner = pl[(cum > 1e-9) & (cum < along - 1e-9)]
-        return end, inner
 
     def best_coarse_score(self, z: np.ndarray) -> float:
         """The best score this planner's coarse stage can reach for unit ``z [d]``: nodes at the
@@ -596,6 +611,21 @@ class Planner:
         out[:3] = self.near_visited(out[None, :3], cfg.max_offset_from_visited_m)[0]
         return out
 
+    @staticmethod
+    def _fine_path(origin: np.ndarray, gpose: np.ndarray, yaw0: float, yaw1: float, n: int
+                   ) -> tuple[np.ndarray, float]:
+        """The fine path ``[n, 7]`` (level camera poses, the last exactly ``gpose``) on the straight
+        line from the graph point ``origin [3]`` to the goal, heading turning from ``yaw0`` (the
+        route's arrival heading) to ``yaw1``; and its length."""
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        pts = np.asarray(origin, dtype=np.float64)[None, :3] * (1 - t) + np.asarray(gpose)[None, :3] * t
+        dyaw = math.remainder(yaw1 - yaw0, 2 * math.pi)
+        poses = np.zeros((n, 7))
+        poses[:, :3] = pts
+        poses[:, 3:] = camera_quat_from_yaw(yaw0 + t[:, 0] * dyaw)
+        poses[-1] = gpose
+        return poses, float(np.linalg.norm(np.asarray(gpose)[:2] - np.asarray(origin)[:2]))
+
     def _refine(self, Z: np.ndarray, x0: np.ndarray, steps: int, lr: float, lam: float) -> np.ndarray:
         """Adam on ``(dx, dy, dyaw)`` of every row of ``x0 [R, 7]``, maximising ``sim(F(x), Z[r]) −
         λ·‖dt‖`` for the row's own goal ``Z [R, d]``. The loss is a sum of per-row terms and Adam
@@ -714,47 +744,44 @@ class Planner:
         pick_n, pick_s = (sims, ss) if region is None else \
             (np.where(region[0], sims, -np.inf), np.where(region[1][:, None], ss, -np.inf))
         goal_node = int(np.argmax(rank_key(pick_n)))
-        start_node = self.nearest_node(start[:3])
         base_pose = self.heading_poses[goal_node, best_h[goal_node]]
         base_score = float(sims[goal_node])
         base_kappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
-        approach = np.zeros((0, 3))  # traversed points from the goal node to base_pose (ends excluded)
+        off_node = False  # the goal pose is not a node's (a support point's or a keyframe's)
         if len(self.sup_pos):
             j, jh = np.unravel_index(int(np.argmax(pick_s)), ss.shape)
             if pick_s[j, jh] > (base_score if np.isfinite(pick_n[goal_node]) else -np.inf):
-                goal_node, approach = self._approach(start_node, int(j))
+                goal_node, off_node = self._support_end(int(j)), True
                 base_pose = self.sup_poses[j, jh]
                 base_score, base_kappa = float(ss[j, jh]), float(self.sup_kappa[j, jh])
-        from_keyframe = False
         if cfg.keyframes and ks is not None and len(ks):
             j = int(np.argmax(ks))
             if ks[j] > base_score + cfg.keyframe_margin:  # a pose the field smoothed away matches better
                 a, K = int(self.kf_anchor[j]), len(self.node_pos)
                 if a < K:
-                    goal_node, approach, base_kappa = a, np.zeros((0, 3)), float(self.heading_kappa[a, 0])
+                    goal_node, base_kappa = a, float(self.heading_kappa[a, 0])
                 else:
-                    goal_node, approach = self._approach(start_node, a - K)
-                    base_kappa = float(self.sup_kappa[a - K, 0])
-                base_pose, base_score, from_keyframe = self.kf_poses[j], float(ks[j]), True
-        nodes = self.route(start_node, goal_node)
-        waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
-        coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
+                    goal_node, base_kappa = self._support_end(a - K), float(self.sup_kappa[a - K, 0])
+                base_pose, base_score, off_node = self.kf_poses[j], float(ks[j]), True
         cands = [Candidate(i, self.heading_poses[i, best_h[i]].copy(), float(sims[i]),
                            float(self.heading_kappa[i, best_h[i]])) for i in self.top_candidates(sims, cfg.top_k)]
-        if from_keyframe or approach.size or cands[0].node != goal_node:
+        if off_node or cands[0].node != goal_node:
             cands = [Candidate(goal_node, base_pose.copy(), base_score, base_kappa)] + cands[: cfg.top_k - 1]
-        return {"sims": sims, "goal_node": goal_node, "start_node": start_node, "base_pose": base_pose,
-                "base_score": base_score, "base_kappa": base_kappa, "approach": approach, "nodes": nodes,
-                "waypoints": waypoints, "coarse_len": coarse_len, "cands": cands,
+        return {"sims": sims, "goal_node": goal_node, "base_pose": base_pose,
+                "base_score": base_score, "base_kappa": base_kappa, "cands": cands,
                 "confidence": self.confidence(hs, ss, z)}
+
+    def _support_end(self, j: int) -> int:
+        """The end of support point ``j``'s edge nearer along the edge (the node it is reported by)."""
+        e = int(self.sup_edge[j])
+        u, v = (int(x) for x in self.graph.edges[e])
+        return u if float(self.sup_arc[j]) <= float(self.graph.lengths[e]) - float(self.sup_arc[j]) else v
 
     def _finish(self, start: np.ndarray, cfg: PlannerConfig, co: dict, fine: list | None,
                 timing: dict[str, float]) -> QueryResult:
         """Pick the best refined place (``fine``: per searched place ``(pose, score, κ)``), build
         the fine path and the result."""
-        goal_node, base_pose, approach = co["goal_node"], co["base_pose"], co["approach"]
-        nodes, waypoints, coarse_len = co["nodes"], co["waypoints"], co["coarse_len"]
-        start_node, cands, confidence = co["start_node"], co["cands"], co["confidence"]
+        goal_node, cands, confidence = co["goal_node"], co["cands"], co["confidence"]
         if cfg.fine:
             for f in fine or []:
                 if isinstance(f, BaseException):
@@ -763,45 +790,29 @@ class Planner:
             for c, (p_, s_, k_) in zip(cands[1:cfg.fine_places], fine[1:]):  # the best refined pose wins
                 if s_ > gscore:
                     gpose, gscore, gkappa = p_, s_, k_
-                    goal_node, base_pose, approach = c.node, c.pose.copy(), np.zeros((0, 3))
-                    nodes = self.route(start_node, goal_node)
-                    waypoints = np.concatenate([start[None, :3], self.route_polyline(nodes)], 0)
-                    coarse_len = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
+                    goal_node = c.node
         else:
-            gpose, gscore, gkappa = base_pose.copy(), co["base_score"], co["base_kappa"]
-        view = gpose
-        gpose = self.approach_view(view, cfg)  # the score and κ stay those of the viewing pose
-        node_pose = self.graph.poses[goal_node]
-        # Fine path: along the traversed polyline to the base pose, then to the refined (viewing)
-        # pose, then along its optical axis to the goal.
-        pts = np.concatenate([node_pose[None, :3], approach, base_pose[None, :3], view[None, :3],
-                              gpose[None, :3]], 0)
-        keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
-        keep[-1] = True
-        pts = pts[keep]
-        if len(pts) < cfg.fine_path_points:  # densify short paths for smooth following
-            t_ = np.linspace(0, 1, cfg.fine_path_points)
-            cum = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-            u = t_ * cum[-1] if cum[-1] > 0 else np.zeros_like(t_)
-            pts = np.stack([np.interp(u, cum, pts[:, k]) for k in range(3)], 1) if cum[-1] > 0 else \
-                np.repeat(pts[-1:], cfg.fine_path_points, 0)
-        cum = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        w = cum / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, len(pts))
-        yaw0 = float(yaw_from_camera_quat(node_pose[3:]))
+            gpose, gscore, gkappa = co["base_pose"].copy(), co["base_score"], co["base_kappa"]
+        gpose = self.approach_view(gpose, cfg)  # the score and κ stay those of the viewing pose
+        # Coarse path: over the driven graph, from its point nearest the start to its point nearest
+        # the goal. Fine path: from there to the goal (the approach step and the offset from the graph).
+        s_pt, g_pt = self.locate(start[:3]), self.locate(gpose[:3])
+        r = self.route_points(s_pt, g_pt)
+        waypoints = np.concatenate([start[None, :3], r.points], 0)
+        coarse_len = float(np.linalg.norm(np.diff(waypoints[:, :2], axis=0), axis=1).sum())  # floor plane
+        nodes = r.nodes
+        start_node = nodes[0] if nodes else self.edge_end(s_pt)
         yaw1 = float(yaw_from_camera_quat(gpose[3:]))
-        dyaw = math.remainder(yaw1 - yaw0, 2 * math.pi)
-        fine_poses = np.zeros((len(pts), 7))
-        fine_poses[:, :3] = pts
-        fine_poses[:, 3:] = canonicalize_quat(_np_qmul(_np_yaw_quat(w * dyaw),
-                                                       np.repeat(node_pose[None, 3:], len(pts), 0)))
-        fine_poses[-1] = gpose
-        fine_len = float(cum[-1])
+        d_end = np.diff(waypoints[:, :2], axis=0)
+        moving = np.linalg.norm(d_end, axis=1) > 1e-6
+        yaw0 = float(np.arctan2(d_end[moving][-1, 1], d_end[moving][-1, 0])) if moving.any() else yaw1
+        fine_poses, fine_len = self._fine_path(g_pt.point, gpose, yaw0, yaw1, cfg.fine_path_points)
         from .vmf import mean_cosine
 
         mc = float(mean_cosine(torch.tensor([gkappa], dtype=torch.float64), self.dim)[0])
         return QueryResult(
             goal_pose=gpose, goal_yaw=yaw1, goal_score=gscore, goal_kappa=gkappa, goal_mean_cosine=mc,
-            goal_node=goal_node, start_node=start_node, candidates=cands, coarse_nodes=nodes,
+            goal_node=goal_node, start_node=int(start_node), candidates=cands, coarse_nodes=list(nodes),
             coarse_waypoints=waypoints, coarse_length_m=coarse_len, fine_poses=fine_poses, fine_length_m=fine_len,
             node_scores=co["sims"], timing_ms=dict(timing),
             confidence=confidence, found=bool(confidence >= cfg.found_threshold),

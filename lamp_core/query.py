@@ -41,7 +41,8 @@ FRAME_ID = "map"
 DEFAULT_MAX_TEXT_LENGTH = 1000
 """Longest accepted goal text (characters); the service's ``LAMP_MAX_TEXT_LENGTH``."""
 DEFAULT_MAX_START_DISTANCE_M = 25.0
-"""A start farther than this (m, in the floor plane) from every graph node is off the map."""
+"""A start farther than this (m, in the floor plane) from everything the robot drove (the graph's
+nodes and edge polylines, the kept traversal) is off the map."""
 DEFAULT_NAV_PATH_SPACING_M = 2.0
 """Longest gap (m) between consecutive via-points of ``nav_path``."""
 NAV_PATH_TOLERANCE_M = 0.25
@@ -49,8 +50,18 @@ NAV_PATH_TOLERANCE_M = 0.25
 MAX_IMAGE_PIXELS = 40_000_000
 QUAT_NORM_TOLERANCE = 0.05
 """A start quaternion's norm may differ from 1 by this much (it is then normalised)."""
+DEFAULT_PATH_TOLERANCE_M = 0.25
+"""Lean answers simplify ``coarse_path`` waypoints and ``fine_path`` poses to within this distance
+(m) of the full polyline (Ramer–Douglas–Peucker); ``options.path_tolerance_m``."""
+DETAILS = ("lean", "full")
+"""``options.detail``: ``lean`` (default) is what a robot drives and a fleet decides on; ``full`` adds
+the candidates, the coarse path's node poses and the unsimplified polylines (the viewer asks for it)."""
+POSITION_DECIMALS = 3
+"""Metres in answer poses are rounded to 1 mm, quaternion components and yaws to 1e-6: a robot
+needs no more (Nav2's goal tolerances are centimetres), and full float repr doubles an answer's bytes."""
+ANGLE_DECIMALS = 6
 
-ANSWER_OPTIONS = ("return_node_scores", "nav_path_spacing_m", "max_start_distance_m")
+ANSWER_OPTIONS = ("return_node_scores", "nav_path_spacing_m", "max_start_distance_m", "detail", "path_tolerance_m")
 """Query options the contract handles itself; every other option goes to the planner."""
 
 
@@ -254,28 +265,30 @@ def parse_start(start: Any) -> StartPose:
 
 
 def start_distance(lamp_map, start: StartPose) -> float:
-    """Distance (m, in the floor plane) from the start to the nearest graph node."""
-    d = np.linalg.norm(np.asarray(lamp_map.graph.poses, dtype=np.float64)[:, :2] - start.pose[None, :2], axis=1)
-    return float(d.min()) if len(d) else math.inf
+    """Distance (m, in the floor plane) from the start to what the robot drove: the graph's nodes,
+    its edge polylines and the traversal the map keeps (``Planner.distance_to_map``)."""
+    if not len(lamp_map.graph.poses):
+        return math.inf
+    return lamp_map.planner.distance_to_map(start.pose[:3])
 
 
 def check_start_on_map(lamp_map, start: StartPose, max_distance_m: float = DEFAULT_MAX_START_DISTANCE_M) -> float:
-    """The start's distance to the graph; START_OFF_MAP when it exceeds ``max_distance_m``."""
+    """The start's distance to the driven graph; START_OFF_MAP when it exceeds ``max_distance_m``."""
     d = start_distance(lamp_map, start)
     if d > max_distance_m:
         lo, hi = lamp_map.bounds()
-        raise QueryError(f"the start ({start.pose[0]:.2f}, {start.pose[1]:.2f}) is {d:.1f} m from the nearest graph "
-                         f"node of level {lamp_map.level!r} (limit {max_distance_m:g} m, options.max_start_distance_m); "
-                         f"the map spans x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f}",
-                         code="START_OFF_MAP", pointer="/start")
+        raise QueryError(f"the start ({start.pose[0]:.2f}, {start.pose[1]:.2f}) is {d:.1f} m from the driven graph "
+                         f"(nodes, edges and traversal) of level {lamp_map.level!r} (limit {max_distance_m:g} m, "
+                         f"options.max_start_distance_m); the map spans x {lo[0]:.1f}..{hi[0]:.1f}, "
+                         f"y {lo[1]:.1f}..{hi[1]:.1f}", code="START_OFF_MAP", pointer="/start")
     return d
 
 
 # ---------------------------------------------------------------------- answer pieces
 def ros_pose(position, quat) -> dict[str, Any]:
-    """``[3]`` + ``[4]`` xyzw -> ``geometry_msgs/Pose`` dict."""
-    p = [float(v) for v in position[:3]]
-    q = [float(v) for v in quat]
+    """``[3]`` + ``[4]`` xyzw -> ``geometry_msgs/Pose`` dict (rounded: :data:`POSITION_DECIMALS`)."""
+    p = [round(float(v), POSITION_DECIMALS) for v in position[:3]]
+    q = [round(float(v), ANGLE_DECIMALS) for v in quat]
     return {"position": {"x": p[0], "y": p[1], "z": p[2]},
             "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
 
@@ -289,18 +302,19 @@ def base_poses(points, yaws, elevation: float) -> list[dict[str, Any]]:
     """REP 103 ``base_link`` poses at ground height ``elevation`` of ``points [P, >=2]`` with
     headings ``yaws [P]`` (the quaternion of ``geometry.base_quat_from_yaw``, written out; one numpy
     pass for the trigonometry, then plain dicts: a city route has thousands of waypoints)."""
-    pts = np.asarray(points, dtype=np.float64).reshape(len(yaws), -1)
+    pts = np.asarray(points, dtype=np.float64).reshape(len(yaws), -1)[:, :2].round(POSITION_DECIMALS)
     h = 0.5 * np.asarray(yaws, dtype=np.float64).reshape(-1)
-    z = float(elevation)
-    return [{"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": sz, "w": cw}}
-            for x, y, sz, cw in zip(pts[:, 0].tolist(), pts[:, 1].tolist(), np.sin(h).tolist(), np.cos(h).tolist())]
+    z = round(float(elevation), POSITION_DECIMALS)
+    sz, cw = np.sin(h).round(ANGLE_DECIMALS).tolist(), np.cos(h).round(ANGLE_DECIMALS).tolist()
+    return [{"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": a, "w": b}}
+            for x, y, a, b in zip(pts[:, 0].tolist(), pts[:, 1].tolist(), sz, cw)]
 
 
 def waypoint_poses(points, yaws, level_name: str, elevation: float) -> list[dict[str, Any]]:
     """``coarse_path.waypoints``: ``{level_name, pose (base_link), yaw}`` of each of ``points [P, 3]``."""
     y = np.asarray(yaws, dtype=np.float64).reshape(-1)
     return [{"level_name": level_name, "pose": b, "yaw": h}
-            for b, h in zip(base_poses(points, y, elevation), y.tolist())]
+            for b, h in zip(base_poses(points, y, elevation), y.round(ANGLE_DECIMALS).tolist())]
 
 
 def camera_yaw(camera_pose: np.ndarray) -> float:
@@ -315,7 +329,7 @@ def placed_all(camera_poses, level_name: str, elevation: float, yaws=None) -> li
         return []
     y = yaw_from_camera_quat(c[:, 3:]) if yaws is None else np.asarray(yaws, dtype=np.float64).reshape(-1)
     return [{"level_name": level_name, "pose": b, "camera_pose": ros_pose(p[:3], p[3:]), "yaw": h}
-            for p, b, h in zip(c.tolist(), base_poses(c, y, elevation), y.tolist())]
+            for p, b, h in zip(c.tolist(), base_poses(c, y, elevation), y.round(ANGLE_DECIMALS).tolist())]
 
 
 def placed(camera_pose, level_name: str, elevation: float, yaw: float | None = None) -> dict[str, Any]:
@@ -397,21 +411,68 @@ def nav_path(route: np.ndarray, goal_position: np.ndarray, goal_yaw: float, elev
              spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, stamp: dict[str, int] | None = None) -> dict[str, Any]:
     """``nav_msgs/Path`` (rosbridge JSON) along ``route [P, 3]`` (start first) to the goal:
     via-points at most ``spacing_m`` apart, base_link headings along the path, z at the level's
-    ``elevation``; the last pose is the goal's base pose."""
+    ``elevation``; the last pose is the goal's base pose. The path's header has the answer's
+    ``stamp``; each pose's is zero (tf2: the latest transform)."""
     pts = np.concatenate([np.asarray(route, dtype=np.float64).reshape(-1, 3), np.asarray(goal_position)[None, :3]])
-    v = via_points(pts, spacing_m)  # [V, 3], the start itself dropped
+    v = via_points(pts, spacing_m).round(POSITION_DECIMALS)  # [V, 3], the start itself dropped; headings
+    # are those between the rounded points
     heads = path_headings(np.concatenate([pts[:1], v]), final_yaw=goal_yaw)[1:]  # [V]
     header = {"frame_id": FRAME_ID, "stamp": dict(stamp or ros_time(time.time()))}
-    poses = [{"header": dict(header), "pose": b} for b in base_poses(v, heads, elevation)]
+    # Each pose's stamp is zero: "the latest transform" to tf2 (a planned path's poses are not
+    # observations); the path's own header carries the answer's time.
+    poses = [{"header": {"frame_id": FRAME_ID, "stamp": {"sec": 0, "nanosec": 0}}, "pose": b}
+             for b in base_poses(v, heads, elevation)]
     return {"header": header, "poses": poses}
 
 
 # ---------------------------------------------------------------------- answer
+def level_paths(level_name: str, elevation: float, node_poses, nodes, waypoints, fine_poses, final_yaw: float,
+                goal_base: dict[str, Any] | None, *, coarse_length_m: float, fine_length_m: float | None,
+                detail: str = "lean", tolerance_m: float = DEFAULT_PATH_TOLERANCE_M,
+                spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, stamp: dict[str, int] | None = None
+                ) -> dict[str, Any]:
+    """``{coarse_path, fine_path, nav_path}`` of the route on one level: the driven ``waypoints [P, 3]``
+    through graph ``nodes`` (poses ``node_poses [K, 7]``), then ``fine_poses [M, 7]`` (camera poses;
+    none on a leg that ends at a lift) to the goal. ``final_yaw`` is the heading at the end (the goal's,
+    or the door's); ``goal_base`` the goal's base pose (the nav path's last pose), else the end of
+    the waypoints. Lean (default) simplifies waypoints and fine poses to ``tolerance_m`` and names
+    the nodes by id; ``detail="full"`` keeps every point and adds the nodes' poses."""
+    lv, elev = level_name, float(elevation)
+    wp = np.asarray(waypoints, dtype=np.float64).reshape(-1, 3)
+    fine = None if fine_poses is None else np.asarray(fine_poses, dtype=np.float64).reshape(-1, 7)
+    has_fine = fine is not None and len(fine)
+    full = detail == "full"
+    arrive = camera_yaw(fine[0]) if has_fine else final_yaw
+    wk = (wp if full or len(wp) < 3 else wp[simplify_polyline(wp, tolerance_m)]).round(POSITION_DECIMALS)
+    coarse: dict[str, Any] = {"level_name": lv, "node_ids": [int(i) for i in nodes], "nodes": None}
+    if full:
+        coarse["nodes"] = [{"node_id": int(i), **p} for i, p in
+                           zip(nodes, placed_all(np.asarray(node_poses, dtype=np.float64)[list(nodes)], lv, elev))]
+    coarse["waypoints"] = waypoint_poses(wk, path_headings(wk, final_yaw=arrive), lv, elev)
+    coarse["length_m"] = float(coarse_length_m)
+    fine_out = None
+    if fine is not None:
+        fk = fine if full or len(fine) < 3 else fine[simplify_polyline(fine[:, :3], tolerance_m)]
+        fine_out = {"level_name": lv, "poses": placed_all(fk, lv, elev), "length_m": float(fine_length_m or 0.0)}
+    route = np.concatenate([wp, fine[:, :3]]) if has_fine else wp
+    end = np.asarray(route[-1], dtype=np.float64)
+    body = route if has_fine or goal_base is not None else (route[:-1] if len(route) > 1 else route)
+    path = nav_path(body, end, final_yaw, elev, spacing_m=spacing_m, stamp=stamp)
+    if goal_base is not None:
+        path["poses"][-1]["pose"] = goal_base  # exactly the goal's base pose
+    return {"coarse_path": coarse, "fine_path": fine_out, "nav_path": path}
+
+
 def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level_name: str | None = None,
            map_version: int | None = None, query_id: str | None = None, timing_ms: Mapping[str, float] | None = None,
            nav_path_spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, start_distance_m: float | None = None,
-           return_node_scores: bool = False, stamp: dict[str, int] | None = None) -> dict[str, Any]:
-    """The query answer (DESIGN.md §6) as a plain JSON-ready dict; see docs/api.md for every field."""
+           return_node_scores: bool = False, stamp: dict[str, int] | None = None, detail: str = "lean",
+           path_tolerance_m: float = DEFAULT_PATH_TOLERANCE_M) -> dict[str, Any]:
+    """The query answer (DESIGN.md §6) as a plain JSON-ready dict; see docs/api.md for every field.
+
+    A one-level answer: the route is the top-level ``coarse_path``, ``fine_path`` and ``nav_path``;
+    ``legs`` is empty (it never repeats them). ``detail`` is ``lean`` (default) or ``full``
+    (:func:`level_paths`; ``full`` also lists the ``candidates``)."""
     lv = level_name or lamp_map.level
     elev = float(lamp_map.elevation)
     poses = np.asarray(lamp_map.graph.poses, dtype=np.float64)  # [K, 7]
@@ -424,21 +485,15 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
             "kappa": float(res.goal_kappa),
             "mean_cosine": float(mc) if mc is not None and math.isfinite(mc) else None,
             "node_id": int(res.goal_node)}
-    cand_poses = placed_all([c.pose for c in res.candidates], lv, elev)
-    candidates = [{"node_id": int(c.node), **p, "score": float(c.score), "kappa": float(c.kappa)}
-                  for c, p in zip(res.candidates, cand_poses)]
-    wp = np.asarray(res.coarse_waypoints, dtype=np.float64).reshape(-1, 3)  # [P, 3]
-    fine_poses = np.asarray(res.fine_poses, dtype=np.float64).reshape(-1, 7)  # [M, 7]
-    heads = path_headings(wp, final_yaw=camera_yaw(fine_poses[0]) if len(fine_poses) else goal_yaw)
-    coarse = {"level_name": lv,
-              "nodes": [{"node_id": int(i), **p} for i, p in
-                        zip(res.coarse_nodes, placed_all(poses[list(res.coarse_nodes)], lv, elev))],
-              "waypoints": waypoint_poses(wp, heads, lv, elev),
-              "length_m": float(res.coarse_length_m)}
-    fine = {"level_name": lv, "poses": placed_all(fine_poses, lv, elev), "length_m": float(res.fine_length_m)}
-    route = np.concatenate([wp, fine_poses[:, :3]]) if len(fine_poses) else wp
-    path = nav_path(route, goal_pose[:3], goal_yaw, elev, spacing_m=nav_path_spacing_m, stamp=stamp)
-    path["poses"][-1]["pose"] = goal["pose"]  # exactly the goal's base pose
+    candidates = None
+    if detail == "full":
+        cand_poses = placed_all([c.pose for c in res.candidates], lv, elev)
+        candidates = [{"node_id": int(c.node), **p, "score": float(c.score), "kappa": float(c.kappa)}
+                      for c, p in zip(res.candidates, cand_poses)]
+    paths = level_paths(lv, elev, poses, res.coarse_nodes, res.coarse_waypoints, res.fine_poses, goal_yaw,
+                        goal["pose"], coarse_length_m=res.coarse_length_m, fine_length_m=res.fine_length_m,
+                        detail=detail, tolerance_m=path_tolerance_m, spacing_m=nav_path_spacing_m,
+                        stamp=stamp)
     dist = start_distance(lamp_map, start) if start_distance_m is None else float(start_distance_m)
     sorted_scores = np.sort(node_scores)[::-1]
     best_node = float(node_scores[res.goal_node]) if len(node_scores) else 0.0
@@ -459,18 +514,17 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
         "site_id": site_id or lamp_map.site,
         "level_name": lv,
         "frame_id": FRAME_ID,
+        "detail": detail,
         "found": bool(getattr(res, "found", True)),
         "confidence": float(confidence) if confidence is not None else None,
-        "start": {"level_name": lv, "pose": base_pose(start.pose[:3], start.yaw, elev), "yaw": start.yaw,
-                  "node_id": int(res.start_node), "distance_to_graph_m": dist},
+        "start": {"level_name": lv, "pose": base_pose(start.pose[:3], start.yaw, elev),
+                  "yaw": round(float(start.yaw), ANGLE_DECIMALS), "node_id": int(res.start_node),
+                  "distance_to_graph_m": dist},
         "goal": goal,
         "candidates": candidates,
-        "coarse_path": coarse,
-        "fine_path": fine,
-        "nav_path": path,
-        "legs": [{"level_name": lv, "elevation_m": elev, "coarse_path": coarse, "fine_path": fine, "nav_path": path,
-                  "length_m": float(res.coarse_length_m) + float(res.fine_length_m)}],
-        "transitions": [],  # between legs of a route over several levels (lamp_core.site)
+        **paths,
+        "legs": [],  # one per level on a route over several levels (lamp_core.site); never a copy of the above
+        "transitions": [],
         "level_scores": None,
         "site_version": None,
         "scores": scores,
@@ -482,6 +536,21 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
     }
 
 
+def answer_options(opts: Mapping[str, Any]) -> dict[str, Any]:
+    """The answer's own options (``detail``, ``path_tolerance_m``, ``nav_path_spacing_m``,
+    ``return_node_scores``) checked, as :func:`answer` takes them."""
+    detail = opts.get("detail") or "lean"
+    if detail not in DETAILS:
+        raise QueryError(f"options.detail = {detail!r}: use 'lean' or 'full'", code="BAD_OPTIONS",
+                         pointer="/options/detail")
+    return {"detail": detail,
+            "path_tolerance_m": _option(opts, "path_tolerance_m", DEFAULT_PATH_TOLERANCE_M,
+                                        "/options/path_tolerance_m"),
+            "nav_path_spacing_m": _option(opts, "nav_path_spacing_m", DEFAULT_NAV_PATH_SPACING_M,
+                                          "/options/nav_path_spacing_m"),
+            "return_node_scores": bool(opts.get("return_node_scores", False))}
+
+
 # ---------------------------------------------------------------------- one query
 Plan = Callable[..., Any]
 """``plan(lamp_map, z [d], start_pose [7], **planner_options) -> QueryResult``."""
@@ -490,6 +559,15 @@ Plan = Callable[..., Any]
 def plan_on_map(lamp_map, z: np.ndarray, start_pose: np.ndarray, **planner_options):
     """The one call into the map: the two-stage search (``LampMap.query``)."""
     return lamp_map.query(z, start_pose, **planner_options)
+
+
+def check_bool_option(opts: Mapping, key: str) -> bool | None:
+    """``options[key]`` when it is a boolean or absent; BAD_OPTIONS otherwise."""
+    v = opts.get(key)
+    if v is not None and not isinstance(v, bool):
+        raise QueryError(f"options.{key} = {v!r}: must be true or false", code="BAD_OPTIONS",
+                         pointer=f"/options/{key}")
+    return v
 
 
 def _option(opts: Mapping, key: str, default: float, pointer: str) -> float:
@@ -519,12 +597,14 @@ def run_query(lamp_map, request: Mapping[str, Any], *, level_name: str | None = 
     if start.level_name is not None and start.level_name != lv:
         raise QueryError(f"this map is level {lv!r}, the start is on {start.level_name!r}", code="UNKNOWN_LEVEL",
                          pointer="/start/level_name")
-    spacing = _option(opts, "nav_path_spacing_m", DEFAULT_NAV_PATH_SPACING_M, "/options/nav_path_spacing_m")
+    shape = answer_options(opts)
     limit = _option(opts, "max_start_distance_m", max_start_distance_m, "/options/max_start_distance_m")
     dist = check_start_on_map(lamp_map, start, limit)
     goal = resolve_goal(request.get("goal"), lamp_map, device=device, embed_text=embed_text,
                         max_text_length=max_text_length)
-    planner_options = {k: v for k, v in opts.items() if k not in ANSWER_OPTIONS and v is not None}
+    check_bool_option(opts, "allow_stairs")  # a site option: one level has no stairs to allow
+    planner_options = {k: v for k, v in opts.items()
+                       if k not in ANSWER_OPTIONS and k != "allow_stairs" and v is not None}
     try:
         res = plan(lamp_map, goal.z, start.pose, **planner_options)
     except ConfigError as e:
@@ -534,8 +614,7 @@ def run_query(lamp_map, request: Mapping[str, Any], *, level_name: str | None = 
               "coarse": float(res.timing_ms.get("coarse", 0.0)), "fine": float(res.timing_ms.get("fine", 0.0)),
               "total": (time.perf_counter() - t0) * 1e3}
     return answer(res, lamp_map, start, site_id=site_id, level_name=lv, map_version=map_version, timing_ms=timing,
-                  nav_path_spacing_m=spacing, start_distance_m=dist,
-                  return_node_scores=bool(opts.get("return_node_scores", False)))
+                  start_distance_m=dist, **shape)
 
 
 def default_start(lamp_map) -> dict[str, Any]:

@@ -729,14 +729,22 @@ class Site:
             return SiteQueryResult(goal_lv, lv0, res, [leg], [], scores, float(res.length_m),
                                    {"levels": (t1 - t0) * 1e3, "route": (t2 - t1) * 1e3, **res.timing_ms})
         J = self.joined
-        s_node = m0.planner.nearest_node(start[:3])
-        s_glob = J.node(lv0, s_node)
-        dist, pred = J.shortest_paths(s_glob, allow)
+        # The start lies on the driven graph of its level, on a node or mid-edge: leave by the edge end
+        # from which the goal level is reached more cheaply.
+        sp = m0.planner.locate(start[:3])
+        ends = [(sp.node, 0.0)] if sp.node >= 0 or sp.edge < 0 else \
+            [(int(m0.graph.edges[sp.edge][0]), sp.arc), (int(m0.graph.edges[sp.edge][1]),
+                                                         float(m0.planner.locator.lengths[sp.edge]) - sp.arc)]
+        tried = []
+        for end, along in ends:
+            d_, p_ = J.shortest_paths(J.node(lv0, end), allow)
+            tried.append((end, along, d_, p_))
+        dist = np.min([along + d_ for _, along, d_, _ in tried], axis=0)
         # Arrivals: portals of the goal level entered by a ride (their predecessor is a portal of
         # another level), not those merely walked to after arriving.
         arrivals = [J.portal_base + i for i, p in enumerate(J.portals)
-                    if p.level == goal_lv and np.isfinite(dist[J.portal_base + i])
-                    and pred[J.portal_base + i] >= J.portal_base]
+                    if p.level == goal_lv and any(np.isfinite(d_[J.portal_base + i]) and
+                                                  p_[J.portal_base + i] >= J.portal_base for _, _, d_, p_ in tried)]
         if not arrivals:
             hint = "" if allow else " (stairs are not allowed: set allow_stairs to use them)"
             raise QueryError(f"the goal is on level {goal_lv!r} but no lift, ramp or stairs connects level "
@@ -751,8 +759,15 @@ class Site:
             arrival = min(arrivals, key=lambda a: dist[a] + dg[a])
         else:
             arrival = arrivals[0]
-        path = J.path(s_glob, arrival, allow)
-        legs, transitions = self._split(path, start, lv0)
+        end, along, _, _ = min(tried, key=lambda t: t[1] + t[2][arrival])
+        path = J.path(J.node(lv0, end), arrival, allow)
+        entry = np.asarray(start[None, :3], dtype=np.float64)
+        if sp.edge >= 0 and sp.node < 0:  # along the start's edge to the end it leaves by
+            u = int(m0.graph.edges[sp.edge][0])
+            entry = np.concatenate([entry, m0.planner.locator.piece(
+                m0.graph.polylines[sp.edge], sp.edge, sp.arc,
+                0.0 if end == u else float(m0.planner.locator.lengths[sp.edge]))], 0)
+        legs, transitions = self._split(path, entry, lv0)
         apose = J.portals[arrival - J.portal_base].pose
         res = plan(goal_map, z, self.door_start_pose(goal_lv, apose), **options)
         wp = np.asarray(res.coarse_waypoints, dtype=np.float64)
@@ -763,14 +778,15 @@ class Site:
         return SiteQueryResult(goal_lv, lv0, res, legs, transitions, scores, cost,
                                {"levels": (t1 - t0) * 1e3, "route": (t2 - t1) * 1e3, **res.timing_ms})
 
-    def _split(self, path: list[int], start: np.ndarray, lv0: str) -> tuple[list[Leg], list[Transition]]:
+    def _split(self, path: list[int], entry: np.ndarray, lv0: str) -> tuple[list[Leg], list[Transition]]:
         """Legs (all but the goal level's) and transitions of a joined-graph path that ends at
-        the arrival portal on the goal level."""
+        the arrival portal on the goal level; ``entry [k, 3]`` is how the first leg reaches the
+        path's first node (the start, then along its edge)."""
         J = self.joined
         legs: list[Leg] = []
         transitions: list[Transition] = []
         cur_lv, cur_nodes = lv0, []
-        entry = np.asarray(start[:3], dtype=np.float64)
+        entry = np.asarray(entry, dtype=np.float64).reshape(-1, 3)
         i = 0
         while i < len(path):
             lv, local, portal = J.locate(path[i])
@@ -789,7 +805,7 @@ class Site:
                                           portal.pose, nxt.pose))
             cur_lv, cur_nodes = nxt.level, []
             m = self.maps[cur_lv]
-            entry = np.array([nxt.pose.x, nxt.pose.y, float(np.median(m.graph.poses[:, 2]))])
+            entry = np.array([[nxt.pose.x, nxt.pose.y, float(np.median(m.graph.poses[:, 2]))]])
             i += 2
         if cur_nodes:  # a pass over an intermediate level that ends at the arrival portal
             legs.append(self._leg(cur_lv, cur_nodes, entry, None))
@@ -797,7 +813,7 @@ class Site:
 
     def _leg(self, level: str, nodes: list[int], entry: np.ndarray, exit_pose: DoorPose | None) -> Leg:
         p = self.maps[level].planner
-        pts = [entry[None]]
+        pts = [entry]
         if nodes:
             pts.append(p.route_polyline(nodes))
         if exit_pose is not None:
@@ -830,63 +846,63 @@ SITE_OPTIONS = ("allow_stairs",)
 """Query options the site handles itself (the rest go to the contract and the planner)."""
 
 
-def _leg_dict(site: Site, leg: Leg, final_yaw: float, stamp=None, spacing_m: float | None = None) -> dict[str, Any]:
+def _leg_dict(site: Site, leg: Leg, final_yaw: float, stamp=None, spacing_m: float | None = None,
+              detail: str = "lean", tolerance_m: float | None = None) -> dict[str, Any]:
     """A leg that does not hold the goal, shaped as the contract's legs are (``fine_path`` None)."""
-    from .query import DEFAULT_NAV_PATH_SPACING_M, nav_path, path_headings, placed_all, waypoint_poses
+    from .query import DEFAULT_NAV_PATH_SPACING_M, DEFAULT_PATH_TOLERANCE_M, level_paths
 
     lv, elev = leg.level, site.elevation(leg.level)
-    poses = np.asarray(site.maps[lv].graph.poses, dtype=np.float64)
-    wp = np.asarray(leg.waypoints, dtype=np.float64).reshape(-1, 3)
-    heads = path_headings(wp, final_yaw=final_yaw)
-    coarse = {"level_name": lv, "nodes": [{"node_id": int(i), **p} for i, p in
-                                          zip(leg.nodes, placed_all(poses[list(leg.nodes)], lv, elev))],
-              "waypoints": waypoint_poses(wp, heads, lv, elev),
-              "length_m": float(leg.length_m)}
-    path = nav_path(wp[:-1] if len(wp) > 1 else wp, wp[-1], final_yaw, elev,
-                    spacing_m=spacing_m or DEFAULT_NAV_PATH_SPACING_M, stamp=stamp)
-    return {"level_name": lv, "elevation_m": elev, "coarse_path": coarse, "fine_path": None, "nav_path": path,
-            "length_m": float(leg.length_m)}
+    paths = level_paths(lv, elev, site.maps[lv].graph.poses, leg.nodes, leg.waypoints, None, final_yaw, None,
+                        coarse_length_m=leg.length_m, fine_length_m=None, detail=detail,
+                        tolerance_m=tolerance_m or DEFAULT_PATH_TOLERANCE_M,
+                        spacing_m=spacing_m or DEFAULT_NAV_PATH_SPACING_M, stamp=stamp)
+    return {"level_name": lv, "elevation_m": elev, **paths, "length_m": float(leg.length_m)}
 
 
 def site_answer(site: Site, sres: SiteQueryResult, start, *, goal_start=None, site_version: int | None = None,
                 map_versions: dict[str, int] | None = None, timing_ms: dict[str, float] | None = None,
                 nav_path_spacing_m: float | None = None, start_distance_m: float | None = None,
-                return_node_scores: bool = False) -> dict[str, Any]:
-    """The answer of a site query: the contract's answer on the goal level (``lamp_core.query.answer``)
-    with one leg per level driven, in order, and the transitions between them.
+                return_node_scores: bool = False, detail: str = "lean",
+                path_tolerance_m: float | None = None) -> dict[str, Any]:
+    """The answer of a site query: the contract's answer on the goal level (``lamp_core.query.answer``);
+    on a route over several levels, one leg per level driven, in order, and the transitions between
+    them.
 
-    On a route over several levels the top-level ``coarse_path``, ``fine_path`` and ``nav_path``
-    are the goal level's (its leg from the arrival door); a robot follows ``legs`` in order,
+    On a route over several levels the route lives in ``legs`` only: the top-level ``coarse_path``,
+    ``fine_path`` and ``nav_path`` are null (never a copy of a leg); a robot follows ``legs`` in order,
     riding each ``transitions[i]`` between ``legs[i]`` and ``legs[i + 1]``.
     """
-    from .query import DEFAULT_NAV_PATH_SPACING_M, answer, base_pose, ros_time
+    from .query import (ANGLE_DECIMALS, DEFAULT_NAV_PATH_SPACING_M, DEFAULT_PATH_TOLERANCE_M, answer, base_pose,
+                        ros_time)
 
     glv = sres.goal_level
     gmap = site.maps[glv]
     spacing = nav_path_spacing_m or DEFAULT_NAV_PATH_SPACING_M
+    tol = path_tolerance_m or DEFAULT_PATH_TOLERANCE_M
     stamp = ros_time(time.time())
     out = answer(sres.result, gmap, goal_start if goal_start is not None else start, site_id=site.site_id,
                  level_name=glv, map_version=(map_versions or {}).get(glv), timing_ms=timing_ms,
                  nav_path_spacing_m=spacing, start_distance_m=start_distance_m if len(sres.legs) == 1 else None,
-                 return_node_scores=return_node_scores, stamp=stamp)
-    last = out["legs"][0]
-    last["length_m"] = float(sres.legs[-1].length_m) + float(sres.result.fine_length_m)  # from the arrival door
-    legs = []
-    for k, leg in enumerate(sres.legs[:-1]):
-        legs.append(_leg_dict(site, leg, float(sres.transitions[k].from_pose.yaw), stamp, spacing))
-    out["legs"] = legs + [last]
+                 return_node_scores=return_node_scores, stamp=stamp, detail=detail, path_tolerance_m=tol)
     out["transitions"] = [t.to_dict() for t in sres.transitions]
     lv0 = sres.start_level
     if len(sres.legs) > 1:
+        last = {"level_name": glv, "elevation_m": float(gmap.elevation),
+                **{k: out.pop(k) for k in ("coarse_path", "fine_path", "nav_path")},
+                "length_m": float(sres.legs[-1].length_m) + float(sres.result.fine_length_m)}  # from the arrival door
+        out.update(coarse_path=None, fine_path=None, nav_path=None)
+        out["legs"] = [_leg_dict(site, leg, float(sres.transitions[k].from_pose.yaw), stamp, spacing, detail, tol)
+                       for k, leg in enumerate(sres.legs[:-1])] + [last]
         e0 = site.elevation(lv0)
-        s0 = site.maps[lv0].planner.nearest_node(start.pose[:3])
-        out["start"] = {"level_name": lv0, "pose": base_pose(start.pose[:3], start.yaw, e0), "yaw": start.yaw,
+        s0 = sres.legs[0].nodes[0] if sres.legs[0].nodes else site.maps[lv0].planner.nearest_node(start.pose[:3])
+        out["start"] = {"level_name": lv0, "pose": base_pose(start.pose[:3], start.yaw, e0),
+                        "yaw": round(float(start.yaw), ANGLE_DECIMALS),
                         "node_id": int(s0), "distance_to_graph_m": start_distance_m}
         out["scores"]["start_node_distance_m"] = float(np.linalg.norm(
             site.maps[lv0].graph.poses[s0, :3] - start.pose[:3]))
+        out["scores"]["path_length_m"] = float(sum(lg["length_m"] for lg in out["legs"]))
     out["level_scores"] = {k: float(v) for k, v in sres.level_scores.items()}
     out["scores"]["route_cost_m"] = float(sres.route_cost_m)
-    out["scores"]["path_length_m"] = float(sum(lg["length_m"] for lg in out["legs"]))
     out["site_version"] = site_version
     return out
 
@@ -903,24 +919,21 @@ def run_site_query(site: Site, request, *, site_version: int | None = None,
     service's batching hook); default ``LampMap.query``.
     """
     from .errors import ConfigError
-    from .query import (ANSWER_OPTIONS, DEFAULT_MAX_START_DISTANCE_M, DEFAULT_MAX_TEXT_LENGTH,
-                        DEFAULT_NAV_PATH_SPACING_M, StartPose, _option, check_start_on_map, parse_start, resolve_goal)
+    from .query import (ANSWER_OPTIONS, DEFAULT_MAX_START_DISTANCE_M, DEFAULT_MAX_TEXT_LENGTH, StartPose, _option,
+                        answer_options, check_bool_option, check_start_on_map, parse_start, resolve_goal)
 
     t0 = time.perf_counter()
     opts = dict(request.get("options") or {})
     start = parse_start(request.get("start"))
     lv0 = site.check_level(start.level_name)
     m0 = site.maps[lv0]
-    spacing = _option(opts, "nav_path_spacing_m", DEFAULT_NAV_PATH_SPACING_M, "/options/nav_path_spacing_m")
+    shape = answer_options(opts)
     limit = _option(opts, "max_start_distance_m", max_start_distance_m or DEFAULT_MAX_START_DISTANCE_M,
                     "/options/max_start_distance_m")
     dist = check_start_on_map(m0, start, limit)
     goal = resolve_goal(request.get("goal"), m0, device=device, embed_text=embed_text,
                         max_text_length=max_text_length or DEFAULT_MAX_TEXT_LENGTH)
-    allow = opts.get("allow_stairs")
-    if allow is not None and not isinstance(allow, bool):
-        raise QueryError(f"options.allow_stairs = {allow!r}: must be true or false", code="BAD_OPTIONS",
-                         pointer="/options/allow_stairs")
+    allow = check_bool_option(opts, "allow_stairs")
     planner_options = {k: v for k, v in opts.items()
                        if k not in ANSWER_OPTIONS and k not in SITE_OPTIONS and v is not None}
     try:
@@ -939,8 +952,7 @@ def run_site_query(site: Site, request, *, site_version: int | None = None,
         goal_start = StartPose(pose=site.door_start_pose(sres.goal_level, t), yaw=float(t.yaw),
                                level_name=sres.goal_level)
     return site_answer(site, sres, start, goal_start=goal_start, site_version=site_version, map_versions=map_versions,
-                       timing_ms=timing, nav_path_spacing_m=spacing, start_distance_m=dist,
-                       return_node_scores=bool(opts.get("return_node_scores", False)))
+                       timing_ms=timing, start_distance_m=dist, **shape)
 
 
 def build_site(source: str | os.PathLike, out_dir: str | os.PathLike, *, preset: str | None = None,

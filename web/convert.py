@@ -101,11 +101,16 @@ def _positions(items: Any, pointer: str) -> np.ndarray:
 
 def path_points(response: dict) -> tuple[np.ndarray, np.ndarray]:
     """``(coarse [P, 3], fine [M, 3])`` positions (world, m, ground height) of an answer: its
-    ``coarse_path.waypoints`` and ``fine_path.poses``."""
-    coarse = _member(response, "coarse_path", "")
-    fine = _member(response, "fine_path", "")
-    return (_positions(coarse.get("waypoints"), "/coarse_path/waypoints"),
-            _positions(fine.get("poses"), "/fine_path/poses"))
+    ``coarse_path.waypoints`` and ``fine_path.poses``; on a route over several levels (top-level
+    paths null) those of its last leg, the goal's level."""
+    src, ptr = response, ""
+    legs = response.get("legs") if isinstance(response, dict) else None
+    if isinstance(response, dict) and response.get("coarse_path") is None and legs:
+        src, ptr = legs[-1], f"/legs/{len(legs) - 1}"
+    coarse = _member(src, "coarse_path", ptr)
+    fine = src.get("fine_path") or {} if isinstance(src, dict) else {}
+    return (_positions(coarse.get("waypoints"), f"{ptr}/coarse_path/waypoints"),
+            _positions(fine.get("poses"), f"{ptr}/fine_path/poses"))
 
 
 def response_level(request: dict, response: dict) -> str | None:

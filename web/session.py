@@ -436,7 +436,7 @@ class ClientSession:
         pose = np.concatenate([self.start_pose[:3], base_quat_from_yaw(yaw)])  # [7] base_link
         return {"site_id": self.site_id, "goal": {"text": text.strip()},
                 "start": {"level_name": self.level, "pose": pose_to_json(pose)},
-                "options": {"top_k": k, "return_node_scores": True}}
+                "options": {"top_k": k, "return_node_scores": True, "detail": "full"}}  # candidates, full polylines
 
     def run_query(self, text: str, *, top_k: int | None = None, heatmap: bool | None = None) -> dict:
         """What this browser's Search button does: query, draw the answer in this browser only,

@@ -101,7 +101,7 @@ def test_start_off_the_map(tiny_client, tiny_query, problem):
     assert 4 < d["start"]["distance_to_graph_m"] < 25
     far = {**near, "position": {"x": -500.0, "y": -500.0, "z": 0.0}}
     p = problem(tiny_client.post("/v1/query", json={**tiny_query, "start": far}), 422, "START_OFF_MAP")
-    assert p["errors"][0]["pointer"] == "/start" and "from the nearest graph node" in p["detail"]
+    assert p["errors"][0]["pointer"] == "/start" and "from the driven graph" in p["detail"]
     problem(tiny_client.post("/v1/query", json={**tiny_query, "start": near,
                                                 "options": {"max_start_distance_m": 2.0}}), 422, "START_OFF_MAP")
     assert 'lamp_queries_total{outcome="start_off_map"}' in tiny_client.get("/metrics").text

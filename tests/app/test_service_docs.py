@@ -106,3 +106,39 @@ def test_readme_curl_body_answers(tiny_client):
     r = tiny_client.post("/v1/query", json={**body, "site_id": "sim-tiny"})
     assert r.status_code == 200, r.text
     assert r.json()["start"]["distance_to_graph_m"] < 5.0
+
+
+def _doc_files():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
+def test_every_error_code_is_in_the_api_error_table():
+    """docs/api.md's error table names every code the service can answer with (app/errors.py)."""
+    from pathlib import Path
+
+    from app.errors import PROBLEM_TYPES
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "api.md").read_text()
+    rows = set(re.findall(r"^\| `([A-Z_]+)`(?: / `([A-Z_]+)`)? \| \d{3}", text, re.M))
+    documented = {c for pair in rows for c in pair if c}
+    missing = sorted(set(PROBLEM_TYPES) - documented)
+    assert not missing, f"error codes missing from docs/api.md: {missing}"
+
+
+def test_documented_query_bodies_are_accepted():
+    """Every JSON body a doc sends to /v1/query with curl validates against the request schema
+    (a documented option the HTTP schema lacked was 400 extra_forbidden)."""
+    import json
+
+    from app.schemas import QueryRequest
+
+    bodies = []
+    for f in _doc_files():
+        for m in re.finditer(r"curl[^\n]*?/v1/query[^\n]*?-d '(\{.*?\})'", f.read_text(), re.S):
+            bodies.append((f.name, m.group(1)))
+    assert len(bodies) >= 2, bodies  # README's and docs/sites.md's at least
+    for name, body in bodies:
+        QueryRequest.model_validate(json.loads(body))  # raises on any field the schema refuses

@@ -19,6 +19,8 @@ def _map(client, site="sim-tiny", level="L1"):
 
 
 def test_query_response_shape(tiny_client, tiny_query):
+    """``detail: full``: every field; the lean default is checked in test_lean_answer_by_default."""
+    tiny_query = {**tiny_query, "options": {**tiny_query["options"], "detail": "full"}}
     r = tiny_client.post("/v1/query", json=tiny_query, headers={"X-Request-ID": "q-1"})
     assert r.status_code == 200, r.text
     assert r.headers["x-request-id"] == "q-1"
@@ -45,26 +47,58 @@ def test_query_response_shape(tiny_client, tiny_query):
     assert scores == sorted(scores, reverse=True)
     cp = d["coarse_path"]
     assert cp["nodes"] and cp["waypoints"] and cp["length_m"] >= 0
-    assert cp["nodes"][-1]["node_id"] == g["node_id"]
+    assert [n["node_id"] for n in cp["nodes"]] == cp["node_ids"]
     assert all(n["level_name"] == "L1" and "yaw" in n for n in cp["nodes"] + cp["waypoints"])
     start = tiny_query["start"]["position"]
     w0 = cp["waypoints"][0]["pose"]["position"]
     assert (w0["x"], w0["y"]) == pytest.approx((start["x"], start["y"]))
     pts = np.array([[w["pose"]["position"][k] for k in "xyz"] for w in cp["waypoints"]])
-    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() == pytest.approx(cp["length_m"], rel=1e-6)
+    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() == pytest.approx(cp["length_m"], abs=1e-2)  # mm
     fp = d["fine_path"]
     assert fp["poses"] and fp["poses"][-1]["camera_pose"] == g["camera_pose"] and fp["length_m"] >= 0
     assert fp["poses"][-1]["pose"] == g["pose"]
+    # The coarse path ends where the fine path starts: the graph's point nearest the goal, a few metres away.
+    assert fp["poses"][0]["pose"]["position"] == cp["waypoints"][-1]["pose"]["position"]
+    assert fp["length_m"] <= 2.0 + 2.0 + 1e-6  # the approach step (2 m) and the offset from the graph
     # nav_path: a nav_msgs/Path in the map frame ending at the goal's base pose; one leg.
     nav = d["nav_path"]
     assert nav["header"]["frame_id"] == "map" and set(nav["header"]["stamp"]) == {"sec", "nanosec"}
     assert nav["poses"][-1]["pose"] == g["pose"] and all(p["header"]["frame_id"] == "map" for p in nav["poses"])
-    assert d["legs"] == [{"level_name": "L1", "elevation_m": elev, "coarse_path": cp, "fine_path": fp,
-                          "nav_path": nav, "length_m": pytest.approx(cp["length_m"] + fp["length_m"])}]
+    assert d["legs"] == [] and d["transitions"] == []  # one level: the top-level paths are the route
+    assert d["detail"] == "full"
     assert set(d["timing_ms"]) == {"text_embed", "coarse", "fine", "total"}
     assert d["timing_ms"]["total"] >= d["timing_ms"]["coarse"] + d["timing_ms"]["fine"] - 1e-6
     assert d["node_scores"] is None
     assert d["scores"]["goal"] == g["score"]
+
+
+def test_lean_answer_by_default(tiny_client, tiny_query):
+    """The default answer is what a robot drives and a fleet decides on; ``full`` adds candidates,
+    node poses and the unsimplified polylines; both describe the same route and goal."""
+    lean = tiny_client.post("/v1/query", json=tiny_query).json()
+    full = tiny_client.post("/v1/query", json={**tiny_query, "options": {**tiny_query["options"],
+                                                                          "detail": "full"}}).json()
+    assert lean["detail"] == "lean" and lean["candidates"] is None and lean["coarse_path"]["nodes"] is None
+    assert full["candidates"] and full["coarse_path"]["nodes"]
+    for k in ("goal", "found", "confidence", "start"):
+        assert lean[k] == full[k]
+    assert lean["coarse_path"]["node_ids"] == full["coarse_path"]["node_ids"]
+    assert lean["coarse_path"]["length_m"] == full["coarse_path"]["length_m"]
+    assert lean["nav_path"]["poses"] == full["nav_path"]["poses"]
+    lw, fw = (np.array([[w["pose"]["position"][k] for k in "xy"] for w in a["coarse_path"]["waypoints"]])
+              for a in (lean, full))
+    assert len(lw) <= len(fw) and (lw[0] == fw[0]).all() and (lw[-1] == fw[-1]).all()
+    # every dropped waypoint lies within the stated tolerance (0.25 m) of the simplified polyline
+    for p in fw:
+        a, b = lw[:-1], lw[1:]
+        ab = b - a
+        t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-18), 0, 1)
+        assert np.linalg.norm(a + ab * t[:, None] - p, axis=1).min() <= 0.25 + 1e-3
+    assert len(str(lean)) < len(str(full))
+    for bad, ptr in (({"detail": "everything"}, "/options/detail"), ({"path_tolerance_m": 0}, "/options/path_tolerance_m")):
+        r = tiny_client.post("/v1/query", json={**tiny_query, "options": bad})
+        assert r.status_code == 400 and r.json()["code"] == "BAD_REQUEST", r.text
+        assert r.json()["errors"][0]["pointer"] == ptr
 
 
 def test_query_agrees_with_core(tiny_client, tiny_query):
@@ -84,10 +118,10 @@ def test_query_agrees_with_core(tiny_client, tiny_query):
     assert d["goal"]["node_id"] == res.goal_node
     # The coarse goal is at least as similar as the best node (it may lie on an edge between nodes).
     assert res.candidates[0].score >= float(sims.max()) - 1e-6
-    assert [n["node_id"] for n in d["coarse_path"]["nodes"]] == list(res.coarse_nodes)
+    assert d["coarse_path"]["node_ids"] == list(res.coarse_nodes)
     assert d["goal"]["score"] == pytest.approx(res.goal_score, abs=1e-5)
     gp = d["goal"]["camera_pose"]["position"]
-    assert [gp["x"], gp["y"], gp["z"]] == pytest.approx(res.goal_pose[:3].tolist(), abs=1e-5)
+    assert [gp["x"], gp["y"], gp["z"]] == pytest.approx(res.goal_pose[:3].tolist(), abs=1e-3)  # written to 1 mm
     assert np.allclose(d["node_scores"], sims, atol=1e-5)
     assert len(d["node_scores"]) == len(m.graph.poses)
 
@@ -96,7 +130,7 @@ def test_fine_off_returns_coarse_goal(tiny_client, tiny_query):
     from lamp_core.encoders import get_encoder
     from lamp_core.geometry import camera_quat_from_yaw
 
-    body = {**tiny_query, "options": {"top_k": 2, "fine": False, "approach_m": 0}}
+    body = {**tiny_query, "options": {"top_k": 2, "fine": False, "approach_m": 0, "detail": "full"}}
     d = tiny_client.post("/v1/query", json=body).json()
     m = _map(tiny_client)
     z = get_encoder(m.encoder_id).embed_text([body["goal"]["text"]])[0]
@@ -106,12 +140,13 @@ def test_fine_off_returns_coarse_goal(tiny_client, tiny_query):
     gp = d["goal"]["camera_pose"]
     # Without the fine stage's search and approach step the goal is the coarse goal: a node, or a
     # support point on an edge.
-    assert [gp["position"][k] for k in "xyz"] == pytest.approx(res.candidates[0].pose[:3].tolist(), abs=1e-5)
+    assert [gp["position"][k] for k in "xyz"] == pytest.approx(res.candidates[0].pose[:3].tolist(), abs=1e-3)  # 1 mm
     assert d["goal"]["score"] == pytest.approx(res.candidates[0].score, abs=1e-5)
     assert d["goal"]["score"] >= float(m.node_similarities(z).max()) - 1e-6
-    node = m.graph.poses[d["goal"]["node_id"]]
+    # The coarse goal lies on the graph: the coarse path ends at it and the fine path is empty.
     first = d["fine_path"]["poses"][0]["camera_pose"]["position"]
-    assert [first[k] for k in "xyz"] == pytest.approx(node[:3].tolist(), abs=1e-5)
+    assert [first[k] for k in "xy"] == pytest.approx([gp["position"]["x"], gp["position"]["y"]], abs=1e-3)
+    assert d["fine_path"]["length_m"] == pytest.approx(0.0, abs=1e-3)
     assert len(d["candidates"]) == 2
 
 
@@ -127,7 +162,7 @@ def test_start_forms_agree_and_alias(tiny_client, tiny_query):
     ra = tiny_client.post("/v1/query", json=a).json()
     rb = tiny_client.post("/query", json=b).json()  # unversioned alias
     assert ra["goal"]["pose"] == rb["goal"]["pose"]
-    assert ra["coarse_path"]["nodes"] == rb["coarse_path"]["nodes"]
+    assert ra["coarse_path"]["node_ids"] == rb["coarse_path"]["node_ids"]
     # start.pose may carry a yaw instead of a quaternion.
     d = copy.deepcopy(tiny_query)
     d["start"] = {"level_name": "L1", "pose": {"position": d["start"]["position"], "yaw": yaw}}
@@ -266,7 +301,7 @@ def test_approach_option(tiny_client, tiny_query, problem):
     p0, p1 = (np.array([a["goal"]["pose"]["position"][k] for k in "xy"]) for a in (view, one))
     yaw = view["goal"]["yaw"]
     assert one["goal"]["yaw"] == pytest.approx(yaw) and one["goal"]["score"] == pytest.approx(view["goal"]["score"])
-    np.testing.assert_allclose(p1, p0 + np.array([np.cos(yaw), np.sin(yaw)]), atol=1e-4)
+    np.testing.assert_allclose(p1, p0 + np.array([np.cos(yaw), np.sin(yaw)]), atol=2e-3)  # poses written to 1 mm
     assert one["fine_path"]["poses"][-1]["pose"]["position"] == one["goal"]["pose"]["position"]
     problem(tiny_client.post("/v1/query", json={**tiny_query, "options": {"approach_m": -1}}), 400, "BAD_REQUEST")
     problem(tiny_client.post("/v1/query", json={**tiny_query, "options": {"approach_m": "far"}}), 400, "BAD_REQUEST")

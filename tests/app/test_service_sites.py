@@ -38,6 +38,17 @@ def test_nodes_full_and_paged(tiny_client):
     poses = np.array([[n["pose"]["position"][k] for k in "xyz"] + [n["pose"]["orientation"][k] for k in "xyzw"]
                       for n in full["data"]])
     assert np.allclose(poses, m.graph.poses, atol=1e-9)
+    # camera_pose is the stored camera pose (pose, deprecated, the same); base_pose is base_link at the
+    # level's ground height with heading yaw, as `pose` means in query answers
+    assert all(n["camera_pose"] == n["pose"] for n in full["data"])
+    for n in full["data"][:10]:
+        b = n["base_pose"]
+        assert b["position"]["z"] == m.elevation and (b["position"]["x"], b["position"]["y"]) == pytest.approx(
+            (n["pose"]["position"]["x"], n["pose"]["position"]["y"]), abs=1e-3)
+        assert 2 * np.arctan2(b["orientation"]["z"], b["orientation"]["w"]) == pytest.approx(n["yaw"], abs=1e-5) or \
+            abs(abs(2 * np.arctan2(b["orientation"]["z"], b["orientation"]["w"]) - n["yaw"]) - 2 * np.pi) < 1e-5
+    spec = tiny_client.get("/openapi.json").json()["components"]["schemas"]["NodePublic"]["properties"]
+    assert spec["pose"].get("deprecated") is True
     assert [n["node_id"] for n in full["data"]] == list(range(len(poses)))
     assert set(full["data"][0]["scores"]) >= {"total"}
     assert full["data"][3]["scores"]["total"] == pytest.approx(float(m.graph.scores["total"][3]))

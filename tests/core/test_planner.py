@@ -57,17 +57,21 @@ def test_query_paths_follow_edges_and_fine_improves(toy_field, toy_graph):
     p = make_planner(toy_field, toy_graph, fine=True)  # the fine stage is off by default
     z = np.random.default_rng(3).normal(size=32).astype(np.float32)
     res = p.query(z, start_pose(0.3, 0.1))
-    assert res.start_node == 0
-    # Waypoints: the start, then the traversed polylines of the route's edges.
+    # The start snaps onto the edge 0-1 at (0.3, 0); the route leaves it by one of its ends.
+    assert res.start_node in (0, 1) and res.coarse_nodes[0] == res.start_node
+    # Waypoints: the start, its point on the graph, then the traversed polylines of the route's edges.
     np.testing.assert_allclose(res.coarse_waypoints[0], [0.3, 0.1, 1.2])
-    np.testing.assert_allclose(res.coarse_waypoints[-1], toy_graph.poses[res.goal_node, :3])
-    assert res.coarse_length_m >= np.linalg.norm(toy_graph.poses[res.goal_node, :2] - [0.3, 0.1]) - 1e-9
+    np.testing.assert_allclose(res.coarse_waypoints[1], [0.3, 0.0, 1.2])
+    # ... to the graph's point nearest the goal (lamp_core.driven; tests/core/test_driven.py).
+    gp = p.locate(res.goal_pose[:3])
+    np.testing.assert_allclose(res.coarse_waypoints[-1], gp.point)
+    assert res.coarse_length_m >= np.linalg.norm(gp.point[:2] - [0.3, 0.1]) - 1e-9
     # The fine stage never ends worse than the best node itself and stays near visited positions.
     assert res.goal_score >= res.node_scores[res.goal_node] - 1e-5
     d = np.min(np.linalg.norm(p.visited - res.goal_pose[:3], axis=1))
     assert d <= PlannerConfig().max_offset_from_visited_m + 1e-6
     np.testing.assert_allclose(res.fine_poses[-1], res.goal_pose)
-    np.testing.assert_allclose(res.fine_poses[0, :3], toy_graph.poses[res.goal_node, :3])
+    np.testing.assert_allclose(res.fine_poses[0, :3], gp.point)
     assert np.linalg.norm(res.goal_pose[3:]) == pytest.approx(1.0)
     # Candidates are distinct places, best first.
     assert res.candidates[0].node == res.goal_node
@@ -154,10 +158,10 @@ def test_edge_support_points_between_nodes(toy_field, toy_graph):
         assert res.goal_score == pytest.approx(max(best_support, best_node), abs=1e-6)
         if best_support > best_node:
             used_support += 1
-            # The fine path starts at the route's last node and runs along that node's edge.
-            assert res.coarse_nodes[-1] == res.goal_node
-            np.testing.assert_allclose(res.fine_poses[0, :3], toy_graph.poses[res.goal_node, :3])
+            # The coarse path runs along the edge to the support point itself (the goal, on the graph).
             end = res.fine_poses[-1, :3]
+            np.testing.assert_allclose(res.coarse_waypoints[-1], end, atol=1e-9)
+            assert res.fine_length_m == pytest.approx(0.0, abs=1e-9)
             d_edge = min(np.linalg.norm(np.cross(pl[-1] - pl[0], pl[0] - end)) / np.linalg.norm(pl[-1] - pl[0])
                          for pl in toy_graph.polylines)
             assert d_edge < 1e-6  # the support point lies on a traversed edge
@@ -279,7 +283,10 @@ def test_approach_step_moves_the_goal_along_its_optical_axis(toy_field, toy_grap
         assert np.min(np.linalg.norm(p.visited - res.goal_pose[:3], axis=1)) <= 2.0 + 1e-9
         assert (res.goal_score, res.goal_kappa, res.goal_node) == (view.goal_score, view.goal_kappa, view.goal_node)
         np.testing.assert_allclose(res.fine_poses[-1], res.goal_pose)
-        assert res.fine_length_m == pytest.approx(view.fine_length_m + np.linalg.norm(res.goal_pose[:2] - view.goal_pose[:2]))
+        # The fine path runs from the graph's point nearest the goal to the goal (tests/core/test_driven.py).
+        assert res.fine_length_m == pytest.approx(float(np.linalg.norm(p.locate(res.goal_pose).point[:2]
+                                                                       - res.goal_pose[:2])))
+        assert res.fine_length_m <= 2.0 + 1e-9
     # Far from every visited position the step is pulled back to the bound.
     out = p.approach_view(np.concatenate([[5.0, -1.0, 1.2], camera_quat_from_yaw(-np.pi / 2)]),
                           PlannerConfig(approach_m=10.0, max_offset_from_visited_m=1.5))

@@ -142,7 +142,7 @@ def test_answer_frames_and_nav_path_as_ros2_message(tiny_map, request_on):
     orientations are base_link yaws along the path and z is the level's elevation."""
     from rosbags.typesys import Stores, get_typestore
 
-    d = run_query(tiny_map, {**request_on, "options": {"top_k": 3, "nav_path_spacing_m": 2.0}})
+    d = run_query(tiny_map, {**request_on, "options": {"top_k": 3, "nav_path_spacing_m": 2.0, "detail": "full"}})
     elev = tiny_map.elevation
     nav = d["nav_path"]
     ts = get_typestore(Stores.ROS2_HUMBLE)
@@ -173,16 +173,17 @@ def test_answer_frames_and_nav_path_as_ros2_message(tiny_map, request_on):
     for i in range(len(xyz) - 1):
         step = chain[i + 1] - chain[i]
         assert abs(math.remainder(math.atan2(step[1], step[0]) - yaws[i], 2 * math.pi)) < 1e-6
-    assert yaws[-1] == pytest.approx(d["goal"]["yaw"], abs=1e-9)
+    assert yaws[-1] == pytest.approx(d["goal"]["yaw"], abs=1e-5)
     assert back.poses[-1].pose.position.x == d["goal"]["pose"]["position"]["x"]
     gaps = np.linalg.norm(np.diff(np.concatenate([start[None], xyz[:, :2]]), axis=0), axis=1)
     assert gaps.max() <= 2.0 + 1e-9
     # Every robot pose is base_link at ground height; camera poses keep the camera's height.
     for item in [d["goal"], *d["candidates"], *d["coarse_path"]["nodes"], *d["fine_path"]["poses"]]:
         assert item["pose"]["position"]["z"] == elev and item["camera_pose"]["position"]["z"] > elev
-        assert _yaw(item["pose"]["orientation"]) == pytest.approx(item["yaw"], abs=1e-9)
+        # quaternions and yaws are written to 1e-6 (ANGLE_DECIMALS)
+        assert _yaw(item["pose"]["orientation"]) == pytest.approx(item["yaw"], abs=1e-5)
     assert all(w["pose"]["position"]["z"] == elev for w in d["coarse_path"]["waypoints"])
-    assert d["legs"][0]["nav_path"] is nav and d["legs"][0]["level_name"] == tiny_map.level
+    assert d["legs"] == []  # one level: the top-level paths are the route, never repeated in legs
 
 
 def test_spacing_is_per_query(tiny_map, request_on):
@@ -194,13 +195,27 @@ def test_spacing_is_per_query(tiny_map, request_on):
     assert e.code == "BAD_OPTIONS" and e.pointer == "/options/nav_path_spacing_m"
 
 
+def _driven_distance(lamp_map, xy) -> float:
+    """Brute force: distance (floor plane) from ``xy`` to the nodes, every edge polyline segment and
+    the kept traversal."""
+    xy = np.asarray(xy, dtype=np.float64)
+    best = np.linalg.norm(np.asarray(lamp_map.graph.poses)[:, :2] - xy, axis=1).min()
+    for pl in lamp_map.graph.polylines:
+        a, b = np.asarray(pl)[:-1, :2], np.asarray(pl)[1:, :2]
+        ab = b - a
+        t = np.clip(((xy - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-18), 0, 1)
+        best = min(best, np.linalg.norm(a + ab * t[:, None] - xy, axis=1).min())
+    if lamp_map.traversal is not None and len(lamp_map.traversal):
+        best = min(best, np.linalg.norm(np.asarray(lamp_map.traversal)[:, :2] - xy, axis=1).min())
+    return float(best)
+
+
 def test_start_off_map(tiny_map, request_on):
     lo, _ = tiny_map.bounds()
     near = {"position": {"x": float(lo[0]) - 3.0, "y": float(lo[1]) - 3.0, "z": 0.0}, "yaw": 0.0}
     d = run_query(tiny_map, {**request_on, "start": near})
-    nodes = np.asarray(tiny_map.graph.poses)[:, :2]
-    expect = np.linalg.norm(nodes - [near["position"]["x"], near["position"]["y"]], axis=1).min()
-    assert d["start"]["distance_to_graph_m"] == pytest.approx(expect) and expect > 3.0
+    expect = _driven_distance(tiny_map, [near["position"]["x"], near["position"]["y"]])
+    assert d["start"]["distance_to_graph_m"] == pytest.approx(expect, abs=1e-3) and expect > 3.0  # mm-rounded
     far = {"position": {"x": float(lo[0]) - 100.0, "y": float(lo[1]), "z": 0.0}, "yaw": 0.0}
     e = _err(run_query, tiny_map, {**request_on, "start": far})
     assert e.code == "START_OFF_MAP" and e.pointer == "/start" and "25 m" in str(e)

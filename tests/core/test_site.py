@@ -183,13 +183,15 @@ def test_run_site_query_answer():
     with pytest.raises(QueryError) as e:
         run_site_query(site, {**req, "options": {"allow_stairs": "yes"}})
     assert e.value.code == "BAD_OPTIONS"
-    # One level's answer: one leg, no transitions, the same goal as the contract's run_query.
+    assert a["coarse_path"] is None and a["nav_path"] is None  # the route lives in the legs, never copied
+    # One level's answer: no legs (the top-level paths are the route), no transitions, the same goal
+    # as the contract's run_query.
     from lamp_core.query import run_query
 
     same = {**req, "goal": {"embedding": unit(0).tolist()}}
     one = run_site_query(site, same)
     ref = run_query(site.maps["L1"], same, site_id="test-site")
-    assert len(one["legs"]) == 1 and one["transitions"] == []
+    assert one["legs"] == [] and one["transitions"] == []
     assert one["goal"]["pose"] == ref["goal"]["pose"] and one["coarse_path"] == ref["coarse_path"]
 
 

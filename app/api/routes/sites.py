@@ -11,6 +11,8 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import func, select
 from sqlalchemy.orm import selectinload
 
+from lamp_core.query import base_pose
+
 from ...errors import ApiError, not_ready
 from ...heatmap import png_bytes
 from ...models import Edge, Level, Node, Site
@@ -101,12 +103,14 @@ def list_nodes(site_id: SiteId, level_name: LevelName, session: SessionDep, serv
     total = session.scalar(select(func.count()).select_from(Node).where(Node.level_pk == level.id)) or 0
     rows = session.scalars(select(Node).where(Node.level_pk == level.id).order_by(Node.node_index)
                            .offset(offset).limit(limit)).all()
-    data = [NodePublic(node_id=n.node_index, level_name=level_name,
-                       pose=Pose(position=Point(x=n.tx, y=n.ty, z=n.tz),
-                                 orientation=Quaternion(x=n.qx, y=n.qy, z=n.qz, w=n.qw)),
-                       yaw=n.yaw, scores={k: float(v) for k, v in (n.scores or {}).items()
-                                          if isinstance(v, (int, float)) and math.isfinite(v)})
-            for n in rows]
+    def node(n: Node) -> NodePublic:
+        cam = Pose(position=Point(x=n.tx, y=n.ty, z=n.tz), orientation=Quaternion(x=n.qx, y=n.qy, z=n.qz, w=n.qw))
+        return NodePublic(node_id=n.node_index, level_name=level_name, pose=cam, camera_pose=cam,
+                          base_pose=Pose.model_validate(base_pose([n.tx, n.ty], n.yaw, level.elevation)),
+                          yaw=n.yaw, scores={k: float(v) for k, v in (n.scores or {}).items()
+                                             if isinstance(v, (int, float)) and math.isfinite(v)})
+
+    data = [node(n) for n in rows]
     return NodesPublic(site_id=site_id, level_name=level_name, count=total, offset=offset, limit=limit, data=data)
 
 

@@ -1,0 +1,194 @@
+"""The driven graph as a set of points: where a position lies on it, and routes between
+points anywhere on it (DESIGN.md §6).
+
+A sparse graph has nodes tens of metres apart, but every edge carries the polyline the
+robot drove between its ends, so any point of those polylines is a place the robot has
+been and can be routed from or to. :class:`EdgeLocator` finds the point of the graph
+(a node, or a point on a traversed edge) nearest a position; :func:`route_between` routes
+from one such point to another over the graph, leaving and entering edges mid-way.
+
+Only numpy and scipy; the planner holds one locator per level (built at load).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+LOCATOR_SPACING_M = 1.0
+"""Spacing (m) of the index points along the polylines: the nearest index point is within
+half of it of the nearest polyline point, and the answer is then projected exactly."""
+
+
+@dataclass(frozen=True)
+class GraphPoint:
+    """A point of the driven graph: on edge ``edge`` at ``arc`` metres from its ``u`` end along
+    its polyline (``edge`` is -1 for a graph without edges: then ``node`` is the point)."""
+
+    edge: int
+    arc: float
+    point: np.ndarray  # [3]
+    distance_m: float
+    """Distance (m, floor plane) from the located position to ``point``."""
+    node: int = -1
+    """The node at ``point`` when it is one (an edge end within 1 mm), else -1."""
+
+
+class EdgeLocator:
+    """Nearest points of a graph's edge polylines (floor plane), exact up to float rounding.
+
+    Index points every :data:`LOCATOR_SPACING_M` along every segment (vertices included)
+    find the candidate segment; the position is then projected onto it and its neighbours.
+    """
+
+    def __init__(self, node_pos: np.ndarray, edges: np.ndarray, polylines: list[np.ndarray],
+                 spacing_m: float = LOCATOR_SPACING_M):
+        self.node_pos = np.asarray(node_pos, dtype=np.float64).reshape(-1, 3)
+        self.edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        self.lengths = np.zeros(len(polylines))
+        seg_a, seg_b, seg_edge, seg_arc = [], [], [], []
+        for e, pl in enumerate(polylines):
+            pl = np.asarray(pl, dtype=np.float64)
+            if len(pl) < 2:
+                continue
+            d = np.linalg.norm(np.diff(pl, axis=0), axis=1)
+            cum = np.concatenate([[0.0], np.cumsum(d)])
+            self.lengths[e] = cum[-1]
+            seg_a.append(pl[:-1])
+            seg_b.append(pl[1:])
+            seg_edge.append(np.full(len(d), e))
+            seg_arc.append(cum[:-1])
+        if seg_a:
+            self.seg_a, self.seg_b = np.concatenate(seg_a), np.concatenate(seg_b)  # [G, 3]
+            self.seg_edge, self.seg_arc = np.concatenate(seg_edge), np.concatenate(seg_arc)  # [G]
+        else:
+            self.seg_a = self.seg_b = np.zeros((0, 3))
+            self.seg_edge, self.seg_arc = np.zeros(0, dtype=np.int64), np.zeros(0)
+        seg_len = np.linalg.norm((self.seg_b - self.seg_a)[:, :2], axis=1)
+        n = np.maximum(1, np.ceil(seg_len / spacing_m).astype(np.int64))  # index points per segment
+        owner = np.repeat(np.arange(len(seg_len)), n)
+        t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
+        pts = self.seg_a[owner, :2] + (self.seg_b - self.seg_a)[owner, :2] * t[:, None]
+        self._owner = owner
+        self._tree = cKDTree(pts) if len(pts) else None
+        self._node_tree = cKDTree(self.node_pos[:, :2]) if len(self.node_pos) else None
+        self.spacing_m = float(spacing_m)
+
+    def nbytes(self) -> int:
+        """Resident bytes of the index (for memory accounting)."""
+        arrays = (self.seg_a, self.seg_b, self.seg_edge, self.seg_arc, self._owner, self.lengths)
+        return int(sum(a.nbytes for a in arrays) + (self._tree.data.nbytes * 2 if self._tree is not None else 0))
+
+    def locate(self, position) -> GraphPoint:
+        """The point of the graph nearest ``position`` (``[>=2]``, floor plane)."""
+        p = np.asarray(position, dtype=np.float64).reshape(-1)
+        xy = p[:2]
+        if self._tree is None:
+            if self._node_tree is None:
+                raise ValueError("the graph has no nodes")
+            d, i = self._node_tree.query(xy)
+            return GraphPoint(-1, 0.0, self.node_pos[int(i)].copy(), float(d), int(i))
+        # Every point of a segment is within one spacing of one of its index points, so the segment
+        # holding the nearest point has an index point within (nearest index distance + spacing).
+        d0, _ = self._tree.query(xy)
+        segs = np.unique(self._owner[self._tree.query_ball_point(xy, float(d0) + self.spacing_m)])
+        a, b = self.seg_a[segs], self.seg_b[segs]
+        ab = (b - a)[:, :2]
+        L2 = (ab * ab).sum(1)
+        t = np.where(L2 > 1e-18, ((xy - a[:, :2]) * ab).sum(1) / np.maximum(L2, 1e-18), 0.0).clip(0.0, 1.0)
+        q = a + (b - a) * t[:, None]
+        d = np.linalg.norm(q[:, :2] - xy, axis=1)
+        j = int(np.argmin(d))
+        s = int(segs[j])
+        e = int(self.seg_edge[s])
+        arc = float(self.seg_arc[s] + t[j] * math.sqrt(float(((b[j] - a[j]) ** 2).sum())))
+        arc = min(max(arc, 0.0), float(self.lengths[e]))
+        node = -1
+        u, v = (int(x) for x in self.edges[e])
+        if arc <= 1e-3:
+            node = u
+        elif self.lengths[e] - arc <= 1e-3:
+            node = v
+        return GraphPoint(e, arc, q[j].copy(), float(d[j]), node)
+
+    def piece(self, polyline: np.ndarray, edge: int, a0: float, a1: float) -> np.ndarray:
+        """Points of edge ``edge``'s ``polyline`` (u to v) from arc ``a0`` to arc ``a1`` (either
+        order; both ends interpolated, the vertices between them kept) ``[k >= 2, 3]``."""
+        pl = np.asarray(polyline, dtype=np.float64)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pl, axis=0), axis=1))])
+        lo, hi = sorted((float(a0), float(a1)))
+
+        def at(s: float) -> np.ndarray:
+            return np.array([np.interp(s, cum, pl[:, k]) for k in range(3)])
+
+        inner = pl[(cum > lo + 1e-9) & (cum < hi - 1e-9)]
+        out = np.concatenate([at(lo)[None], inner, at(hi)[None]], 0)
+        return out if a0 <= a1 else out[::-1].copy()
+
+
+ShortestPaths = Callable[[int], "tuple[np.ndarray, np.ndarray]"]
+"""``shortest_paths(node) -> (dist [K], pred [K])``: Dijkstra from one node (cached by the planner)."""
+
+
+@dataclass(frozen=True)
+class Route:
+    """A route over the driven graph from one :class:`GraphPoint` to another."""
+
+    nodes: list[int]
+    """Graph nodes passed, in order (empty when both points lie on one edge and the route stays on it)."""
+    points: np.ndarray
+    """``[P, 3]`` the driven polyline, from the first point to the second."""
+    length_m: float
+
+
+def _ends(locator: EdgeLocator, gp: GraphPoint) -> list[tuple[int, float]]:
+    """``(node, metres along the edge from the point to it)`` for the ends a point can leave by."""
+    if gp.node >= 0 or gp.edge < 0:
+        return [(gp.node, 0.0)]
+    u, v = (int(x) for x in locator.edges[gp.edge])
+    return [(u, gp.arc), (v, float(locator.lengths[gp.edge]) - gp.arc)]
+
+
+def route_between(locator: EdgeLocator, polylines: list[np.ndarray], shortest_paths: ShortestPaths,
+                  node_polyline: Callable[[list[int]], np.ndarray], a: GraphPoint, b: GraphPoint,
+                  path_nodes: Callable[[int, int], list[int]]) -> Route | None:
+    """The shortest route from ``a`` to ``b`` over the graph, or None when none exists.
+
+    Leaves ``a``'s edge by the cheaper end and enters ``b``'s edge by the cheaper end (the
+    candidates are each end's Dijkstra distances plus the metres along the edges); when both lie
+    on one edge, staying on it is a candidate too.
+    """
+    best: tuple[float, list, np.ndarray] | None = None
+    if a.edge >= 0 and a.edge == b.edge and a.node < 0 and b.node < 0:
+        pts = locator.piece(polylines[a.edge], a.edge, a.arc, b.arc)
+        best = (abs(b.arc - a.arc), [], pts)
+    for na, la in _ends(locator, a):
+        dist, _ = shortest_paths(na)
+        for nb, lb in _ends(locator, b):
+            c = la + float(dist[nb]) + lb
+            if not math.isfinite(c) or (best is not None and c >= best[0] - 1e-9):
+                continue
+            nodes = path_nodes(na, nb)
+            parts = []
+            if a.node < 0 and a.edge >= 0:
+                u = int(locator.edges[a.edge][0])
+                parts.append(locator.piece(polylines[a.edge], a.edge, a.arc, 0.0 if na == u else
+                                           float(locator.lengths[a.edge])))
+            parts.append(node_polyline(nodes))
+            if b.node < 0 and b.edge >= 0:
+                u = int(locator.edges[b.edge][0])
+                parts.append(locator.piece(polylines[b.edge], b.edge, 0.0 if nb == u else
+                                           float(locator.lengths[b.edge]), b.arc))
+            best = (c, nodes, np.concatenate(parts, 0))
+    if best is None:
+        return None
+    pts = best[2]
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]) if len(pts) > 1 else \
+        np.ones(len(pts), dtype=bool)
+    pts = pts[keep]
+    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
+    return Route(list(best[1]), pts, length)
