@@ -10,6 +10,7 @@ import argparse
 import logging
 import sys
 
+from .logs import configure_logging
 from .settings import SettingsError, load_settings
 
 
@@ -43,18 +44,6 @@ def _overrides(args: argparse.Namespace) -> dict:
                 demo_preset=args.demo_preset, device=args.device, viewer_port=args.viewer_port,
                 viewer=False if args.no_viewer else None, log_level=args.log_level,
                 torch_threads=getattr(args, "threads", None), workers=getattr(args, "workers", None))
-
-
-def configure_logging(settings) -> None:
-    """Root logging of a service process: level and the request id in every record."""
-    from .main import RequestIdFilter
-
-    logging.basicConfig(level=settings.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s")
-    for h in logging.getLogger().handlers:
-        h.addFilter(RequestIdFilter())
-    if settings.log_level != "debug":
-        logging.getLogger("alembic").setLevel(logging.WARNING)
 
 
 def run_serve(args: argparse.Namespace) -> int:

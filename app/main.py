@@ -8,11 +8,8 @@ start the viser viewer when enabled. ``/readyz`` answers 503 until then.
 
 from __future__ import annotations
 
-import contextvars
 import json
 import logging
-import re
-import uuid
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -24,14 +21,11 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .db import make_engine, make_session_factory, run_migrations
 from .errors import ApiError, UnhandledErrorMiddleware, install_error_handlers, problem_body
+from .logs import RequestIdMiddleware, set_levels
 from .services import Services
 from .settings import Settings, load_settings
 
 log = logging.getLogger("lamp.app")
-
-request_id_var: contextvars.ContextVar[str] = contextvars.ContextVar("lamp_request_id", default="-")
-_RID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
-_TRACEPARENT_RE = re.compile(r"^[0-9a-f]{2}-([0-9a-f]{32})-[0-9a-f]{16}-[0-9a-f]{2}$")
 
 API_DESCRIPTION = """
 LAMP answers natural-language navigation goals on **implicit language maps**: per level, a
@@ -50,44 +44,6 @@ semantic camera (text embeddings of visible objects, occlusion and noise), not f
 images. Real sites are built from real images with open_clip. The examples below work on
 the demo site once `/readyz` says ready.
 """
-
-
-class RequestIdFilter(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        record.request_id = request_id_var.get()
-        return True
-
-
-class RequestIdMiddleware:
-    """Accept ``X-Request-ID`` (or the trace id of ``traceparent``), else make one; echo it in
-    the response and in log records."""
-
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
-        rid = headers.get("x-request-id", "").strip()
-        if not _RID_RE.match(rid):
-            m = _TRACEPARENT_RE.match(headers.get("traceparent", "").strip())
-            rid = m.group(1) if m else uuid.uuid4().hex
-        scope.setdefault("state", {})["request_id"] = rid
-        token = request_id_var.set(rid)
-
-        async def send_with_id(message: Message) -> None:
-            if message["type"] == "http.response.start":
-                hdrs = [(k, v) for k, v in message.get("headers", []) if k.lower() != b"x-request-id"]
-                hdrs.append((b"x-request-id", rid.encode("latin-1")))
-                message = {**message, "headers": hdrs}
-            await send(message)
-
-        try:
-            await self.app(scope, receive, send_with_id)
-        finally:
-            request_id_var.reset(token)
 
 
 class BodyLimitMiddleware:
@@ -141,17 +97,10 @@ async def _send_problem(scope: Scope, send: Send, status: int, code: str, detail
     await send({"type": "http.response.body", "body": data})
 
 
-def _configure_logging(level: str) -> None:
-    """Levels of the service's loggers; handlers (and RequestIdFilter) are the runner's business
-    (``lamp serve`` installs them)."""
-    for name in ("lamp", "lamp_core"):
-        logging.getLogger(name).setLevel(level.upper())
-
-
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the service app. Nothing touches the disk until the app's lifespan starts."""
     settings = settings or load_settings()
-    _configure_logging(settings.log_level)
+    set_levels(settings.log_level)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -33,6 +33,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from .logs import configure_logging
 from .settings import ENV_PREFIX, Settings, load_settings
 
 log = logging.getLogger("lamp.workers")
@@ -96,7 +97,6 @@ def worker_settings(settings: Settings, slot: int) -> Settings:
 
 def create_worker_app():
     """uvicorn's app factory in each worker process (``app.workers:create_worker_app``)."""
-    from .cli import configure_logging
     from .main import create_app
 
     settings = load_settings()
