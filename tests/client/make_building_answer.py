@@ -31,7 +31,7 @@ def lamp(*args: str) -> str:
 
 
 def main(work: Path) -> None:
-    from lamp_core.sim_building import read_site_truth
+    from lamp_core.sim import read_site_truth
 
     sim, bundles = work / "sim", work / "bundles"
     if not (bundles / "site.yaml").is_file():
