@@ -24,7 +24,7 @@ import torch
 
 from lamp_core.evaluate_site import SiteEvalConfig, evaluate_site
 from lamp_core.sim import write_sim
-from lamp_core.sim_building import read_site_truth
+from lamp_core.sim import read_site_truth
 from lamp_core.site import build_site, load_site
 
 GOALS = {"large_level_correct": 0.95, "cross_over_same_success": 0.8, "latency_ratio": 2.0}

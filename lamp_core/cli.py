@@ -157,7 +157,7 @@ def cmd_eval(args) -> int:
 def _eval_site(args) -> int:
     """``lamp eval`` on a site of several levels: cross-level success (lamp_core.evaluate_site)."""
     from .evaluate_site import SiteEvalConfig, evaluate_site, format_site_table
-    from .sim_building import read_site_truth
+    from .sim import read_site_truth
     from .site import load_site
 
     site = load_site(args.bundle)

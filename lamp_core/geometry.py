@@ -180,3 +180,56 @@ def apply_similarity(poses: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) 
     out[..., :3, :3] = R @ T[..., :3, :3]
     out[..., :3, 3] = (s * (R @ T[..., :3, 3, None]))[..., 0] + t
     return matrices_to_poses(out)
+
+
+# Slab tests: segments and points against axis-aligned boxes (2-D)
+
+
+def slab_intervals(P: np.ndarray, D: np.ndarray, boxes: np.ndarray,
+          tmax: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Parametric overlap of rays ``P + t·D`` (``P, D`` ``[M, 2]``, ``t ∈ [0, tmax]``) with the
+    open interiors of ``boxes`` ``[B, 4]``: returns ``(t_enter, t_exit)`` ``[M, B]``."""
+    lo = boxes[None, :, :2]  # [1, B, 2]
+    hi = boxes[None, :, 2:]
+    Pm = P[:, None, :]  # [M, 1, 2]
+    zero = (np.abs(D) < 1e-15)[:, None, :]  # [M, 1, 2]
+    inv = 1.0 / np.where(np.abs(D) < 1e-15, 1.0, D)[:, None, :]
+    t1 = (lo - Pm) * inv  # [M, B, 2]
+    t2 = (hi - Pm) * inv
+    inside = (Pm > lo) & (Pm < hi)
+    tmin_ax = np.where(zero, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+    tmax_ax = np.where(zero, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    t_enter = np.maximum(tmin_ax.max(axis=2), 0.0)
+    tm = np.asarray(tmax, dtype=np.float64)
+    t_exit = np.minimum(tmax_ax.min(axis=2), tm[:, None] if tm.ndim else tm)
+    return t_enter, t_exit
+
+
+def segments_hit_boxes(P: np.ndarray, Q: np.ndarray, boxes: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """``[M]`` whether segment ``P[m] → Q[m]`` (``[M, 2]``) passes through the interior of any box
+    ``[B, 4]`` (overlap longer than ``tol`` metres; grazing an edge or a corner is not a hit)."""
+    P = np.asarray(P, dtype=np.float64).reshape(-1, 2)
+    Q = np.asarray(Q, dtype=np.float64).reshape(-1, 2)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    out = np.zeros(len(P), dtype=bool)
+    if len(boxes) == 0 or len(P) == 0:
+        return out
+    step = max(1, 2_000_000 // max(1, len(boxes)))
+    for a in range(0, len(P), step):
+        p, d = P[a:a + step], Q[a:a + step] - P[a:a + step]
+        te, tx = slab_intervals(p, d, boxes, 1.0)
+        overlap = tx - te  # [m, B]; -inf when a degenerate segment misses
+        overlap = np.where(overlap > 0, overlap, 0.0) * np.linalg.norm(d, axis=1)[:, None]
+        out[a:a + step] = (overlap > tol).any(axis=1)
+    return out
+
+
+def points_in_boxes(xy: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """``[M]`` whether each point ``[M, 2]`` lies strictly inside any box ``[B, 4]``."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    if len(boxes) == 0:
+        return np.zeros(len(xy), dtype=bool)
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    return ((x > boxes[None, :, 0]) & (x < boxes[None, :, 2])
+            & (y > boxes[None, :, 1]) & (y < boxes[None, :, 3])).any(axis=1)

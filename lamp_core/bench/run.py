@@ -33,6 +33,9 @@ log = logging.getLogger(__name__)
 FORMAT = "lamp-bench-paper/1"
 BUILD_SOURCES = ("build.py", "field.py", "train.py", "vmf.py", "graph.py", "sampling.py", "bundle.py")
 """Modules whose source is part of a cached build's key (a changed trainer rebuilds)."""
+SIM_SOURCES = ("sim", "geometry.py")
+"""The simulator's source (the ``sim`` package, every module of it, and the slab tests it uses):
+part of a cached site's key."""
 
 
 # --------------------------------------------------------------------------- configuration
@@ -84,7 +87,9 @@ def _code_fingerprint(*modules: str) -> str:
     here = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
     for m in modules:
-        h.update((here / m).read_bytes())
+        p = here / m
+        for f in (sorted(p.glob("*.py")) if p.is_dir() else [p]):
+            h.update(f.read_bytes())
     return h.hexdigest()[:10]
 
 
@@ -93,7 +98,7 @@ def cached_site(cache: Path, sim_preset: str, seed: int) -> Path:
     version of the simulator's source."""
     from ..sim import write_sim
 
-    d = cache / f"{sim_preset}-seed{seed}-sim{_code_fingerprint('sim.py')}" / "capture"
+    d = cache / f"{sim_preset}-seed{seed}-sim{_code_fingerprint(*SIM_SOURCES)}" / "capture"
     if not (d / "truth.json").is_file():
         write_sim(d, preset=sim_preset, seed=seed)
     return d

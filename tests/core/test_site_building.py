@@ -13,7 +13,7 @@ import pytest
 from lamp_core.capture import read_capture
 from lamp_core.site import load_site_file
 from lamp_core.sim import write_sim
-from lamp_core.sim_building import INDOOR_LARGE, INDOOR_SMALL, read_site_truth
+from lamp_core.sim.building import INDOOR_LARGE, INDOOR_SMALL, read_site_truth
 
 
 @pytest.fixture(scope="module")
