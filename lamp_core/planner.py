@@ -29,6 +29,7 @@ from .config import require, require_nonneg, require_positive
 from .errors import QueryError
 from .atoms import atom_match
 from .driven import EdgeLocator, GraphPoint, Route, route_between
+from .gridmap import GridConfig, SplatGrid
 from .geometry import (camera_quat_from_yaw, canonicalize_quat, quat_to_matrix, step_along_view,
                        yaw_from_camera_quat)
 
@@ -340,8 +341,6 @@ class Planner:
         """The load-time splat grid of the coarse poses' field outputs (see ``coarse_splat_cell_m``)."""
         if cfg.coarse_splat_cell_m <= 0:
             return None
-        from .baselines import GridConfig, GridMap  # baselines import this module
-
         poses = np.concatenate([self.heading_poses.reshape(-1, 7), self.sup_poses.reshape(-1, 7)], 0)
         mu = np.concatenate([self.heading_mu.reshape(-1, self.dim), self.sup_mu.reshape(-1, self.dim)], 0)
         pad = cfg.coarse_splat_range_m
@@ -349,7 +348,7 @@ class Planner:
         if len(self.sup_pos):
             lo, hi = np.minimum(lo, self.sup_pos.min(0) - pad), np.maximum(hi, self.sup_pos.max(0) + pad)
         gcfg = GridConfig(cell_m=cfg.coarse_splat_cell_m, range_m=cfg.coarse_splat_range_m, occlusion=False)
-        return GridMap.build(poses[:, :3], yaw_from_camera_quat(poses[:, 3:]), mu, lo, hi, None, gcfg)
+        return SplatGrid.build(poses[:, :3], yaw_from_camera_quat(poses[:, 3:]), mu, lo, hi, gcfg)
 
     def splat_region(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Masks ``([K] nodes, [S] support points)`` of the coarse poses within range of the goal's
