@@ -1,8 +1,13 @@
 """The operators' 3D viewer (viser): a view per browser, a live fleet layer shared by all.
 
     LampViewer          the server: sessions by client id, the shared live fleet, start-up progress
-      ClientSession     one browser (session.py): its site/level, start, query, overlays, GUI
-        panels.py       StatusPanel, MapPanel, QueryPanel, HeatmapPanel, LivePanel (client.gui)
+      ClientSession     one browser (session.py): its site/level, camera, status and map panel,
+                        composing three views (each state + panel + layer):
+        QueryView       query_view.py: start, request, answer (QueryPanel, QueryLayer)
+        HeatmapView     heatmap_view.py: node colours, heatmap, legend (HeatmapPanel, HeatmapLayer)
+        FleetView       fleet_view.py: the live fleet as this browser shows it (LivePanel, LiveLayer)
+        panels.py       StatusPanel, MapPanel, QueryPanel, HeatmapPanel, LivePanel (client.gui),
+                        calling the actions of actions.py (implemented by the session and views)
         layers.py       FloorLayer, LevelLayer, HeatmapLayer, QueryLayer, LiveLayer (client.scene)
       LiveFleet         live.py: the last N queries sent to POST /v1/query, shared
 
@@ -22,8 +27,10 @@ import viser
 
 from .backend import check_backend
 from .config import ViewerConfig
+from .errors import ViewerError
 from .live import LiveFleet
-from .session import ClientSession, ViewerError
+from .panels import progress_of
+from .session import ClientSession
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +115,7 @@ class LampViewer:
             self.live.entries.clear()
         for s in self._all_sessions():
             with s.lock:
-                s._draw_live(self.live.snapshot())
+                s.fleet.draw(self.live.snapshot())
 
     def wait_live(self, timeout: float = 5.0) -> bool:
         return self.live.wait(timeout)
@@ -121,8 +128,6 @@ class LampViewer:
             s.show_progress()
 
     def progress_info(self) -> tuple[str | None, float | None, str]:
-        from .panels import progress_of
-
         return progress_of(self._progress)
 
     # ------------------------------------------------------------------ sessions
@@ -137,11 +142,11 @@ class LampViewer:
             s = ClientSession(self, client)
             with self._lock:
                 self.sessions[client.client_id] = s
-                self._removers[client.client_id] = self.live.listen(s.on_live)
+                self._removers[client.client_id] = self.live.listen(s.fleet.on_live)
             s.show_progress()
             s.guarded(None, s.refresh_sites)
             with s.lock:
-                s._draw_live(self.live.snapshot())
+                s.fleet.draw(self.live.snapshot())
             s.ready.set()
         except Exception:  # noqa: BLE001 - one browser failing must not stop the viewer
             log.exception("could not set up the viewer for client %s", getattr(client, "client_id", "?"))
