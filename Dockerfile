@@ -1,11 +1,17 @@
-# LAMP service image: the HTTP API (uvicorn, one worker) + the viser viewer, CPU torch.
+# LAMP service image: the HTTP API (uvicorn) + the viser viewer, CPU-only torch.
 #   docker build -t lamp .
 #   docker run -p 127.0.0.1:8000:8000 -p 127.0.0.1:8080:8080 -v lamp-data:/data lamp
 # On first start with an empty /data the simulated demo site (LAMP_DEMO_PRESET, default
 # "small") is built in the background (build time as measured: README); /readyz answers 503
-# until it is served,
-# and the volume keeps it for the next start. The demo sensor is simulated.
-FROM python:3.11-slim
+# until it is served, and the volume keeps it for the next start. The demo sensor is simulated.
+#
+# Layers: the base (pinned tag), torch from the CPU wheel index, then every other dependency
+# from requirements/serve.lock (exact versions, sha256-checked), and only then the code, so
+# an edit of the code rebuilds only the last layers. Refresh the lock: bash scripts/lock.sh.
+FROM python:3.11.7-slim-bookworm
+
+# Where torch and torchvision come from (same versions as the lock; the CPU build).
+ARG LAMP_TORCH_INDEX=https://download.pytorch.org/whl/cpu
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -20,20 +26,28 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /opt/lamp
 
-# CPU-only torch first, pinned as in pyproject.toml (never an unpinned torch).
-RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.14.1 torchvision==0.29.1
+# 1. torch (CPU build), pinned as in pyproject.toml and the lock.
+RUN pip install --index-url "$LAMP_TORCH_INDEX" torch==2.14.1 torchvision==0.29.1
 
-COPY pyproject.toml README.md alembic.ini ./
+# 2. Everything else the service needs, from the lock without the torch stack (no CUDA libraries).
+COPY requirements/serve.lock scripts/lock_without_torch.py /tmp/lock/
+RUN python /tmp/lock/lock_without_torch.py /tmp/lock/serve.lock >/tmp/lock/rest.lock \
+    && pip install --require-hashes --no-deps -r /tmp/lock/rest.lock \
+    && rm -rf /tmp/lock
+
+# 3. The code (its dependencies are installed above; `pip check` proves the set is complete).
+COPY pyproject.toml README.md LICENSE alembic.ini ./
 COPY lamp_core ./lamp_core
+COPY lamp_client ./lamp_client
 COPY app ./app
 COPY web ./web
 COPY migrations ./migrations
-# psycopg (v3) for LAMP_DATABASE_URL=postgresql+psycopg://...
-RUN pip install . "psycopg[binary]>=3.1"
+RUN pip install --no-deps --no-build-isolation . && pip check
 
 RUN useradd --create-home --uid 10001 lamp \
-    && mkdir -p /data && chown lamp:lamp /data
+    && mkdir -p /data /weights && chown lamp:lamp /data
 USER lamp
+# /weights: open_clip checkpoints for maps of real images (LAMP_CLIP_CHECKPOINT; docker-compose.yml).
 VOLUME ["/data"]
 EXPOSE 8000 8080
 
