@@ -15,6 +15,7 @@ from .capture import Capture
 from .config import require
 from .errors import CaptureError
 from .graph import GraphConfig, build_graph
+from .presets import fields as preset_fields
 from .sampling import SamplingConfig, sample_graph
 from .train import TRAIN_PRESETS, TrainConfig
 
@@ -76,29 +77,18 @@ class BuildConfig:
         return asdict(self)
 
 
+def _preset(spec: dict[str, Any]) -> BuildConfig:
+    """A build preset of ``lamp_core.presets`` as a :class:`BuildConfig`."""
+    kw: dict[str, Any] = {}
+    if "train" in spec or "train_overrides" in spec:
+        kw["train"] = replace(TRAIN_PRESETS[spec.pop("train", "default")], **spec.pop("train_overrides", {}))
+    if "n_nodes" in spec:
+        kw["sampling"] = SamplingConfig(n_nodes=spec.pop("n_nodes"))
+    return BuildConfig(**kw, **spec)
+
+
 def _presets() -> dict[str, BuildConfig]:
-    return {
-        # Epoch counts, not time caps, bound training: a time cap makes the map depend on the load.
-        "tiny": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=120),
-                            train=replace(TRAIN_PRESETS["small"], epochs=80, patience=None)),
-        # The floor-plane grid field: on the tuning seed of `small` SR hard 45% -> 65% against the 4x256 PE
-        # field at about the same bytes (benchmarks/results/tune_small_seed0.md). Not for campus: there
-        # it fell to 45% / 20% against 62.5% / 30% (tune_campus_seed0.md).
-        "small": BuildConfig(field_preset="grid", sampling=SamplingConfig(n_nodes=600),
-                             train=replace(TRAIN_PRESETS["small"], epochs=60, patience=15)),
-        "campus": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=2000),
-                              train=replace(TRAIN_PRESETS["default"], epochs=70, batch_size=1024, patience=10)),
-        # One level of the simulated 3-level building (~2.5k poses a level; lamp_core.sim_building).
-        "building": BuildConfig(field_preset="small", sampling=SamplingConfig(n_nodes=250),
-                                train=replace(TRAIN_PRESETS["small"], epochs=80, patience=None)),
-        # ~94k poses: the NeRF-like field, 32k of ~47k nodes kept (>= 30k). Epochs bound the
-        # build (see benchmarks/results/city_build.md for its time on 2 cores).
-        # 2% keyframes (1.5 MB): the bundle stays within its 10 MB budget.
-        "city": BuildConfig(field_preset="default", sampling=SamplingConfig(n_nodes=32000),
-                            train=replace(TRAIN_PRESETS["default"], epochs=12, batch_size=2048, patience=None),
-                            keyframe_fraction=0.02),
-        "default": BuildConfig(),
-    }
+    return {name: _preset(spec) for name, spec in preset_fields("build").items()}
 
 
 BUILD_PRESETS: dict[str, BuildConfig] = _presets()

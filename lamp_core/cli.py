@@ -15,6 +15,7 @@ import sys
 from importlib.metadata import entry_points
 from pathlib import Path
 
+from . import presets
 from .errors import LampError
 
 
@@ -180,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sim", help="simulate a site (simulated semantic camera) as a lamp-capture/1 directory")
-    s.add_argument("--preset", default="tiny", choices=["tiny", "small", "campus", "city", "building"])
+    s.add_argument("--preset", default="tiny", choices=presets.names("sim"), help=presets.describe("sim"))
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_sim)
@@ -188,7 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("build", help="build a map bundle from a capture")
     b.add_argument("capture")
     b.add_argument("--out", required=True)
-    b.add_argument("--preset", default=None, help="tiny|small|campus|default (default: the capture's sim preset)")
+    b.add_argument("--preset", default=None,
+                   help=f"{presets.describe('build')} (default: the capture's sim preset)")
     b.add_argument("--nodes", type=int, default=None, help="number of graph nodes kept by sampling")
     b.add_argument("--sampling", default=None,
                    help="lamp|random_node|random_degree|random_walk|forest_fire")

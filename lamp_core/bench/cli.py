@@ -57,13 +57,14 @@ def cmd_bench_paper(args) -> int:
 
 
 def add_bench_subparser(sub) -> None:
-    from .config import BENCH_PRESETS, GROUPS
+    from .. import presets
+    from .config import GROUPS
 
     b = sub.add_parser("bench", help="benchmarks (simulated sites)")
     bs = b.add_subparsers(dest="bench_command", required=True)
     p = bs.add_parser("paper", help="the paper's comparisons: grid/node baselines, node selection, ablations, seeds",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--preset", default="tiny", choices=sorted(BENCH_PRESETS))
+    p.add_argument("--preset", default="tiny", choices=presets.names("bench"), help=presets.describe("bench"))
     p.add_argument("--seeds", default="1,2,3", help="simulator seeds of the sites (seed 0 is for tuning)")
     p.add_argument("--out", default=None, help="output directory (default: bench-<preset>)")
     p.add_argument("--cache", default=None,

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import require
+from ..presets import fields as preset_fields
 
 KINDS = ("implicit", "node", "grid")
 GROUPS = ("main", "sizes", "samplers", "coarse", "fine", "prior", "field")
@@ -96,14 +97,9 @@ class BenchPreset:
         return asdict(self)
 
 
-BENCH_PRESETS: dict[str, BenchPreset] = {
-    "tiny": BenchPreset(sim_preset="tiny", build_preset="tiny", starts=2, grid_sizes_m=(2.0,), figures=2,
-                        bootstrap=500),
-    "small": BenchPreset(sim_preset="small", build_preset="small", starts=3),
-    # Campus: 240 present + 40 absent queries per row and seed; the 5 retrained rows (prior,
-    # field size) on the first seed only, so that 3 seeds stay near an hour on 2 cores.
-    "campus": BenchPreset(sim_preset="campus", build_preset="campus", starts=3, retrain_seeds=1),
-}
+BENCH_PRESETS: dict[str, BenchPreset] = {name: BenchPreset(sim_preset=name, build_preset=name, **f)
+                                         for name, f in preset_fields("bench").items()}
+"""The benchmark presets (``lamp_core.presets``): each runs on its own simulated sites and build."""
 
 
 SAMPLERS: tuple[tuple[str, dict[str, Any]], ...] = (

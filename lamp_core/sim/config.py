@@ -11,6 +11,7 @@ import numpy as np
 
 from ..config import require, require_nonneg, require_positive
 from ..errors import ConfigError
+from ..presets import fields as preset_fields
 from .catalogue import LARGE_CATEGORIES, MAX_HALF_DEPTH_M, SMALL_CATEGORIES
 
 OBJECT_CLEARANCE_M = 0.5
@@ -160,33 +161,9 @@ class SimConfig:
         return d
 
 
-SIM_PRESETS: dict[str, SimConfig] = {
-    # 60 m x 60 m, 3 buildings, 8 objects, ~1.4k poses: about a second.
-    "tiny": SimConfig(preset="tiny", site="sim-tiny", size_m=60.0, blocks_per_side=2, open_blocks=1,
-                      n_buildings=3, setback_m=(3.0, 4.5), building_height_m=(6.0, 20.0),
-                      n_large=4, n_small=4, step_m=1.0, max_range_m=30.0),
-    # 130 m x 130 m, 16 buildings, 20 objects, ~11k poses: a few seconds.
-    "small": SimConfig(preset="small", site="sim-small", size_m=130.0, blocks_per_side=4, open_blocks=3,
-                       n_buildings=16, setback_m=(3.0, 5.0), building_height_m=(6.0, 25.0),
-                       n_large=10, n_small=10, step_m=0.5, max_range_m=40.0),
-    # 340 m x 340 m, 64 buildings, 40 objects (20 large, 20 small), > 50k poses.
-    "campus": SimConfig(preset="campus", site="sim-campus", size_m=340.0, blocks_per_side=8, open_blocks=10,
-                        n_buildings=64, setback_m=(3.0, 8.0), building_height_m=(8.0, 30.0),
-                        n_large=20, n_small=20, step_m=0.5, max_range_m=50.0),
-    # 1000 m x 1000 m (1 km²), 10 x 10 blocks (~98 m), 100 buildings, 60 objects (30 large, 30
-    # small), a 23.6 km route. Traversal density: one robot pose per metre driven (4 cameras),
-    # ~94k poses, ~47k graph nodes before sampling: sized so that simulate + build fit in about
-    # 15 min on 2 cores (half the campus's 0.5 m step, which would double the poses).
-    "city": SimConfig(preset="city", site="sim-city", size_m=1000.0, blocks_per_side=10, open_blocks=20,
-                      n_buildings=100, setback_m=(3.0, 10.0), building_height_m=(8.0, 40.0),
-                      n_large=30, n_small=30, step_m=1.0, max_range_m=50.0),
-    # One level of the 3-level indoor ``building`` (lamp_core.sim.building): 57 m x 57 m, corridors
-    # 3 m wide, walled rooms and open halls, 12 objects of an indoor catalogue per level.
-    "building": SimConfig(preset="building", site="sim-building", size_m=57.0, blocks_per_side=3,
-                          road_width_m=3.0, verge_m=1.5, open_blocks=2, n_buildings=8, setback_m=(2.5, 3.5),
-                          building_height_m=(3.0, 3.0), n_large=6, n_small=6, max_object_offset_m=4.5,
-                          success_radius_m=5.0, step_m=1.0, wander_m=0.2, max_range_m=20.0, n_starts=6),
-}
+SIM_PRESETS: dict[str, SimConfig] = {name: SimConfig(preset=name, site=f"sim-{name}", **f)
+                                     for name, f in preset_fields("sim").items()}
+"""The simulator presets (``lamp_core.presets``: sizes and what each is for)."""
 
 
 def sim_config(preset: str = "tiny", seed: int = 0, **overrides: Any) -> SimConfig:
