@@ -83,7 +83,9 @@ class Capture:
         return self.root / self.images[i]
 
 
-def _bad_float(value: str, file: str, row: int, column: str) -> float:
+def csv_float(value: str, file: str, row: int, column: str) -> float:
+    """The number in one field of a text table (``poses.csv``, a points CSV, a TUM or COLMAP
+    text file); CaptureError names the file, row and column when it is not a finite number."""
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -153,7 +155,7 @@ def read_capture(path: str | os.PathLike, *, require_embeddings: bool = False) -
                 raise CaptureError(f"duplicate id {pid!r}", file=fname, row=r, column="id")
             seen.add(pid)
             ids.append(pid)
-            row_vals = [_bad_float(line[col[c]], fname, r, c) for c in POSE_COLUMNS[1:]]
+            row_vals = [csv_float(line[col[c]], fname, r, c) for c in POSE_COLUMNS[1:]]
             q = np.array(row_vals[3:])
             qn = float(np.linalg.norm(q))
             if qn < 1e-9:
@@ -181,7 +183,7 @@ def read_capture(path: str | os.PathLike, *, require_embeddings: bool = False) -
                     raise CaptureError(f"not an integer: {s!r}", file=fname, row=r,
                                        column="trajectory_step") from None
             if "stamp" in col:
-                stamps.append(_bad_float(line[col["stamp"]], fname, r, "stamp"))
+                stamps.append(csv_float(line[col["stamp"]], fname, r, "stamp"))
     if not ids:
         raise CaptureError("no pose rows", file=fname, row=1)
     arr = np.asarray(vals, dtype=np.float64)

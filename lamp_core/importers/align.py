@@ -13,7 +13,6 @@ as ``name`` are ignored), one correspondence per row, ``#`` lines ignored.
 from __future__ import annotations
 
 import csv
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from ..capture import csv_float
 from ..errors import CaptureError, LampError
 from ..geometry import apply_similarity, umeyama
 
@@ -79,17 +79,7 @@ def read_alignment_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarr
     for r, line in enumerate(reader, start=1):
         if len(line) != len(header):
             raise CaptureError(f"{len(line)} fields, header has {len(header)}", file=fname, row=r)
-        vals = []
-        for c in POINT_COLUMNS:
-            s = line[col[c]].strip()
-            try:
-                v = float(s)
-            except ValueError:
-                raise CaptureError(f"not a number: {s!r}", file=fname, row=r, column=c) from None
-            if not math.isfinite(v):
-                raise CaptureError(f"non-finite value {s!r}", file=fname, row=r, column=c)
-            vals.append(v)
-        rows.append(vals)
+        rows.append([csv_float(line[col[c]].strip(), fname, r, c) for c in POINT_COLUMNS])
     if len(rows) < 3:
         raise CaptureError(f"alignment needs at least 3 point pairs, got {len(rows)}", file=fname)
     a = np.asarray(rows, dtype=np.float64)

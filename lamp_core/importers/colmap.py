@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..capture import Capture
+from ..capture import Capture, csv_float
 from ..errors import CaptureError
 from ..geometry import canonicalize_quat
 from .common import DEFAULT_ENCODER, CaptureBuilder, natural_key
@@ -195,14 +195,13 @@ def parse_images_txt(path: Path) -> list[ColmapImage]:
         vals = []
         for k, name in enumerate(_IMAGE_FIELDS[:9]):
             s = parts[k]
+            if name not in ("IMAGE_ID", "CAMERA_ID"):
+                vals.append(csv_float(s, fname, lineno, name))
+                continue
             try:
-                v = int(s) if name in ("IMAGE_ID", "CAMERA_ID") else float(s)
+                vals.append(int(s))
             except ValueError:
-                raise CaptureError(f"not {'an integer' if name.endswith('ID') else 'a number'}: {s!r}",
-                                   file=fname, row=lineno, column=name) from None
-            if isinstance(v, float) and not math.isfinite(v):
-                raise CaptureError(f"non-finite value {s!r}", file=fname, row=lineno, column=name)
-            vals.append(v)
+                raise CaptureError(f"not an integer: {s!r}", file=fname, row=lineno, column=name) from None
         name = " ".join(parts[9:])  # names may contain spaces
         out.append(ColmapImage(vals[0], name, vals[8], np.array(vals[1:5], dtype=np.float64),
                                np.array(vals[5:8], dtype=np.float64), source=fname,

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..capture import Capture
+from ..capture import Capture, csv_float
 from ..errors import CaptureError, ConfigError
 from ..geometry import canonicalize_quat
 from .common import DEFAULT_ENCODER, IMAGE_EXTENSIONS, CaptureBuilder, body_to_optical, interpolate_poses
@@ -66,15 +66,7 @@ def read_tum_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray
             raise CaptureError(f"{len(parts)} fields, expected 8 ({' '.join(TUM_COLUMNS)}): "
                                f"{'truncated line?' if len(parts) < 8 else 'extra fields'}",
                                file=fname, row=lineno, column=col)
-        row = []
-        for name, s in zip(TUM_COLUMNS, parts):
-            try:
-                v = float(s)
-            except ValueError:
-                raise CaptureError(f"not a number: {s!r}", file=fname, row=lineno, column=name) from None
-            if not math.isfinite(v):
-                raise CaptureError(f"non-finite value {s!r}", file=fname, row=lineno, column=name)
-            row.append(v)
+        row = [csv_float(s, fname, lineno, name) for name, s in zip(TUM_COLUMNS, parts)]
         qn = float(np.linalg.norm(row[4:]))
         if qn < 1e-9:
             raise CaptureError("zero quaternion", file=fname, row=lineno, column="qw")
@@ -111,12 +103,7 @@ def read_image_list(path: str | os.PathLike) -> list[tuple[float, Path, int]]:
         if len(parts) < 2:
             raise CaptureError(f"{len(parts)} field(s), expected 'timestamp filename'", file=fname,
                                row=lineno, column="filename" if parts else "timestamp")
-        try:
-            t = float(parts[0])
-        except ValueError:
-            raise CaptureError(f"not a number: {parts[0]!r}", file=fname, row=lineno, column="timestamp") from None
-        if not math.isfinite(t):
-            raise CaptureError(f"non-finite value {parts[0]!r}", file=fname, row=lineno, column="timestamp")
+        t = csv_float(parts[0], fname, lineno, "timestamp")
         img = p.parent / " ".join(parts[1:])
         if not img.is_file():
             raise CaptureError(f"image file {' '.join(parts[1:])!r} not found (looked at {img})", file=fname,
