@@ -12,7 +12,7 @@ import numpy as np
 
 from .atoms import SITE_ATOMS
 from .capture import Capture
-from .config import require
+from .config import require, require_int
 from .errors import CaptureError
 from .graph import GraphConfig, build_graph
 from .presets import fields as preset_fields
@@ -59,8 +59,7 @@ class BuildConfig:
         require(self.traversal_step_m > 0, "BuildConfig", "traversal_step_m", self.traversal_step_m, "must be > 0")
         require(isinstance(self.keyframe_fraction, (int, float)) and 0.0 <= self.keyframe_fraction <= 1.0,
                 "BuildConfig", "keyframe_fraction", self.keyframe_fraction, "must be a number in [0, 1]")
-        require(isinstance(self.site_atoms, int) and not isinstance(self.site_atoms, bool) and self.site_atoms >= 0,
-                "BuildConfig", "site_atoms", self.site_atoms, "must be an integer >= 0")
+        require_int(self, "site_atoms", lo=0)
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> "BuildConfig":

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from .baselines import ExplicitNodeMap
-from .config import require
+from .config import require_int
 from .encoders import get_encoder
 from .geometry import camera_quat_from_yaw
 
@@ -39,9 +39,7 @@ class EvalConfig:
     headings, no edge support points), with its fine stage."""
 
     def __post_init__(self) -> None:
-        for f in ("queries_per_object", "starts"):
-            v = getattr(self, f)
-            require(isinstance(v, int) and v >= 1, "EvalConfig", f, v, "must be an integer >= 1")
+        require_int(self, "queries_per_object", "starts")
 
 
 def _summ(rows: list[dict]) -> dict[str, Any]:

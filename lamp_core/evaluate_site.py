@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import require
+from .config import require_int
 from .geometry import camera_quat_from_yaw
 
 
@@ -46,11 +46,8 @@ class SiteEvalConfig:
     """Queries timed in the latency pass (0: no latency pass)."""
 
     def __post_init__(self) -> None:
-        for f in ("queries_per_object", "starts_per_level"):
-            v = getattr(self, f)
-            require(isinstance(v, int) and v >= 1, "SiteEvalConfig", f, v, "must be an integer >= 1")
-        require(isinstance(self.latency_queries, int) and self.latency_queries >= 0, "SiteEvalConfig",
-                "latency_queries", self.latency_queries, "must be an integer >= 0")
+        require_int(self, "queries_per_object", "starts_per_level")
+        require_int(self, "latency_queries", lo=0)
 
 
 def _start_pose(s) -> np.ndarray:

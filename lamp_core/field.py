@@ -38,7 +38,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .config import require
+from .config import is_int, require, require_int
 from .errors import BundleError, ConfigError, QueryError
 from .vmf import MIN_DIM
 
@@ -85,13 +85,9 @@ class FieldConfig:
     def __post_init__(self) -> None:
         c = "FieldConfig"
 
-        def is_int(x: Any) -> bool:
-            return isinstance(x, int) and not isinstance(x, bool)
-
         require(is_int(self.dim) and self.dim >= MIN_DIM, c, "dim", self.dim,
                 f"must be an integer >= {MIN_DIM} (the vMF loss needs d >= {MIN_DIM})")
-        require(is_int(self.hidden) and self.hidden >= 1, c, "hidden", self.hidden, "must be an integer >= 1")
-        require(is_int(self.depth) and self.depth >= 1, c, "depth", self.depth, "must be an integer >= 1")
+        require_int(self, "hidden", "depth")
         require(self.skip_at is None or (is_int(self.skip_at) and 1 <= self.skip_at < self.depth),
                 c, "skip_at", self.skip_at, f"must be None or an integer in [1, depth={self.depth})")
         require(is_int(self.pos_freqs) and 0 <= self.pos_freqs <= 16, c, "pos_freqs", self.pos_freqs,
@@ -108,8 +104,7 @@ class FieldConfig:
                 "must be <= log(1e7)")
         require(is_int(self.grid_levels) and 0 <= self.grid_levels <= 24, c, "grid_levels", self.grid_levels,
                 "must be an integer in [0, 24]")
-        require(is_int(self.grid_features) and self.grid_features >= 1, c, "grid_features", self.grid_features,
-                "must be an integer >= 1")
+        require_int(self, "grid_features")
         require(is_int(self.grid_log2_size) and 8 <= self.grid_log2_size <= 24, c, "grid_log2_size",
                 self.grid_log2_size, "must be an integer in [8, 24]")
         for f in ("grid_coarsest_m", "grid_finest_m"):

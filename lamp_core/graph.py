@@ -54,7 +54,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .config import require
+from .config import require, require_int
 from .errors import BundleError, LampError
 from .fsio import atomic_write_bytes
 from .geometry import canonicalize_quat, wrap_angle, yaw_from_camera_quat
@@ -105,9 +105,7 @@ class GraphConfig:
         for f in ("link_radius_m", "link_min_detour_m"):
             v = getattr(self, f)
             require(_is_num(v) and v >= 0, c, f, v, "must be a finite number >= 0")
-        v = self.max_link_per_node
-        require(isinstance(v, int) and not isinstance(v, bool) and v >= 0, c,
-                "max_link_per_node", v, "must be an integer >= 0")
+        require_int(self, "max_link_per_node", lo=0)
         v = self.break_dist_m
         require(v is None or (_is_num(v) and v > 0), c, "break_dist_m", v,
                 "must be None or a finite number > 0")

@@ -23,7 +23,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import require
+from .config import require, require_int
 from .errors import QueryError
 
 
@@ -40,10 +40,7 @@ class GridConfig:
     """Camera headings per cell, evenly spaced from yaw 0 (a 4-camera rig's 90° steps)."""
 
     def __post_init__(self) -> None:
-        for f in ("max_bytes", "cache_bytes", "headings"):
-            v = getattr(self, f)
-            require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, "GridConfig", f, v,
-                    "must be an integer >= 1")
+        require_int(self, "max_bytes", "cache_bytes", "headings")
         require(self.cache_bytes >= self.max_bytes, "GridConfig", "cache_bytes", self.cache_bytes,
                 f"must be >= max_bytes ({self.max_bytes}) so that one grid fits")
 

@@ -44,7 +44,7 @@ from scipy.sparse import coo_matrix, csr_matrix, identity
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.transform import Rotation
 
-from .config import require
+from .config import require, require_int
 from .errors import LampError
 from .graph import GraphError, TopoGraph
 
@@ -95,29 +95,25 @@ class SamplingConfig:
     def __post_init__(self) -> None:
         c = type(self).__name__
         require(self.method in METHODS, c, "method", self.method, f"must be one of {METHODS}")
-        v = self.n_nodes
-        require(v is None or (isinstance(v, int) and not isinstance(v, bool) and v >= 1), c,
-                "n_nodes", v, "must be None or an integer >= 1")
+        require_int(self, "n_nodes", optional=True)
         require(_num(self.fraction) and 0 < self.fraction <= 1, c, "fraction", self.fraction,
                 "must be in (0, 1]")
         w = self.weights
         require(isinstance(w, tuple) and len(w) == 3 and all(_num(x) and x >= 0 for x in w)
                 and sum(w) > 0, c, "weights", w, "must be a tuple of 3 finite numbers >= 0 with a "
                 "positive sum")
-        require(_int(self.hops) and self.hops >= 0, c, "hops", self.hops, "must be an integer >= 0")
+        require_int(self, "hops", lo=0)
         require(_num(self.sensitivity_eps_m) and self.sensitivity_eps_m > 0, c, "sensitivity_eps_m",
                 self.sensitivity_eps_m, "must be a finite number > 0")
         require(_num(self.sensitivity_yaw_rad) and 0 <= self.sensitivity_yaw_rad < math.pi, c,
                 "sensitivity_yaw_rad", self.sensitivity_yaw_rad, "must be in [0, pi)")
-        require(_int(self.predict_batch) and self.predict_batch >= 1, c, "predict_batch",
-                self.predict_batch, "must be an integer >= 1")
-        require(_int(self.seed) and self.seed >= 0, c, "seed", self.seed, "must be an integer >= 0")
+        require_int(self, "predict_batch")
+        require_int(self, "seed", lo=0)
         require(_num(self.forest_fire_p) and 0 <= self.forest_fire_p < 1, c, "forest_fire_p",
                 self.forest_fire_p, "must be in [0, 1)")
         require(_num(self.random_walk_restart) and 0 <= self.random_walk_restart < 1, c,
                 "random_walk_restart", self.random_walk_restart, "must be in [0, 1)")
-        require(_int(self.random_walk_stall_steps) and self.random_walk_stall_steps >= 1, c,
-                "random_walk_stall_steps", self.random_walk_stall_steps, "must be an integer >= 1")
+        require_int(self, "random_walk_stall_steps")
 
     def target_count(self, n: int) -> int:
         """Nodes to keep out of ``n``."""
@@ -132,10 +128,6 @@ class SamplingConfig:
 
 def _num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
 
 
 # --------------------------------------------------------------------------- scores

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from . import vmf
-from .config import require
+from .config import require, require_int
 from .errors import CaptureError, ConfigError
 from .field import FieldConfig, LanguageField, bounds_normalisation
 
@@ -80,23 +80,17 @@ class TrainConfig:
     def __post_init__(self) -> None:
         c = "TrainConfig"
 
-        def is_int(x: Any) -> bool:
-            return isinstance(x, int) and not isinstance(x, bool)
-
         def is_num(x: Any) -> bool:
             return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
-        require(is_int(self.epochs) and self.epochs >= 1, c, "epochs", self.epochs, "must be an integer >= 1")
-        require(is_int(self.batch_size) and self.batch_size >= 1, c, "batch_size", self.batch_size,
-                "must be an integer >= 1")
+        require_int(self, "epochs", "batch_size")
         require(is_num(self.lr) and self.lr > 0, c, "lr", self.lr, "must be a finite number > 0")
         require(is_num(self.weight_decay) and self.weight_decay >= 0, c, "weight_decay", self.weight_decay,
                 "must be a finite number >= 0")
         require(is_num(self.val_fraction) and 0 <= self.val_fraction < 1, c, "val_fraction",
                 self.val_fraction, "must be in [0, 1)")
-        require(is_int(self.seed) and self.seed >= 0, c, "seed", self.seed, "must be an integer >= 0")
-        require(self.patience is None or (is_int(self.patience) and self.patience >= 1), c, "patience",
-                self.patience, "must be None or an integer >= 1")
+        require_int(self, "seed", lo=0)
+        require_int(self, "patience", optional=True)
         require(self.grad_clip is None or (is_num(self.grad_clip) and self.grad_clip > 0), c, "grad_clip",
                 self.grad_clip, "must be None or a finite number > 0")
         require(is_num(self.prior_alpha) and self.prior_alpha > 0, c, "prior_alpha", self.prior_alpha,

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import require
+from ..config import require, require_int
 from ..presets import fields as preset_fields
 
 KINDS = ("implicit", "node", "grid")
@@ -85,13 +85,10 @@ class BenchPreset:
     (None: every seed); the others reuse one training per seed."""
 
     def __post_init__(self) -> None:
-        for f in ("queries_per_object", "starts", "absent_starts", "bootstrap"):
-            v = getattr(self, f)
-            require(isinstance(v, int) and v >= 1, "BenchPreset", f, v, "must be an integer >= 1")
+        require_int(self, "queries_per_object", "starts", "absent_starts", "bootstrap")
         require(all(g in GROUPS for g in self.groups), "BenchPreset", "groups", self.groups,
                 f"must be a subset of {GROUPS}")
-        require(self.retrain_seeds is None or (isinstance(self.retrain_seeds, int) and self.retrain_seeds >= 1),
-                "BenchPreset", "retrain_seeds", self.retrain_seeds, "must be None or an integer >= 1")
+        require_int(self, "retrain_seeds", optional=True)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

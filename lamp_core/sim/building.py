@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import require, require_positive
+from ..config import require, require_int, require_positive
 from ..errors import LampError
 from .catalogue import CATALOGUE, Category, _c
 from .config import SimConfig, sim_config
@@ -142,8 +142,7 @@ class BuildingConfig:
         require_positive(self, "floor_height_m", "stair_length_m")
         require(self.lift_time_s >= 0 and self.lift_travel_s_per_m >= 0, "BuildingConfig", "lift_time_s",
                 self.lift_time_s, "lift times must be >= 0")
-        require(isinstance(self.shared_per_pair, int) and self.shared_per_pair >= 0, "BuildingConfig",
-                "shared_per_pair", self.shared_per_pair, "must be an integer >= 0")
+        require_int(self, "shared_per_pair", lo=0)
 
 
 def object_plan(cfg: SimConfig, bcfg: BuildingConfig, seed: int) -> dict[str, list[Category]]:

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import require, require_nonneg, require_positive
+from ..config import is_int, require, require_nonneg, require_positive
 from ..errors import ConfigError
 from ..presets import fields as preset_fields
 from .catalogue import LARGE_CATEGORIES, MAX_HALF_DEPTH_M, SMALL_CATEGORIES
@@ -97,7 +97,7 @@ class SimConfig:
         for f in ("blocks_per_side", "open_blocks", "n_buildings", "n_large", "n_small", "n_cameras",
                   "n_starts", "seed"):
             v = getattr(self, f)
-            require(isinstance(v, int) and not isinstance(v, bool), cls, f, v, "must be an integer")
+            require(is_int(v), cls, f, v, "must be an integer")
         require(self.blocks_per_side >= 1, cls, "blocks_per_side", self.blocks_per_side, "must be >= 1")
         require(self.n_cameras >= 1, cls, "n_cameras", self.n_cameras, "must be >= 1")
         require(self.n_starts >= 1, cls, "n_starts", self.n_starts, "must be >= 1")
