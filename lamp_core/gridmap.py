@@ -51,9 +51,9 @@ def frustum_pairs(positions: np.ndarray, yaws: np.ndarray, origin: np.ndarray, s
     ``|v| <= cfg.range_m`` and ``v · u >= |v| cos(hfov/2)`` (``u`` the unit heading of ``yaws
     [N]``: the bearing is within half the field of view), and (with ``boxes [B, 4]`` and
     ``cfg.occlusion``) the segment camera -> centre crosses no box interior
-    (:func:`lamp_core.sim.segments_hit_boxes`). Cells are ``iy * nx + ix`` of a grid of
+    (:func:`lamp_core.geometry.segments_hit_boxes`). Cells are ``iy * nx + ix`` of a grid of
     ``shape = (ny, nx)`` cells of side ``cfg.cell_m`` whose corner is ``origin [2]``."""
-    from .sim import segments_hit_boxes
+    from .geometry import segments_hit_boxes
 
     ny, nx = shape
     c = cfg.cell_m
