@@ -113,6 +113,9 @@ _TYPES = [
                 "The database cannot be reached (restarting, or the network to it is down). Queries on "
                 "loaded maps keep answering from memory; imports, deletes, site files and listings need the "
                 "database: retry after `Retry-After` seconds."),
+    ProblemType("INSUFFICIENT_STORAGE", 507, "Insufficient storage",
+                "The disk holding `LAMP_DATA_DIR` (or the database) is full; the import was rolled back and "
+                "the previous version keeps serving. Free space, then retry."),
     ProblemType("INTERNAL", 500, "Internal error",
                 "An unexpected error; the response carries the request id to find it in the logs."),
 ]
@@ -171,6 +174,41 @@ def is_database_outage(exc: BaseException) -> bool:
     if isinstance(exc, (sa.OperationalError, sa.InterfaceError, sa.DisconnectionError, sa.TimeoutError)):
         return True
     return isinstance(exc, sa.DBAPIError) and bool(exc.connection_invalidated)
+
+
+def _causes(exc: BaseException):
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        yield exc
+        exc = exc.__cause__ or exc.__context__
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """True when ``exc`` (or what caused it) is a full disk: ``ENOSPC`` / ``EDQUOT``, or SQLite's
+    "database or disk is full"."""
+    import errno
+
+    for e in _causes(exc):
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if type(e).__name__ == "OperationalError" and "database or disk is full" in str(e):
+            return True
+    return False
+
+
+def disk_full(data_dir) -> ApiError:
+    """507 ``INSUFFICIENT_STORAGE`` naming the data directory and its free space."""
+    import shutil
+
+    try:
+        usage = shutil.disk_usage(data_dir)
+        space = f": {usage.free / 2**20:.1f} MiB free of {usage.total / 2**20:.1f} MiB"
+    except OSError:
+        space = ""
+    return ApiError("INSUFFICIENT_STORAGE", f"no space left on the disk holding LAMP_DATA_DIR ({data_dir}){space}; "
+                                            f"the import was rolled back and the previous version keeps serving: "
+                                            f"free space, then retry")
 
 
 def api_error_from_lamp(e: LampError) -> ApiError:
@@ -349,6 +387,12 @@ class UnhandledErrorMiddleware:
 
 async def unhandled_error_handler(request: Request, exc: Exception) -> JSONResponse:
     rid = getattr(request.state, "request_id", None)
+    if is_disk_full(exc):  # checked first: SQLite's "disk is full" is an OperationalError too
+        services = getattr(request.app.state, "services", None)
+        data_dir = services.settings.resolved_data_dir if services is not None else "?"
+        log.error("disk full on %s %s (request %s): %s: %s", request.method, request.url.path, rid,
+                  type(exc).__name__, exc)
+        return await api_error_handler(request, disk_full(data_dir))
     if is_database_outage(exc):  # an operational state, not a bug: 503 with Retry-After, no traceback
         log.warning("database unavailable on %s %s (request %s): %s: %s", request.method, request.url.path, rid,
                     type(exc).__name__, str(exc).splitlines()[0][:200] if str(exc) else "")

@@ -35,7 +35,7 @@ from lamp_core.errors import BundleError
 from lamp_core.fsio import find_leftovers, remove_dir, remove_leftovers, replace_dir, scratch_dir, staging_dir
 
 from .db import insert_ignore, session_scope
-from .errors import ApiError
+from .errors import ApiError, is_disk_full
 from .models import Edge, Level, Node, Site
 from .registry import LoadedMap, MapRegistry, load_map
 from .settings import Settings
@@ -431,6 +431,8 @@ def _extract_tar(fileobj: BinaryIO, dest: Path, limit: int) -> None:
                     raise ApiError("BAD_ARCHIVE", f"archive member {m.name!r} is a {kind}; only regular "
                                                   f"files and directories are accepted")
     except (tarfile.TarError, EOFError, OSError) as e:
+        if is_disk_full(e):  # our disk, not the client's archive: 507 (app.errors)
+            raise
         raise ApiError("BAD_ARCHIVE", f"cannot read the tar archive: {e}") from None
 
 
@@ -456,6 +458,8 @@ def _extract_zip(fileobj: BinaryIO, dest: Path, limit: int) -> None:
                 with zf.open(info) as src:
                     _copy_capped(src, out, budget, info.filename)
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, NotImplementedError) as e:
+        if is_disk_full(e):
+            raise
         raise ApiError("BAD_ARCHIVE", f"cannot read the zip archive: {e}") from None
 
 

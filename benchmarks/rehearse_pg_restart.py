@@ -31,6 +31,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -75,25 +76,34 @@ def call(fn, *args, **kw) -> tuple[object, object, dict]:
         return repr(e), None, {}
 
 
-def put(rep: Replica, path: Path) -> tuple[object, dict | None, str | None]:
-    """One replace through ``rep``: ``(status, body, Retry-After header)``."""
+def request(rep: Replica, method: str, path: str, data: bytes | None,
+            ctype: str = "application/json") -> tuple[object, dict, Any]:
+    """One admin request: ``(status, JSON body or {}, response headers)``; a transport error is its
+    repr as the status."""
     import urllib.error
     import urllib.request
 
-    req = urllib.request.Request(f"{rep.base}/v1/admin/maps/{SITE}/{LEVEL}", method="PUT",
-                                 data=json.dumps({"path": str(path)}).encode(),
-                                 headers={"Content-Type": "application/json", "Authorization": f"Bearer {KEY}"})
+    req = urllib.request.Request(rep.base + path, data=data, method=method,
+                                 headers={"Content-Type": ctype, "Authorization": f"Bearer {KEY}"})
     try:
         with urllib.request.urlopen(req, timeout=120) as resp:
-            return resp.status, json.loads(resp.read() or b"null"), resp.headers.get("Retry-After")
+            body, status, headers = resp.read(), resp.status, resp.headers  # case-insensitive .get
     except urllib.error.HTTPError as e:
-        try:
-            body = json.loads(e.read() or b"null")
-        except json.JSONDecodeError:
-            body = None
-        return e.code, body, e.headers.get("Retry-After")
+        body, status, headers = e.read(), e.code, e.headers
     except OSError as e:
-        return repr(e), None, None
+        return repr(e), {}, {}
+    try:
+        parsed = json.loads(body or b"null")
+    except json.JSONDecodeError:
+        parsed = None
+    return status, parsed if isinstance(parsed, dict) else {}, headers
+
+
+def put(rep: Replica, path: Path) -> tuple[object, dict, str | None]:
+    """One replace through ``rep``: ``(status, body, Retry-After header)``."""
+    status, body, headers = request(rep, "PUT", f"/v1/admin/maps/{SITE}/{LEVEL}",
+                                    json.dumps({"path": str(path)}).encode())
+    return status, body, headers.get("Retry-After")
 
 
 def run(args) -> dict:
@@ -333,22 +343,31 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--sync-interval", type=float, default=2.0)
     p.add_argument("--ready-timeout", type=float, default=900.0)
     p.add_argument("--recover-timeout", type=float, default=60.0)
-    p.add_argument("--demo-cache", type=Path, help="reuse (or keep) the built tiny demo here")
-    p.add_argument("--code", help="what code ran, for the report (default: git HEAD of this tree)")
-    p.add_argument("--keep-logs", type=Path, help="copy the replicas' logs into this directory")
-    p.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
+    add_common_args(p)
     return p.parse_args(argv)
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    """Options every rehearsal takes."""
+    p.add_argument("--demo-cache", type=Path, help="a built tiny demo (<dir>/tiny-seed0): reused, or kept there")
+    p.add_argument("--code", help="what code ran, for the report (default: git HEAD of this tree)")
+    p.add_argument("--keep-logs", type=Path, help="copy the servers' logs into this directory")
+    p.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
+
+
+def write_results(args: argparse.Namespace, name: str, res: dict, md: str) -> None:
+    """``<out-dir>/rehearsal_<name>_<label>.{json,md}``, and the markdown on stdout."""
+    base = args.out_dir / f"rehearsal_{name}_{args.label}"
+    base.parent.mkdir(parents=True, exist_ok=True)
+    for suffix, body in ((".json", json.dumps(res, indent=2) + "\n"), (".md", md)):
+        base.with_suffix(suffix).write_text(body)
+    print(md)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     res = run(args)
-    base = args.out_dir / f"rehearsal_pg_restart_{args.label}"
-    base.parent.mkdir(parents=True, exist_ok=True)
-    md = markdown(res)
-    for suffix, body in ((".json", json.dumps(res, indent=2) + "\n"), (".md", md)):
-        base.with_suffix(suffix).write_text(body)
-    print(md)
+    write_results(args, "pg_restart", res, markdown(res))
     return 0 if res["queries"]["http_500"] == 0 and res["consistency"]["ok"] else 1
 
 
