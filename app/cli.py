@@ -56,8 +56,10 @@ def run_serve(args: argparse.Namespace) -> int:
         return 2
     import uvicorn
 
+    # uvicorn's loggers propagate to the root handler (configure_logging: LAMP_LOG_FORMAT); its own
+    # access log is off: app.logs writes one with the request id, site and duration.
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
-                  timeout_graceful_shutdown=10, access_log=settings.log_level == "debug")
+                  timeout_graceful_shutdown=10, access_log=False, log_config=None)
     if settings.workers > 1:  # uvicorn's supervisor: one socket, N spawned workers (app.workers)
         from .workers import export_overrides
 

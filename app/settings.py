@@ -110,6 +110,8 @@ class Settings(BaseSettings):
     """Accept bundles marked ``random_weights`` (test-only open_clip weights). Never in production."""
     log_level: str = "info"
     """Python logging level of the service: debug, info, warning, error."""
+    log_format: str = "text"
+    """``text`` (one readable line a record) or ``json`` (one JSON object a line, for log shippers)."""
 
     # ------------------------------------------------------------------ validators
     @field_validator("device")
@@ -134,6 +136,14 @@ class Settings(BaseSettings):
         v = v.strip().lower()
         if v not in ("debug", "info", "warning", "error", "critical"):
             raise ValueError("must be debug, info, warning, error or critical")
+        return v
+
+    @field_validator("log_format")
+    @classmethod
+    def _log_format(cls, v: str) -> str:
+        v = v.strip().lower()
+        if v not in ("text", "json"):
+            raise ValueError("must be text or json")
         return v
 
     @field_validator("admin_keys")

@@ -13,6 +13,7 @@ from fastapi.routing import APIRoute
 from lamp_core.query import base_pose
 
 from ...errors import ApiError
+from ...logs import annotate
 from ...schemas import QueryRequest, QueryResponse
 from ..deps import ServicesDep
 from .common import PROBLEM_RESPONSES
@@ -99,6 +100,8 @@ def _answer(request_model: QueryRequest, services) -> Response:
     objects cost ~8 of ~17 CPU-ms per query on the small demo (benchmarks/results/
     service_small.md). The dict is ``lamp_core.query.answer``'s, which tests check against
     ``QueryResponse`` (tests/app/test_query_contract.py, the schemathesis fuzz run)."""
+    annotate(site=request_model.site_id, level_name=request_model.start.level_name,
+             client_id=request_model.client_id)  # on this request's log lines and access line
     body = orjson.dumps(services.engine.query(request_model, publish=True), option=orjson.OPT_SERIALIZE_NUMPY)
     return Response(body, media_type="application/json")
 
