@@ -18,7 +18,8 @@ from typing import Any, Callable
 import numpy as np
 
 from lamp_core.errors import LampError
-from lamp_core.query import check_text, plan_on_map, run_query
+from lamp_core.query import QueryHooks, check_text, plan_on_map, run_query
+from lamp_core.site import Site
 
 from .batcher import QueryBatcher
 from .errors import ApiError, not_ready
@@ -170,17 +171,21 @@ class QueryEngine:
             raise ApiError("BAD_OPTIONS", f"options.top_k = {opts.top_k} exceeds the limit "
                                           f"{self.settings.max_top_k} (LAMP_MAX_TOP_K)",
                            errors=[{"pointer": "/options/top_k", "detail": f"at most {self.settings.max_top_k}"}])
-        entry = self.resolve(req.site_id, req.start.level_name)
-        if self.sites is not None:  # a site file: search every level, route through lifts and stairs
-            across = self.sites.query(req.site_id, req.contract_dict(), self)
-            if across is not None:
-                return across
-        lamp_map = entry.map
-        return run_query(lamp_map, req.contract_dict(), level_name=entry.level_name, site_id=entry.site_id,
-                         map_version=entry.version, device=self.settings.device,
-                         embed_text=lambda text: self.embed_text(lamp_map.encoder_id, text),
-                         max_text_length=self.settings.max_text_length,
-                         max_start_distance_m=self.settings.max_start_distance_m, plan=self.plan)
+        site, site_version, map_versions = self.target(req.site_id, req.start.level_name)
+        s = self.settings
+        hooks = QueryHooks(embed_text=lambda text: self.embed_text(site.encoder_id, text), plan=self.plan)
+        return run_query(site, req.contract_dict(), hooks=hooks, site_id=req.site_id, site_version=site_version,
+                         map_versions=map_versions, device=s.device, max_text_length=s.max_text_length,
+                         max_start_distance_m=s.max_start_distance_m)
+
+    def target(self, site_id: str, level_name: str | None) -> tuple[Site, int | None, dict[str, int]]:
+        """What a query on ``site_id`` searches: ``(site, site file version, map version per level)`` —
+        the site file's levels when it has one, else the served level as a one-level site."""
+        entry = self.resolve(site_id, level_name)  # UNKNOWN_SITE / UNKNOWN_LEVEL / NOT_READY first
+        got = self.sites.site(site_id) if self.sites is not None else None
+        if got is not None:
+            return got
+        return Site.single(entry.map), None, {entry.level_name: entry.version}
 
     def plan(self, lamp_map, z: np.ndarray, start_pose: np.ndarray, **planner_options):
         """The engine's one call into a map: the two-stage search for unit goal ``z [d]`` from the

@@ -22,7 +22,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from lamp_core.errors import LampError
-from lamp_core.site import Site, SiteError, SiteSpec, parse_site, read_site_text, run_site_query
+from lamp_core.site import Site, SiteError, SiteSpec, parse_site, read_site_text
 
 from .db import session_scope
 from .errors import ApiError, api_error_from_lamp, database_unavailable, is_database_outage
@@ -200,18 +200,6 @@ class SitePlans:
         with self._lock:
             self._sites[site_id] = (key, site)
         return site, version, {lv: e.version for lv, e in entries.items()}
-
-    def query(self, site_id: str, request: dict, engine) -> dict[str, Any] | None:
-        """Answer ``request`` across the site (None when the site has no site file)."""
-        got = self.site(site_id)
-        if got is None:
-            return None
-        site, version, map_versions = got
-        s = engine.settings
-        return run_site_query(site, request, site_version=version, map_versions=map_versions, device=s.device,
-                              embed_text=lambda text: engine.embed_text(site.encoder_id, text),
-                              max_text_length=s.max_text_length, max_start_distance_m=s.max_start_distance_m,
-                              plan=engine.plan)
 
     def transitions(self, site_id: str) -> tuple[int | None, list[dict[str, Any]]]:
         plan = self.current(site_id)

@@ -83,11 +83,12 @@ def cmd_build(args) -> int:
 def cmd_query(args) -> int:
     from .bundle import load_bundle
     from .query import default_start, run_query
-    from .site import find_site_file, load_site, run_site_query
+    from .site import Site, find_site_file, load_site
 
     site_file = None if (Path(args.bundle) / "bundle.json").is_file() else find_site_file(args.bundle)
-    site = load_site(site_file, device=args.device) if site_file else None  # every level of a site
-    m = site.maps[site.check_level(args.level or site.levels[0])] if site else load_bundle(args.bundle)
+    # A site file's every level, or the bundle as a one-level site: one runner either way.
+    site = load_site(site_file, device=args.device) if site_file else Site.single(load_bundle(args.bundle))
+    m = site.maps[site.check_level(args.level or site.levels[0])]
     try:
         options = json.loads(args.options) if args.options else {}
     except json.JSONDecodeError as e:
@@ -100,12 +101,9 @@ def cmd_query(args) -> int:
 
     def one(goal: dict, start: dict | None, opts: dict) -> dict:
         start = start if start is not None else default_start(m)
-        if site is not None:
-            if "level_name" not in start:
-                start = {**start, "level_name": args.level or m.level}
-            return run_site_query(site, {"goal": goal, "start": start, "options": opts}, device=args.device)
-        request = {"goal": goal, "start": start, "options": opts}
-        return run_query(m, request, device=args.device)
+        if "level_name" not in start:
+            start = {**start, "level_name": m.level}
+        return run_query(site, {"goal": goal, "start": start, "options": opts}, device=args.device)
 
     if args.batch:
         for ln, line in enumerate(Path(args.batch).read_text().splitlines(), start=1):

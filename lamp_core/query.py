@@ -29,24 +29,25 @@ import time
 import uuid
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .errors import ConfigError, QueryError
+from .ros import (ANGLE_DECIMALS, DEFAULT_NAV_PATH_SPACING_M, FRAME_ID, NAV_PATH_TOLERANCE_M,  # noqa: F401
+                  POSITION_DECIMALS, base_pose, base_poses, nav_path, path_headings, ros_pose, ros_time,
+                  simplify_polyline, via_points, waypoint_poses)
 from .geometry import camera_quat_from_yaw, canonicalize_quat, yaw_from_base_quat, yaw_from_camera_quat
+from .site import Site, SiteQueryResult
 
-FRAME_ID = "map"
-"""The only frame poses are given and answered in (REP 105)."""
+if TYPE_CHECKING:  # pragma: no cover - a type only: loading a map pulls in torch
+    from .lampmap import LampMap
+
 DEFAULT_MAX_TEXT_LENGTH = 1000
 """Longest accepted goal text (characters); the service's ``LAMP_MAX_TEXT_LENGTH``."""
 DEFAULT_MAX_START_DISTANCE_M = 25.0
 """A start farther than this (m, in the floor plane) from everything the robot drove (the graph's
 nodes and edge polylines, the kept traversal) is off the map."""
-DEFAULT_NAV_PATH_SPACING_M = 2.0
-"""Longest gap (m) between consecutive via-points of ``nav_path``."""
-NAV_PATH_TOLERANCE_M = 0.25
-"""``nav_path`` stays within this distance (m) of the traversed route it thins."""
 MAX_IMAGE_PIXELS = 40_000_000
 QUAT_NORM_TOLERANCE = 0.05
 """A start quaternion's norm may differ from 1 by this much (it is then normalised)."""
@@ -56,11 +57,6 @@ DEFAULT_PATH_TOLERANCE_M = 0.25
 DETAILS = ("lean", "full")
 """``options.detail``: ``lean`` (default) is what a robot drives and a fleet decides on; ``full`` adds
 the candidates, the coarse path's node poses and the unsimplified polylines (the viewer asks for it)."""
-POSITION_DECIMALS = 3
-"""Metres in answer poses are rounded to 1 mm, quaternion components and yaws to 1e-6: a robot
-needs no more (Nav2's goal tolerances are centimetres), and full float repr doubles an answer's bytes."""
-ANGLE_DECIMALS = 6
-
 ANSWER_OPTIONS = ("return_node_scores", "nav_path_spacing_m", "max_start_distance_m", "detail", "path_tolerance_m")
 """Query options the contract handles itself; every other option goes to the planner."""
 
@@ -149,10 +145,11 @@ def resolve_goal(goal: Any, lamp_map, *, device: str = "cpu",
         from .encoders import get_encoder
 
         enc = get_encoder(lamp_map.encoder_id, device=device)
-        if not callable(getattr(enc, "embed_images", None)):
+        embed_images = getattr(enc, "embed_images", None)
+        if not callable(embed_images):
             raise QueryError(f"this map's encoder ({lamp_map.encoder_id}) embeds text only; send goal.text or "
                              f"goal.embedding", code="GOAL_NOT_SUPPORTED", pointer="/goal/image")
-        z = enc.embed_images([decode_image(goal["image"])])[0]
+        z = embed_images([decode_image(goal["image"])])[0]
     z = lamp_map.planner.check_goal(np.asarray(z, dtype=np.float32))  # WRONG_DIMENSION / BAD_GOAL; unit
     return GoalVector(z=z, kind=kind, embed_ms=(time.perf_counter() - t0) * 1e3)
 
@@ -285,38 +282,6 @@ def check_start_on_map(lamp_map, start: StartPose, max_distance_m: float = DEFAU
 
 
 # ---------------------------------------------------------------------- answer pieces
-def ros_pose(position, quat) -> dict[str, Any]:
-    """``[3]`` + ``[4]`` xyzw -> ``geometry_msgs/Pose`` dict (rounded: :data:`POSITION_DECIMALS`)."""
-    p = [round(float(v), POSITION_DECIMALS) for v in position[:3]]
-    q = [round(float(v), ANGLE_DECIMALS) for v in quat]
-    return {"position": {"x": p[0], "y": p[1], "z": p[2]},
-            "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
-
-
-def base_pose(position, yaw: float, elevation: float) -> dict[str, Any]:
-    """A REP 103 ``base_link`` pose at ground height ``elevation`` with heading ``yaw``."""
-    return base_poses([list(position)[:2]], [yaw], elevation)[0]
-
-
-def base_poses(points, yaws, elevation: float) -> list[dict[str, Any]]:
-    """REP 103 ``base_link`` poses at ground height ``elevation`` of ``points [P, >=2]`` with
-    headings ``yaws [P]`` (the quaternion of ``geometry.base_quat_from_yaw``, written out; one numpy
-    pass for the trigonometry, then plain dicts: a city route has thousands of waypoints)."""
-    pts = np.asarray(points, dtype=np.float64).reshape(len(yaws), -1)[:, :2].round(POSITION_DECIMALS)
-    h = 0.5 * np.asarray(yaws, dtype=np.float64).reshape(-1)
-    z = round(float(elevation), POSITION_DECIMALS)
-    sz, cw = np.sin(h).round(ANGLE_DECIMALS).tolist(), np.cos(h).round(ANGLE_DECIMALS).tolist()
-    return [{"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": a, "w": b}}
-            for x, y, a, b in zip(pts[:, 0].tolist(), pts[:, 1].tolist(), sz, cw)]
-
-
-def waypoint_poses(points, yaws, level_name: str, elevation: float) -> list[dict[str, Any]]:
-    """``coarse_path.waypoints``: ``{level_name, pose (base_link), yaw}`` of each of ``points [P, 3]``."""
-    y = np.asarray(yaws, dtype=np.float64).reshape(-1)
-    return [{"level_name": level_name, "pose": b, "yaw": h}
-            for b, h in zip(base_poses(points, y, elevation), y.round(ANGLE_DECIMALS).tolist())]
-
-
 def camera_yaw(camera_pose: np.ndarray) -> float:
     return float(yaw_from_camera_quat(np.asarray(camera_pose, dtype=np.float64)[3:]))
 
@@ -337,94 +302,6 @@ def placed(camera_pose, level_name: str, elevation: float, yaw: float | None = N
     return placed_all(camera_pose, level_name, elevation, None if yaw is None else [yaw])[0]
 
 
-def path_headings(points: np.ndarray, final_yaw: float | None = None) -> np.ndarray:
-    """Heading (rad) of travel at each of ``points [P, >=2]``: towards the next distinct point;
-    the last point (and trailing repeats) take ``final_yaw`` (default: the last heading). ``[P]``"""
-    pts = np.asarray(points, dtype=np.float64)
-    P = len(pts)
-    if P == 0:
-        return np.zeros(0)
-    d = np.diff(pts[:, :2], axis=0)  # [P-1, 2]
-    moving = np.linalg.norm(d, axis=1) >= 1e-6
-    seg = np.arctan2(d[:, 1], d[:, 0])
-    last = final_yaw if final_yaw is not None else (float(seg[moving][-1]) if moving.any() else 0.0)
-    nxt = np.minimum.accumulate(np.where(moving, np.arange(P - 1), P - 1)[::-1])[::-1]  # next moving segment
-    return np.append(np.append(seg, last)[nxt], last)
-
-
-def simplify_polyline(points: np.ndarray, tolerance: float) -> np.ndarray:
-    """Indices of the vertices kept by Ramer–Douglas–Peucker in the floor plane (the kept
-    polyline stays within ``tolerance`` of every dropped vertex); first and last always kept."""
-    P = len(points)
-    if P <= 2:
-        return np.arange(P)
-    keep = np.zeros(P, dtype=bool)
-    keep[[0, -1]] = True
-    stack = [(0, P - 1)]
-    xy = np.asarray(points, dtype=np.float64)[:, :2]
-    X, Y = xy[:, 0], xy[:, 1]
-    while stack:
-        a, b = stack.pop()
-        if b <= a + 1:
-            continue
-        sx, sy = X[b] - X[a], Y[b] - Y[a]
-        L2 = sx * sx + sy * sy
-        rx, ry = X[a + 1:b] - X[a], Y[a + 1:b] - Y[a]
-        if L2 < 1e-18:
-            d = np.hypot(rx, ry)
-        else:
-            t = np.clip((rx * sx + ry * sy) / L2, 0.0, 1.0)
-            d = np.hypot(rx - t * sx, ry - t * sy)
-        i = int(np.argmax(d))
-        if d[i] > tolerance:
-            m = a + 1 + i
-            keep[m] = True
-            stack += [(a, m), (m, b)]
-    return np.flatnonzero(keep)
-
-
-def via_points(points: np.ndarray, spacing_m: float, tolerance_m: float = NAV_PATH_TOLERANCE_M) -> np.ndarray:
-    """Thin a dense route ``[P, 3]`` to via-points: RDP within ``tolerance_m`` (no corner is
-    cut by more), then straight stretches split so no gap exceeds ``spacing_m``. The first
-    point (where the robot is) is dropped; the last is kept. ``[V, 3]``."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(pts) == 0:
-        return pts
-    pts = pts[np.concatenate([[True], np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1) > 1e-6])]  # no repeats
-    if len(pts) == 1:
-        return pts
-    corners = pts[simplify_polyline(pts, tolerance_m)]  # [C, 3]
-    seg = np.diff(corners, axis=0)  # [C-1, 3]
-    n = np.maximum(1, np.ceil(np.linalg.norm(seg[:, :2], axis=1) / spacing_m - 1e-9).astype(int))  # pieces
-    i = np.repeat(np.arange(len(seg)), n)  # segment of each via-point
-    k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + 1  # 1..n within its segment
-    return corners[i] + seg[i] * (k / n[i])[:, None]
-
-
-def ros_time(t: float) -> dict[str, int]:
-    """``builtin_interfaces/Time`` ``{sec, nanosec}`` of a POSIX time."""
-    sec = int(math.floor(t))
-    return {"sec": sec, "nanosec": min(int(round((t - sec) * 1e9)), 999_999_999)}
-
-
-def nav_path(route: np.ndarray, goal_position: np.ndarray, goal_yaw: float, elevation: float, *,
-             spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, stamp: dict[str, int] | None = None) -> dict[str, Any]:
-    """``nav_msgs/Path`` (rosbridge JSON) along ``route [P, 3]`` (start first) to the goal:
-    via-points at most ``spacing_m`` apart, base_link headings along the path, z at the level's
-    ``elevation``; the last pose is the goal's base pose. The path's header has the answer's
-    ``stamp``; each pose's is zero (tf2: the latest transform)."""
-    pts = np.concatenate([np.asarray(route, dtype=np.float64).reshape(-1, 3), np.asarray(goal_position)[None, :3]])
-    v = via_points(pts, spacing_m).round(POSITION_DECIMALS)  # [V, 3], the start itself dropped; headings
-    # are those between the rounded points
-    heads = path_headings(np.concatenate([pts[:1], v]), final_yaw=goal_yaw)[1:]  # [V]
-    header = {"frame_id": FRAME_ID, "stamp": dict(stamp or ros_time(time.time()))}
-    # Each pose's stamp is zero: "the latest transform" to tf2 (a planned path's poses are not
-    # observations); the path's own header carries the answer's time.
-    poses = [{"header": {"frame_id": FRAME_ID, "stamp": {"sec": 0, "nanosec": 0}}, "pose": b}
-             for b in base_poses(v, heads, elevation)]
-    return {"header": header, "poses": poses}
-
-
 # ---------------------------------------------------------------------- answer
 def level_paths(level_name: str, elevation: float, node_poses, nodes, waypoints, fine_poses, final_yaw: float,
                 goal_base: dict[str, Any] | None, *, coarse_length_m: float, fine_length_m: float | None,
@@ -440,9 +317,10 @@ def level_paths(level_name: str, elevation: float, node_poses, nodes, waypoints,
     lv, elev = level_name, float(elevation)
     wp = np.asarray(waypoints, dtype=np.float64).reshape(-1, 3)
     fine = None if fine_poses is None else np.asarray(fine_poses, dtype=np.float64).reshape(-1, 7)
-    has_fine = fine is not None and len(fine)
+    fp = fine if fine is not None else np.zeros((0, 7))
+    has_fine = len(fp) > 0
     full = detail == "full"
-    arrive = camera_yaw(fine[0]) if has_fine else final_yaw
+    arrive = camera_yaw(fp[0]) if has_fine else final_yaw
     wk = (wp if full or len(wp) < 3 else wp[simplify_polyline(wp, tolerance_m)]).round(POSITION_DECIMALS)
     coarse: dict[str, Any] = {"level_name": lv, "node_ids": [int(i) for i in nodes], "nodes": None}
     if full:
@@ -454,7 +332,7 @@ def level_paths(level_name: str, elevation: float, node_poses, nodes, waypoints,
     if fine is not None:
         fk = fine if full or len(fine) < 3 else fine[simplify_polyline(fine[:, :3], tolerance_m)]
         fine_out = {"level_name": lv, "poses": placed_all(fk, lv, elev), "length_m": float(fine_length_m or 0.0)}
-    route = np.concatenate([wp, fine[:, :3]]) if has_fine else wp
+    route = np.concatenate([wp, fp[:, :3]]) if has_fine else wp
     end = np.asarray(route[-1], dtype=np.float64)
     body = route if has_fine or goal_base is not None else (route[:-1] if len(route) > 1 else route)
     path = nav_path(body, end, final_yaw, elev, spacing_m=spacing_m, stamp=stamp)
@@ -463,21 +341,10 @@ def level_paths(level_name: str, elevation: float, node_poses, nodes, waypoints,
     return {"coarse_path": coarse, "fine_path": fine_out, "nav_path": path}
 
 
-def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level_name: str | None = None,
-           map_version: int | None = None, query_id: str | None = None, timing_ms: Mapping[str, float] | None = None,
-           nav_path_spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, start_distance_m: float | None = None,
-           return_node_scores: bool = False, stamp: dict[str, int] | None = None, detail: str = "lean",
-           path_tolerance_m: float = DEFAULT_PATH_TOLERANCE_M) -> dict[str, Any]:
-    """The query answer (DESIGN.md §6) as a plain JSON-ready dict; see docs/api.md for every field.
-
-    A one-level answer: the route is the top-level ``coarse_path``, ``fine_path`` and ``nav_path``;
-    ``legs`` is empty (it never repeats them). ``detail`` is ``lean`` (default) or ``full``
-    (:func:`level_paths`; ``full`` also lists the ``candidates``)."""
-    lv = level_name or lamp_map.level
+def _level_answer(res, lamp_map, lv: str, *, detail: str, tolerance_m: float, spacing_m: float,
+                  stamp: dict[str, int] | None) -> tuple[dict[str, Any], dict[str, Any], list | None]:
+    """The goal level's part of an answer: ``(goal, paths, candidates)`` of ``res`` (a QueryResult)."""
     elev = float(lamp_map.elevation)
-    poses = np.asarray(lamp_map.graph.poses, dtype=np.float64)  # [K, 7]
-    node_scores = np.asarray(res.node_scores, dtype=np.float64)  # [K]
-    kappa_nodes = lamp_map.node_embeddings()[1]  # [K]
     goal_pose = np.asarray(res.goal_pose, dtype=np.float64)
     goal_yaw = float(res.goal_yaw)
     mc = getattr(res, "goal_mean_cosine", None)
@@ -490,11 +357,16 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
         cand_poses = placed_all([c.pose for c in res.candidates], lv, elev)
         candidates = [{"node_id": int(c.node), **p, "score": float(c.score), "kappa": float(c.kappa)}
                       for c, p in zip(res.candidates, cand_poses)]
-    paths = level_paths(lv, elev, poses, res.coarse_nodes, res.coarse_waypoints, res.fine_poses, goal_yaw,
-                        goal["pose"], coarse_length_m=res.coarse_length_m, fine_length_m=res.fine_length_m,
-                        detail=detail, tolerance_m=path_tolerance_m, spacing_m=nav_path_spacing_m,
-                        stamp=stamp)
-    dist = start_distance(lamp_map, start) if start_distance_m is None else float(start_distance_m)
+    paths = level_paths(lv, elev, lamp_map.graph.poses, res.coarse_nodes, res.coarse_waypoints, res.fine_poses,
+                        goal_yaw, goal["pose"], coarse_length_m=res.coarse_length_m,
+                        fine_length_m=res.fine_length_m, detail=detail, tolerance_m=tolerance_m,
+                        spacing_m=spacing_m, stamp=stamp)
+    return goal, paths, candidates
+
+
+def _scores(res, lamp_map, start_xyz: np.ndarray, start_node: int, start_map) -> dict[str, float]:
+    node_scores = np.asarray(res.node_scores, dtype=np.float64)  # [K]
+    kappa_nodes = lamp_map.node_embeddings()[1]  # [K]
     sorted_scores = np.sort(node_scores)[::-1]
     best_node = float(node_scores[res.goal_node]) if len(node_scores) else 0.0
     scores = {
@@ -504,34 +376,83 @@ def answer(res, lamp_map, start: StartPose, *, site_id: str | None = None, level
         "margin": float(sorted_scores[0] - sorted_scores[1]) if len(sorted_scores) > 1 else 0.0,
         "node_mean": float(node_scores.mean()) if len(node_scores) else 0.0,
         "goal_node_kappa": float(kappa_nodes[res.goal_node]),
-        "start_node_distance_m": float(np.linalg.norm(poses[res.start_node, :3] - start.pose[:3])),
+        "start_node_distance_m": float(np.linalg.norm(
+            np.asarray(start_map.graph.poses[start_node, :3], dtype=np.float64) - start_xyz[:3])),
         "path_length_m": float(res.coarse_length_m) + float(res.fine_length_m),
     }
-    scores = {k: (v if math.isfinite(v) else 0.0) for k, v in scores.items()}
+    return {k: (v if math.isfinite(v) else 0.0) for k, v in scores.items()}
+
+
+def answer(site: Site, sres: SiteQueryResult, start: StartPose, *, site_version: int | None = None,
+           map_versions: Mapping[str, int] | None = None, query_id: str | None = None,
+           timing_ms: Mapping[str, float] | None = None, start_distance_m: float | None = None,
+           nav_path_spacing_m: float = DEFAULT_NAV_PATH_SPACING_M, return_node_scores: bool = False,
+           stamp: dict[str, int] | None = None, detail: str = "lean",
+           path_tolerance_m: float = DEFAULT_PATH_TOLERANCE_M) -> dict[str, Any]:
+    """The query answer (DESIGN.md §6) as a plain JSON-ready dict, every leg built here; see
+    docs/api.md for every field.
+
+    A route on one level: the top-level ``coarse_path``, ``fine_path`` and ``nav_path`` are the
+    route and ``legs`` is empty (it never repeats them). A route over several levels: one leg per
+    level driven, in order, with ``transitions`` between them; the top-level paths are null.
+    ``detail`` is ``lean`` (default) or ``full`` (:func:`level_paths`; ``full`` also lists the
+    ``candidates``). ``level_scores``, ``site_version`` and ``scores.route_cost_m`` come with a
+    site file only.
+    """
+    res, glv = sres.result, sres.goal_level
+    gmap = site.maps[glv]
+    lv0 = sres.start_level
+    across = len(sres.legs) > 1
+    stamp = stamp or ros_time(time.time())
+    goal, paths, candidates = _level_answer(res, gmap, glv, detail=detail, tolerance_m=path_tolerance_m,
+                                            spacing_m=nav_path_spacing_m, stamp=stamp)
+    if across:
+        legs = []
+        for k, leg in enumerate(sres.legs[:-1]):
+            lp = level_paths(leg.level, site.elevation(leg.level), site.maps[leg.level].graph.poses, leg.nodes,
+                             leg.waypoints, None, float(sres.transitions[k].from_pose.yaw), None,
+                             coarse_length_m=leg.length_m, fine_length_m=None, detail=detail,
+                             tolerance_m=path_tolerance_m, spacing_m=nav_path_spacing_m, stamp=stamp)
+            legs.append({"level_name": leg.level, "elevation_m": site.elevation(leg.level), **lp,
+                         "length_m": float(leg.length_m)})
+        legs.append({"level_name": glv, "elevation_m": float(gmap.elevation), **paths,
+                     "length_m": float(sres.legs[-1].length_m) + float(res.fine_length_m)})  # from the arrival door
+        paths = {"coarse_path": None, "fine_path": None, "nav_path": None}
+        s0 = sres.legs[0].nodes[0] if sres.legs[0].nodes else site.maps[lv0].planner.nearest_node(start.pose[:3])
+    else:
+        legs, s0 = [], int(res.start_node)
+    m0 = site.maps[lv0]
+    dist = start_distance(m0, start) if start_distance_m is None else float(start_distance_m)
+    scores = _scores(res, gmap, start.pose, s0, m0)
+    if across:
+        scores["path_length_m"] = float(sum(lg["length_m"] for lg in legs))
+    if site.from_file:
+        scores["route_cost_m"] = float(sres.route_cost_m)
     confidence = getattr(res, "confidence", None)
+    node_scores = np.asarray(res.node_scores, dtype=np.float64)
     return {
         "query_id": query_id or uuid.uuid4().hex,
-        "site_id": site_id or lamp_map.site,
-        "level_name": lv,
+        "site_id": site.site_id,
+        "level_name": glv,
         "frame_id": FRAME_ID,
         "detail": detail,
         "found": bool(getattr(res, "found", True)),
         "confidence": float(confidence) if confidence is not None else None,
-        "start": {"level_name": lv, "pose": base_pose(start.pose[:3], start.yaw, elev),
-                  "yaw": round(float(start.yaw), ANGLE_DECIMALS), "node_id": int(res.start_node),
-                  "distance_to_graph_m": dist},
+        "start": {"level_name": lv0, "pose": base_pose(start.pose[:3], start.yaw, site.elevation(lv0) if across
+                                                       else float(m0.elevation)),
+                  "yaw": round(float(start.yaw), ANGLE_DECIMALS), "node_id": int(s0), "distance_to_graph_m": dist},
         "goal": goal,
         "candidates": candidates,
         **paths,
-        "legs": [],  # one per level on a route over several levels (lamp_core.site); never a copy of the above
-        "transitions": [],
-        "level_scores": None,
-        "site_version": None,
+        "legs": legs,
+        "transitions": [t.to_dict() for t in sres.transitions],
+        "level_scores": {k: float(v) for k, v in sres.level_scores.items()} if site.from_file else None,
+        "site_version": site_version if site.from_file else None,
         "scores": scores,
         "timing_ms": dict(timing_ms or {k: float(v) for k, v in res.timing_ms.items()}),
-        "map_version": map_version,
-        "encoder": lamp_map.encoder_id,
-        "simulated": bool(lamp_map.simulated),
+        "map_version": (map_versions or {}).get(glv),
+        "encoder": gmap.encoder_id,
+        "simulated": bool(gmap.simulated),
         "node_scores": [float(v) for v in node_scores] if return_node_scores else None,
     }
 
@@ -556,12 +477,22 @@ Plan = Callable[..., Any]
 """``plan(lamp_map, z [d], start_pose [7], **planner_options) -> QueryResult``."""
 
 
-def plan_on_map(lamp_map, z: np.ndarray, start_pose: np.ndarray, **planner_options):
+def plan_on_map(lamp_map: "LampMap", z: np.ndarray, start_pose: np.ndarray, **planner_options: Any) -> Any:
     """The one call into the map: the two-stage search (``LampMap.query``)."""
     return lamp_map.query(z, start_pose, **planner_options)
 
 
-def check_bool_option(opts: Mapping, key: str) -> bool | None:
+@dataclass(frozen=True)
+class QueryHooks:
+    """What a caller lends the core for one query: how a goal text is embedded (the service's cache;
+    default: the map's encoder) and how one level is searched (the service's batcher; default
+    :func:`plan_on_map`)."""
+
+    embed_text: Callable[[str], np.ndarray] | None = None
+    plan: Plan = plan_on_map
+
+
+def check_bool_option(opts: Mapping[str, Any], key: str) -> bool | None:
     """``options[key]`` when it is a boolean or absent; BAD_OPTIONS otherwise."""
     v = opts.get(key)
     if v is not None and not isinstance(v, bool):
@@ -570,7 +501,7 @@ def check_bool_option(opts: Mapping, key: str) -> bool | None:
     return v
 
 
-def _option(opts: Mapping, key: str, default: float, pointer: str) -> float:
+def _option(opts: Mapping[str, Any], key: str, default: float, pointer: str) -> float:
     v = opts.get(key)
     if v is None:
         return default
@@ -579,45 +510,55 @@ def _option(opts: Mapping, key: str, default: float, pointer: str) -> float:
     return float(v)
 
 
-def run_query(lamp_map, request: Mapping[str, Any], *, level_name: str | None = None, site_id: str | None = None,
-              map_version: int | None = None, device: str = "cpu",
-              embed_text: Callable[[str], np.ndarray] | None = None,
-              max_text_length: int = DEFAULT_MAX_TEXT_LENGTH,
-              max_start_distance_m: float = DEFAULT_MAX_START_DISTANCE_M,
-              plan: Plan = plan_on_map) -> dict[str, Any]:
-    """Answer ``request`` (``{goal, start, options?}``, the body of ``POST /v1/query``; ``site_id``
-    is the caller's business) on one level's map; returns :func:`answer`'s dict.
+SITE_OPTIONS = ("allow_stairs",)
+"""Query options the site search takes itself (the rest go to the answer and the planner)."""
 
-    ``max_start_distance_m`` is the default of ``options.max_start_distance_m``.
+
+def run_query(target: Site | LampMap, request: Mapping[str, Any], *, hooks: QueryHooks | None = None,
+              site_id: str | None = None, site_version: int | None = None,
+              map_versions: Mapping[str, int] | None = None, device: str = "cpu",
+              max_text_length: int = DEFAULT_MAX_TEXT_LENGTH,
+              max_start_distance_m: float = DEFAULT_MAX_START_DISTANCE_M) -> dict[str, Any]:
+    """Answer ``request`` (``{goal, start, options?}``, the body of ``POST /v1/query``) on ``target``:
+    a :class:`~lamp_core.site.Site`, or one level's map (its one-level site, ``Site.single``). The
+    one runner of the CLI, the service and the viewer; returns :func:`answer`'s dict.
+
+    ``start.level_name`` is required when the site has several levels. ``max_start_distance_m`` is
+    the default of ``options.max_start_distance_m``. ``site_id`` must name the target's site when
+    given (the caller's check of what it looked up).
     """
     t0 = time.perf_counter()
+    hooks = hooks or QueryHooks()
+    site = target if isinstance(target, Site) else Site.single(target)
+    if site_id is not None and site_id != site.site_id:
+        raise QueryError(f"this map is of site {site.site_id!r}, not {site_id!r}", code="UNKNOWN_SITE")
     opts = dict(request.get("options") or {})
-    lv = level_name or lamp_map.level
     start = parse_start(request.get("start"))
-    if start.level_name is not None and start.level_name != lv:
-        raise QueryError(f"this map is level {lv!r}, the start is on {start.level_name!r}", code="UNKNOWN_LEVEL",
-                         pointer="/start/level_name")
+    lv0 = site.check_level(start.level_name)
+    m0 = site.maps[lv0]
     shape = answer_options(opts)
     limit = _option(opts, "max_start_distance_m", max_start_distance_m, "/options/max_start_distance_m")
-    dist = check_start_on_map(lamp_map, start, limit)
-    goal = resolve_goal(request.get("goal"), lamp_map, device=device, embed_text=embed_text,
+    dist = check_start_on_map(m0, start, limit)
+    goal = resolve_goal(request.get("goal"), m0, device=device, embed_text=hooks.embed_text,
                         max_text_length=max_text_length)
-    check_bool_option(opts, "allow_stairs")  # a site option: one level has no stairs to allow
+    allow = check_bool_option(opts, "allow_stairs")
     planner_options = {k: v for k, v in opts.items()
-                       if k not in ANSWER_OPTIONS and k != "allow_stairs" and v is not None}
+                       if k not in ANSWER_OPTIONS and k not in SITE_OPTIONS and v is not None}
     try:
-        res = plan(lamp_map, goal.z, start.pose, **planner_options)
+        sres = site.query(goal.z, start.pose, lv0, allow_stairs=allow, plan=hooks.plan, **planner_options)
     except ConfigError as e:
         field = getattr(e, "pointer", None)
         raise QueryError(str(e), code="BAD_OPTIONS", pointer=f"/options/{field}" if field else "/options") from None
+    # "coarse" includes scoring the goal on every level and the joined-graph route.
     timing = {"text_embed": goal.embed_ms if goal.kind == "text" else 0.0,
-              "coarse": float(res.timing_ms.get("coarse", 0.0)), "fine": float(res.timing_ms.get("fine", 0.0)),
+              "coarse": float(sres.timing_ms.get("levels", 0.0) + sres.timing_ms.get("coarse", 0.0)),
+              "fine": float(sres.timing_ms.get("fine", 0.0)),
               "total": (time.perf_counter() - t0) * 1e3}
-    return answer(res, lamp_map, start, site_id=site_id, level_name=lv, map_version=map_version, timing_ms=timing,
+    return answer(site, sres, start, site_version=site_version, map_versions=map_versions, timing_ms=timing,
                   start_distance_m=dist, **shape)
 
 
-def default_start(lamp_map) -> dict[str, Any]:
+def default_start(lamp_map: "LampMap") -> dict[str, Any]:
     """A start request at the map's first graph node (the CLI's default)."""
     p = np.asarray(lamp_map.graph.poses[0], dtype=np.float64)
     return {"position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}, "yaw": camera_yaw(p)}

@@ -174,8 +174,9 @@ def test_service_batches_concurrent_http_queries(served_app, tiny_cache, tmp_pat
         for i, t in enumerate(texts):
             b = copy.deepcopy(tiny_demo.example)
             b["goal"] = {"text": t}
+            b["options"] = {"detail": "full"}  # candidates are listed in full answers only
             if i % 3 == 1:
-                b["options"] = {"top_k": 2}
+                b["options"] = {"top_k": 2, "detail": "full"}
             bodies.append(b)
         alone = [c.post("/v1/query", json=b).json() for b in bodies]
         with ThreadPoolExecutor(len(bodies)) as ex:

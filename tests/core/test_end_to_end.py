@@ -67,7 +67,7 @@ def test_cli_query_and_batch(tiny_site, tmp_path):
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
     assert res["goal"]["level_name"] == "L1" and set(res["goal"]["pose"]["orientation"]) == set("xyzw")
-    assert res["coarse_path"]["nodes"] and res["fine_path"]["poses"]
+    assert res["coarse_path"]["node_ids"] and res["fine_path"]["poses"]
     assert set(res["timing_ms"]) >= {"text_embed", "coarse", "fine", "total"}
     batch = tmp_path / "goals.jsonl"
     batch.write_text('{"text": "a tree", "start": [0, 0, 1.2, 0]}\n{"text": ""}\nnot json\n')

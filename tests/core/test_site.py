@@ -11,7 +11,8 @@ from sites import make_site, site_doc, unit
 
 from lamp_core.errors import QueryError
 from lamp_core.geometry import camera_quat_from_yaw
-from lamp_core.site import (SiteError, load_site_file, parse_site, read_site_text, run_site_query,
+from lamp_core.query import run_query
+from lamp_core.site import (SiteError, load_site_file, parse_site, read_site_text,
                             write_site_file)
 
 
@@ -170,7 +171,7 @@ def test_run_site_query_answer():
     site = make_site({"L3": [(6.0, 8.0, 5)]})
     req = {"goal": {"embedding": unit(5).tolist()},
            "start": {"level_name": "L1", "position": {"x": 8.0, "y": 2.0, "z": 1.2}, "yaw": 0.0}}
-    a = run_site_query(site, req)
+    a = run_query(site, req)
     assert a["level_name"] == "L3" and a["goal"]["level_name"] == "L3"
     assert [lg["level_name"] for lg in a["legs"]] == ["L1", "L3"]
     assert a["legs"][0]["fine_path"] is None and a["legs"][1]["fine_path"]["poses"]
@@ -181,15 +182,14 @@ def test_run_site_query_answer():
     assert a["start"]["level_name"] == "L1" and set(a["level_scores"]) == {"L1", "L2", "L3"}
     json.dumps(a)  # plain JSON
     with pytest.raises(QueryError) as e:
-        run_site_query(site, {**req, "options": {"allow_stairs": "yes"}})
+        run_query(site, {**req, "options": {"allow_stairs": "yes"}})
     assert e.value.code == "BAD_OPTIONS"
     assert a["coarse_path"] is None and a["nav_path"] is None  # the route lives in the legs, never copied
     # One level's answer: no legs (the top-level paths are the route), no transitions, the same goal
     # as the contract's run_query.
-    from lamp_core.query import run_query
 
     same = {**req, "goal": {"embedding": unit(0).tolist()}}
-    one = run_site_query(site, same)
+    one = run_query(site, same)
     ref = run_query(site.maps["L1"], same, site_id="test-site")
     assert one["legs"] == [] and one["transitions"] == []
     assert one["goal"]["pose"] == ref["goal"]["pose"] and one["coarse_path"] == ref["coarse_path"]

@@ -15,7 +15,7 @@ def _wp(x, y, z):
 
 
 def _answer():
-    """A two-leg answer shaped as lamp_core.site.run_site_query gives it: L1 (z 0) to the lift at
+    """A two-leg answer shaped as lamp_core.query.run_query gives it: L1 (z 0) to the lift at
     (0, 0), ride to L3 (z 8), then to the goal."""
     leg1 = {"level_name": "L1", "elevation_m": 0.0, "fine_path": None,
             "coarse_path": {"waypoints": [_wp(8, 2, 0), _wp(4, 0, 0), _wp(0, 0, 0)]}}
