@@ -15,9 +15,8 @@ goal stays within ``max_offset_from_visited_m`` of a visited position. Last, the
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,136 +24,16 @@ import torch
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
-from .config import require, require_nonneg, require_positive
 from .errors import QueryError
-from .atoms import atom_match
+from .confidence import FOUND_CALIBRATION, FOUND_CALIBRATION_ATOMS, calibration_for, confidence, found_features  # noqa: F401
+from .coarse import keyframe_memory, splat_grid, splat_region, support_points, turned
 from .driven import EdgeLocator, GraphPoint, Route, route_between
-from .gridmap import GridConfig, SplatGrid
-from .geometry import (camera_quat_from_yaw, canonicalize_quat, quat_to_matrix, step_along_view,
-                       yaw_from_camera_quat)
+from .fine import FineStage
+from .planner_config import PlannerConfig
+from .geometry import quat_to_matrix, yaw_from_camera_quat
 
 if TYPE_CHECKING:  # pragma: no cover
     from .graph import TopoGraph
-
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    lambda_dist: float = 5.0
-    """Weight of the distance penalty in the fine stage (paper: 5), per metre of offset from
-    ``x_best``. (Per unit of normalised position — 170 m on the campus site — the
-    refinement wandered to extrapolated poses: campus success fell from 46% to 34%.)"""
-    n_candidates: int = 96
-    """Candidate poses sampled around the coarse goal node in the fine stage."""
-    candidate_radius_m: float = 4.0
-    """Radius (m) around the coarse goal node in which candidates are sampled."""
-    candidate_yaws: int | None = None
-    """Candidate headings per sampled position: the coarse goal's heading turned by multiples
-    of 2π/candidate_yaws; None turns it by the rig's heading offsets (see ``coarse_headings``)."""
-    refine_top: int = 2
-    """How many of the best candidates are refined by Adam (in one batch)."""
-    refine_steps: int = 0
-    """Adam steps of the fine stage after the sampled local search (the paper's gradient ascent on
-    ``sim − λ·dist``). Default 0: measured on the small site (seed 0, tuning), 15 steps at lr 0.03
-    moved the pose ≤ 1.5 cm and changed no success, yet took 24 of 28 ms; the sampled candidates
-    alone gave the whole gain (large objects 60% → 70%) in 4 ms. See benchmarks/results/fine_stage_*."""
-    refine_lr: float = 0.03
-    """Adam learning rate (metres for the position offset, radians for the yaw offset)."""
-    max_offset_from_visited_m: float = 2.0
-    """The refined and the approached goal are kept within this distance of a position the robot visited."""
-    approach_m: float = 2.0
-    """The fine stage's last step (runs with ``fine`` on or off): the goal moves this far (m, on the
-    floor plane) along its camera's optical axis, towards what that camera sees best, and stays
-    within ``max_offset_from_visited_m`` of a visited position. The pose that scored best is where
-    the target is seen from, not where it is; the target lies ahead of it. (The grid baselines go
-    the same 2 m from their route's end towards their best cell.) 0: the goal is the viewing pose.
-    Measured on the tuning seed (campus seed 0, benchmarks/results/approach_campus_seed0.md):
-    median goal distance on successes, large 5.38 → 3.42 m, small 4.90 → 2.99 m, success unchanged;
-    letting the field choose how far along the ray (best cosine at 0–3 m) gave only 4.67 / 4.06 m:
-    it extrapolates off the driven line."""
-    top_k: int = 5
-    """Number of candidate goals returned (distinct places, see ``candidate_separation_m``)."""
-    candidate_separation_m: float = 3.0
-    """Top-k candidate goals are at least this far apart (non-maximum suppression)."""
-    fine: bool = False
-    """Run the field search of the fine stage (sampled local search around the coarse goal, then
-    ``refine_steps`` of Adam); when False the viewing pose is the coarse stage's best pose (a node,
-    edge support point or keyframe at a rig heading). Either way ``approach_m`` follows. Off by default: on the tuning seed it gained no success and no consistent goal
-    distance (campus: SR easy 62.5% → 60%, hard 30% → 27.5%, median GDist easy +4%, hard −5%;
-    small with the grid field: easy 65% → 60%), at 5–20× the query time; see
-    benchmarks/results/tune_small_seed0.md and tune_campus_seed0.md."""
-    fine_places: int = 1
-    """How many of the best distinct coarse places (the top-k candidates, best first) the fine stage
-    searches around; the best refined pose over all of them wins and the route goes to its place."""
-    found_threshold: float = 0.5
-    """``found`` is ``confidence >= found_threshold`` ("not on this map" below it); per query."""
-    fine_path_points: int = 6
-    """Poses in the fine path from the coarse goal node to the refined goal."""
-    seed: int = 0
-    """Seed of candidate sampling (queries are deterministic)."""
-    edge_support_m: float = 2.0
-    """The coarse stage also scores the field at points this far apart along every traversed
-    edge polyline (positions the robot drove between nodes, already in the bundle), so a goal
-    between sparse nodes is found; 0 scores the nodes only, as in the paper. Fixed at load."""
-    coarse_headings: int | None = None
-    """The coarse stage evaluates the field at every node turned to several headings about
-    world z (the node's own first) and scores the node by the best: the field can look where
-    the node's camera did not. None (default) uses the capture rig's heading offsets recorded
-    in the bundle (four cameras 90° apart: 0, 90, 180, 270°), so that only headings a camera
-    really looked along are asked: measured on the campus site, 8 evenly spaced headings (45°
-    apart, half of them never seen) dropped coarse success from 15% to 5%. An integer forces
-    that many evenly spaced headings; 1 uses the node poses as stored. Fixed at load (cached)."""
-
-    coarse_splat_cell_m: float = 0.0
-    """Cell (m) of a grid onto which the field's outputs at every coarse pose (nodes × headings, edge
-    support points) are splatted at load time, each over the cells in its view up to
-    ``coarse_splat_range_m`` (mean embedding per cell, as the grid baseline does with capture
-    embeddings; no occlusion: the bundle holds no buildings). A query then looks where its best
-    cell is and takes the best coarse pose within ``coarse_splat_range_m`` of it, instead of the
-    best pose anywhere: a pose that sees the target from afar no longer wins. 0: off. Fixed at load."""
-    coarse_splat_range_m: float = 10.0
-    """Splat range (m) and radius around the best cell in which the goal pose is chosen."""
-    keyframes: bool = True
-    """Score the bundle's keyframe memory (the capture poses the field fits worst, with their own
-    embeddings; ``lamp_core.keyframes``) beside the field in the coarse stage, when it has one."""
-    keyframe_margin: float = 0.0
-    """A keyframe becomes the goal when its embedding's cosine to the goal exceeds the field's best
-    coarse score by more than this."""
-
-    def __post_init__(self) -> None:
-        require_nonneg(self, "lambda_dist", "max_offset_from_visited_m", "candidate_separation_m",
-                       "edge_support_m", "coarse_splat_cell_m", "approach_m")
-        require_positive(self, "coarse_splat_range_m")
-        require_positive(self, "candidate_radius_m", "refine_lr")
-        require(isinstance(self.found_threshold, (int, float)) and 0.0 <= self.found_threshold <= 1.0,
-                "PlannerConfig", "found_threshold", self.found_threshold, "must be a number in [0, 1]")
-        for f in ("n_candidates", "refine_top", "top_k", "fine_path_points", "fine_places"):
-            v = getattr(self, f)
-            require(isinstance(v, int) and v >= 1, "PlannerConfig", f, v, "must be an integer >= 1")
-        for f in ("candidate_yaws", "coarse_headings"):
-            v = getattr(self, f)
-            require(v is None or (isinstance(v, int) and v >= 1), "PlannerConfig", f, v,
-                    "must be None or an integer >= 1")
-        require(isinstance(self.refine_steps, int) and self.refine_steps >= 0, "PlannerConfig",
-                "refine_steps", self.refine_steps, "must be an integer >= 0")
-
-    def replace(self, **kw) -> "PlannerConfig":
-        d = asdict(self)
-        unknown = set(kw) - set(d)
-        if unknown:
-            raise QueryError(f"unknown planner option(s) {sorted(unknown)}", code="BAD_OPTIONS")
-        d.update({k: v for k, v in kw.items() if v is not None})
-        return PlannerConfig(**d)
-
-
-FOUND_CALIBRATION: dict[str, float] = {"b": -2.328, "w_max": 3.164, "w_prom": 0.626}
-"""Logistic weights of ``Planner.confidence`` for a bundle without site atoms (bias ``b``, best score
-``w_max``, prominence ``w_prom``); fitted by benchmarks/calibrate_found.py on seed 0 (the tuning seed)
-of the simulated sites."""
-FOUND_CALIBRATION_ATOMS: dict[str, float] = {"b": -2.935, "w_max": -1.681, "w_prom": 0.150, "w_atom": 10.099}
-"""The same with the best site-atom match (``w_atom``, ``lamp_core.atoms``), for bundles with site atoms;
-fitted with ``--atoms`` on the tuning seeds campus 0 and 4 and small 0. Each of those sites held out in
-turn (fit on the other two): AUC 0.711 / 0.771 / 0.811 against 0.648 / 0.708 / 0.671 without the atom
-feature (benchmarks/results/found_calibration_atoms.md)."""
 
 
 @dataclass
@@ -192,32 +71,6 @@ class QueryResult:
         return self.coarse_length_m + self.fine_length_m
 
 
-def _qmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of xyzw quaternions ``[..., 4]``."""
-    ax, ay, az, aw = a.unbind(-1)
-    bx, by, bz, bw = b.unbind(-1)
-    return torch.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], -1)
-
-
-def _yaw_quat(a: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(a)
-    return torch.stack([z, z, torch.sin(a / 2), torch.cos(a / 2)], -1)
-
-
-def _np_yaw_quat(a: np.ndarray) -> np.ndarray:
-    z = np.zeros_like(a)
-    return np.stack([z, z, np.sin(a / 2), np.cos(a / 2)], -1)
-
-
-def _np_qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return _qmul(torch.from_numpy(np.asarray(a, np.float64)), torch.from_numpy(np.asarray(b, np.float64))).numpy()
-
-
 RANK_DECIMALS = 5
 """Scores are compared at this many decimals when nodes are ranked (ties by node id). The cameras
 of one robot pose become nodes at one position with the same rig headings, so their scores are
@@ -241,11 +94,7 @@ class Planner:
         self.field = field_model
         self.atoms = None if atoms is None or not len(atoms) else np.ascontiguousarray(atoms, dtype=np.float32)
         """The site atoms ``[A, d]`` (``lamp_core.atoms``) or None."""
-        if self.atoms is not None:
-            cal = found_calibration or FOUND_CALIBRATION_ATOMS
-        else:  # without atoms, a calibration that needs them falls back to the coarse scores alone
-            cal = found_calibration if found_calibration and "w_atom" not in found_calibration else FOUND_CALIBRATION
-        self.found_calibration = dict(cal)
+        self.found_calibration = calibration_for(found_calibration, self.atoms)
         self.graph = graph
         self.config = config or PlannerConfig()
         self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d] at the stored poses
@@ -267,116 +116,40 @@ class Planner:
             self.heading_mu = self.node_mu[:, None, :]
             self.heading_kappa = self.node_kappa[:, None]
         self.node_pos = np.asarray(graph.poses[:, :3], dtype=np.float64)
-        self._init_support(self.config.edge_support_m, h)
-        self.splat = self._init_splat(self.config)
+        (self.sup_pos, self.sup_edge, self.sup_arc, self.sup_mu, self.sup_kappa,
+         self.sup_poses) = support_points(graph, self.config.edge_support_m, self.heading_offsets, field_model, self.dim)
+        cfg = self.config
+        self.splat = None if cfg.coarse_splat_cell_m <= 0 else splat_grid(
+            cfg.coarse_splat_cell_m, cfg.coarse_splat_range_m,
+            np.concatenate([self.heading_poses.reshape(-1, 7), self.sup_poses.reshape(-1, 7)]),
+            np.concatenate([self.heading_mu.reshape(-1, self.dim), self.sup_mu.reshape(-1, self.dim)]),
+            self.node_pos, self.sup_pos)
         self._node_tree = cKDTree(self.node_pos)
         self.locator = EdgeLocator(self.node_pos, graph.edges, graph.polylines)
         """Nearest points of the driven graph (nodes and edge polylines) for starts and goals."""
-        self._init_keyframes(keyframes)
+        self.kf_poses, self.kf_emb, self.kf_anchor = keyframe_memory(keyframes, self.dim, self.node_pos, self.sup_pos)
         pts = [self.node_pos] + [np.asarray(p, dtype=np.float64) for p in graph.polylines if len(p)]
         if visited is not None and len(visited):
             pts.append(np.asarray(visited, dtype=np.float64)[:, :3])
         self.visited = np.unique(np.concatenate(pts, 0).round(3), axis=0)
-        self._visited_tree = cKDTree(self.visited)
         self._visited_tree_xy = cKDTree(self.visited[:, :2])
+        self.fine_stage = FineStage(field_model, self.visited, self._offsets)
         self._adj = graph.adjacency(weighted=True, eps=1e-9)  # [K, K] edge lengths
         self._edge_index = graph.edge_lookup()
         self._sp_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.device = next(field_model.parameters()).device
 
-    def _init_support(self, spacing: float, h: int) -> None:
-        """Points every ``spacing`` m along each edge polyline (ends excluded) and the field there.
-
-        ``sup_pos [S, 3]``, ``sup_edge [S]``, ``sup_arc [S]`` (distance from the edge's ``u``
-        along its polyline), ``sup_mu [S, H, d]``, ``sup_kappa [S, H]``, ``sup_poses [S, H, 7]``.
-        """
-        pos, edge, arc = [], [], []
-        if spacing > 0:
-            for e, pl in enumerate(self.graph.polylines):
-                seg = np.linalg.norm(np.diff(pl, axis=0), axis=1)
-                cum = np.concatenate([[0.0], np.cumsum(seg)])
-                L = cum[-1]
-                a = np.arange(spacing, L - spacing / 2, spacing)
-                if len(a) == 0:
-                    continue
-                pos.append(np.stack([np.interp(a, cum, pl[:, k]) for k in range(3)], 1))
-                edge.append(np.full(len(a), e))
-                arc.append(a)
-        if not pos:
-            self.sup_pos = np.zeros((0, 3))
-            self.sup_edge = np.zeros(0, dtype=np.int64)
-            self.sup_arc = np.zeros(0)
-            self.sup_mu = np.zeros((0, h, self.dim), np.float32)
-            self.sup_kappa = np.zeros((0, h), np.float32)
-            self.sup_poses = np.zeros((0, h, 7))
-            return
-        self.sup_pos = np.concatenate(pos)
-        self.sup_edge = np.concatenate(edge)
-        self.sup_arc = np.concatenate(arc)
-        # Orientation: that of the edge's first node (a heading a camera really looked along).
-        q_u = self.graph.poses[self.graph.edges[self.sup_edge, 0], 3:]
-        base = np.concatenate([self.sup_pos, q_u], 1)
-        self.sup_poses = self._turned(base, self.heading_offsets)
-        mu, k = self.field.predict(self.sup_poses.reshape(-1, 7))
-        self.sup_mu = mu.reshape(len(base), h, self.dim)
-        self.sup_kappa = k.reshape(len(base), h)
-
-    def _init_keyframes(self, keyframes: tuple[np.ndarray, np.ndarray] | None) -> None:
-        """``kf_poses [M, 7]``, ``kf_emb [M, d]`` and ``kf_anchor [M]``: the coarse pose each keyframe is
-        reached through (nearest in the floor plane; ``< K``: that node, else support point ``a - K``)."""
-        if keyframes is None or not len(keyframes[0]):
-            self.kf_poses, self.kf_emb = np.zeros((0, 7)), np.zeros((0, self.dim), np.float32)
-            self.kf_anchor = np.zeros(0, dtype=np.int64)
-            return
-        poses, emb = (np.asarray(a) for a in keyframes)
-        if emb.ndim != 2 or emb.shape[1] != self.dim or poses.shape != (len(emb), 7):
-            raise ValueError(f"keyframes must be poses [M, 7] and embeddings [M, {self.dim}], "
-                             f"got {poses.shape} and {emb.shape}")
-        self.kf_poses = np.asarray(poses, dtype=np.float64)
-        self.kf_emb = np.ascontiguousarray(emb, dtype=np.float32)
-        anchors = np.concatenate([self.node_pos[:, :2], self.sup_pos[:, :2]], 0)
-        self.kf_anchor = cKDTree(anchors).query(self.kf_poses[:, :2])[1].astype(np.int64)
-
-    def _init_splat(self, cfg: PlannerConfig):
-        """The load-time splat grid of the coarse poses' field outputs (see ``coarse_splat_cell_m``)."""
-        if cfg.coarse_splat_cell_m <= 0:
-            return None
-        poses = np.concatenate([self.heading_poses.reshape(-1, 7), self.sup_poses.reshape(-1, 7)], 0)
-        mu = np.concatenate([self.heading_mu.reshape(-1, self.dim), self.sup_mu.reshape(-1, self.dim)], 0)
-        pad = cfg.coarse_splat_range_m
-        lo, hi = self.node_pos.min(0) - pad, self.node_pos.max(0) + pad
-        if len(self.sup_pos):
-            lo, hi = np.minimum(lo, self.sup_pos.min(0) - pad), np.maximum(hi, self.sup_pos.max(0) + pad)
-        gcfg = GridConfig(cell_m=cfg.coarse_splat_cell_m, range_m=cfg.coarse_splat_range_m, occlusion=False)
-        return SplatGrid.build(poses[:, :3], yaw_from_camera_quat(poses[:, 3:]), mu, lo, hi, gcfg)
+    # ---------------------------------------------------------------- coarse (lamp_core.coarse)
+    _turned = staticmethod(turned)
 
     def splat_region(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Masks ``([K] nodes, [S] support points)`` of the coarse poses within range of the goal's
-        best splat cell (the nearest node alone when none is), or None without a splat grid."""
-        if self.splat is None:
-            return None
-        tgt = self.splat.centres[int(np.argmax(self.splat.emb @ z))]
-        r = self.config.coarse_splat_range_m
-        dn = np.linalg.norm(self.node_pos[:, :2] - tgt, axis=1)
-        ds = np.linalg.norm(self.sup_pos[:, :2] - tgt, axis=1) if len(self.sup_pos) else np.zeros(0)
-        mn, ms = dn <= r, ds <= r
-        if not mn.any() and not ms.any():
-            mn[int(np.argmin(dn))] = True
-        return mn, ms
+        """The coarse poses near the goal's best splat cell, or None without a splat grid."""
+        return None if self.splat is None else splat_region(self.splat, self.config.coarse_splat_range_m,
+                                                            self.node_pos, self.sup_pos, z)
 
-    # ---------------------------------------------------------------- coarse
     def _offsets(self, n: int | None) -> np.ndarray:
         """Heading offsets (rad, first 0): ``n`` evenly spaced, or the rig's when None."""
         return self.rig_offsets if n is None else np.arange(n) * 2 * np.pi / n
-
-    @staticmethod
-    def _turned(poses: np.ndarray, dyaw: np.ndarray) -> np.ndarray:
-        """``[K, 7]`` poses -> ``[K, H, 7]`` turned by each of ``dyaw [H]`` about world z."""
-        h = len(dyaw)
-        q = _np_qmul(np.repeat(_np_yaw_quat(dyaw)[None], len(poses), 0), np.repeat(poses[:, None, 3:], h, 1))
-        out = np.repeat(poses[:, None, :], h, 1).copy()
-        out[..., 3:] = canonicalize_quat(q)
-        return out
 
     def heading_similarities(self, z: np.ndarray) -> np.ndarray:
         """Cosine of every node at every heading to unit ``z``: ``[K, H]``."""
@@ -500,160 +273,24 @@ class Planner:
             best = max(best, float((self.kf_emb @ z).max()) - self.config.keyframe_margin)
         return best
 
-    @staticmethod
-    def found_features(hs: np.ndarray, ss: np.ndarray) -> tuple[float, float]:
-        """The inputs of :meth:`confidence` from one query's coarse scores ``hs`` (nodes × headings)
-        and ``ss`` (edge support points × headings): the best score and the peak's prominence
-        ``(max − q99) / std`` over all of them."""
-        s = np.concatenate([hs.ravel(), ss.ravel()])
-        mx = float(s.max())
-        k = int(0.99 * (len(s) - 1))
-        return mx, (mx - float(np.partition(s, k)[k])) / max(float(s.std()), 1e-6)
+    found_features = staticmethod(found_features)
 
     def confidence(self, hs: np.ndarray, ss: np.ndarray, z: np.ndarray) -> float:
-        """Probability (0–1) that the goal ``z`` is on this map, from the coarse scores of one query
-        and, when the bundle has site atoms, how well ``z`` matches its best atom.
+        """Probability (0–1) that the goal ``z`` is on this map (``lamp_core.confidence``)."""
+        return confidence(self.found_calibration, self.atoms, hs, ss, z)
 
-        A present target stands out of the rest of the map; an absent one's best pose is one of many
-        alike, and matches no recurring component of the site's views well. A logistic model of
-        :meth:`found_features` (and :func:`lamp_core.atoms.atom_match`) gives the probability; its
-        weights (``found_calibration`` in the bundle, else ``FOUND_CALIBRATION_ATOMS`` with atoms,
-        ``FOUND_CALIBRATION`` without) were fitted on the simulator's tuning seeds (see
-        ``benchmarks/calibrate_found.py``).
-        """
-        mx, prom = self.found_features(hs, ss)
-        w = self.found_calibration
-        logit = w["b"] + w["w_max"] * mx + w["w_prom"] * prom
-        if "w_atom" in w:  # only with atoms (see __init__)
-            logit += w["w_atom"] * atom_match(self.atoms, z)
-        return float(1.0 / (1.0 + math.exp(-max(min(logit, 50.0), -50.0))))
-
-    # ---------------------------------------------------------------- fine
-    def _fine_candidates(self, node: int, base: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
-        """Candidate poses ``[C, 7]`` around ``base`` (the best-heading pose of coarse goal ``node``)."""
-        rng = np.random.default_rng(cfg.seed + node)
-        # Candidate positions: uniform in a disc at the node's height, kept near visited positions.
-        n = cfg.n_candidates
-        r = cfg.candidate_radius_m * np.sqrt(rng.random(n))
-        a = rng.random(n) * 2 * np.pi
-        pos = np.repeat(base[None, :3], n, 0)
-        pos[:, 0] += r * np.cos(a)
-        pos[:, 1] += r * np.sin(a)
-        d, _ = self._visited_tree.query(pos)
-        pos = pos[d <= cfg.max_offset_from_visited_m]
-        pos = np.concatenate([base[None, :3], pos], 0)
-        # Headings: the node's own orientation rotated about world z.
-        dyaw = self._offsets(cfg.candidate_yaws)
-        nyaw = len(dyaw)
-        quats = _np_qmul(_np_yaw_quat(dyaw), np.repeat(base[None, 3:], nyaw, 0))  # [Y, 4]
-        P = np.concatenate([np.repeat(pos, nyaw, 0), np.tile(quats, (len(pos), 1))], 1)  # [C, 7]
-        P[:, 3:] = canonicalize_quat(P[:, 3:])
-        return P
-
-    def _scores(self, poses: list[np.ndarray], goals: list[np.ndarray], with_kappa: bool = False):
-        """One field pass over the poses of every job (``poses[j] [N_j, 7]``); per job, the cosine
-        of each pose to the job's goal ``goals[j] [d]`` (and, with ``with_kappa``, κ): lists of ``[N_j]``."""
-        sizes = [len(p) for p in poses]
-        with torch.inference_mode():
-            mu, logk = self.field(torch.as_tensor(np.concatenate(poses), dtype=torch.float32, device=self.device))
-            s = [(m @ torch.as_tensor(z, device=self.device)).cpu().numpy()
-                 for m, z in zip(torch.split(mu, sizes), goals)]
-            if not with_kappa:
-                return s
-            return s, [k.cpu().numpy() for k in torch.split(torch.exp(logk), sizes)]
-
-    def _fine_batch(self, jobs: list[tuple[np.ndarray, int, np.ndarray, PlannerConfig]]
-                    ) -> list[tuple[np.ndarray, float, float]]:
-        """The fine stage of several ``(z, node, base, cfg)`` jobs at once: one field pass over all
-        candidates of all jobs, one (batched) Adam refinement per group of equal refinement
-        settings, one field pass over all refined poses. Per job: ``(pose [7], score, κ)``."""
-        if not jobs:
-            return []
-        goals = [j[0] for j in jobs]
-        cands = [self._fine_candidates(node, base, cfg) for _, node, base, cfg in jobs]
-        x0 = [P[np.argsort(-s)[: cfg.refine_top]]  # [B_j, 7] the best candidates of job j
-              for P, s, (*_, cfg) in zip(cands, self._scores(cands, goals), jobs)]
-        xs = [x.copy() for x in x0]
-        groups: dict[tuple, list[int]] = {}
-        for i, (_, _, _, cfg) in enumerate(jobs):
-            if cfg.refine_steps > 0:
-                groups.setdefault((cfg.refine_steps, cfg.refine_lr, cfg.lambda_dist), []).append(i)
-        for (steps, lr, lam), idx in groups.items():
-            Zr = np.repeat(np.stack([jobs[i][0] for i in idx]), [len(x0[i]) for i in idx], 0)
-            out = self._refine(Zr, np.concatenate([x0[i] for i in idx]), steps, lr, lam)
-            for i, x in zip(idx, np.split(out, np.cumsum([len(x0[i]) for i in idx])[:-1])):
-                xs[i] = x
-        for x, (*_, cfg) in zip(xs, jobs):  # keep the refined goals near visited positions
-            x[:, :3] = self.near_visited(x[:, :3], cfg.max_offset_from_visited_m)
-        out = []
-        for x, s, k in zip(xs, *self._scores(xs, goals, with_kappa=True)):
-            j = int(np.argmax(s))
-            out.append((x[j], float(s[j]), float(k[j])))
-        return out
-
+    # ---------------------------------------------------------------- fine (lamp_core.fine)
     def near_visited(self, xyz: np.ndarray, max_offset: float) -> np.ndarray:
-        """Positions ``xyz [N, 3]`` pulled back to within ``max_offset`` m of a visited position."""
-        xyz = np.array(xyz, dtype=np.float64)
-        d, idx = self._visited_tree.query(xyz)
-        far = d > max_offset
-        if far.any():
-            v = self.visited[idx[far]]
-            xyz[far] = v + (xyz[far] - v) * (max_offset / d[far])[:, None]
-        return xyz
+        return self.fine_stage.near_visited(xyz, max_offset)
 
     def approach_view(self, pose: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
-        """``pose [7]`` moved ``cfg.approach_m`` along its optical axis on the floor plane (same
-        orientation and height), kept within ``cfg.max_offset_from_visited_m`` of a visited position."""
-        if cfg.approach_m <= 0:
-            return np.array(pose, dtype=np.float64)
-        out = step_along_view(pose, cfg.approach_m)
-        out[:3] = self.near_visited(out[None, :3], cfg.max_offset_from_visited_m)[0]
-        return out
-
-    @staticmethod
-    def _fine_path(origin: np.ndarray, gpose: np.ndarray, yaw0: float, yaw1: float, n: int
-                   ) -> tuple[np.ndarray, float]:
-        """The fine path ``[n, 7]`` (level camera poses, the last exactly ``gpose``) on the straight
-        line from the graph point ``origin [3]`` to the goal, heading turning from ``yaw0`` (the
-        route's arrival heading) to ``yaw1``; and its length."""
-        t = np.linspace(0.0, 1.0, n)[:, None]
-        pts = np.asarray(origin, dtype=np.float64)[None, :3] * (1 - t) + np.asarray(gpose)[None, :3] * t
-        dyaw = math.remainder(yaw1 - yaw0, 2 * math.pi)
-        poses = np.zeros((n, 7))
-        poses[:, :3] = pts
-        poses[:, 3:] = camera_quat_from_yaw(yaw0 + t[:, 0] * dyaw)
-        poses[-1] = gpose
-        return poses, float(np.linalg.norm(np.asarray(gpose)[:2] - np.asarray(origin)[:2]))
+        return self.fine_stage.approach_view(pose, cfg)
 
     def _refine(self, Z: np.ndarray, x0: np.ndarray, steps: int, lr: float, lam: float) -> np.ndarray:
-        """Adam on ``(dx, dy, dyaw)`` of every row of ``x0 [R, 7]``, maximising ``sim(F(x), Z[r]) −
-        λ·‖dt‖`` for the row's own goal ``Z [R, d]``. The loss is a sum of per-row terms and Adam
-        is elementwise, so rows are optimised independently: batching changes no answer."""
-        dev = self.device
-        t0 = torch.as_tensor(x0[:, :3], dtype=torch.float32, device=dev)
-        q0 = torch.as_tensor(x0[:, 3:], dtype=torch.float32, device=dev)
-        zt = torch.as_tensor(Z, dtype=torch.float32, device=dev)
-        dt = torch.zeros(len(x0), 2, device=dev, requires_grad=True)  # x, y offset (m)
-        dyaw = torch.zeros(len(x0), device=dev, requires_grad=True)
-        opt = torch.optim.Adam([dt, dyaw], lr=lr)
-        # Gradients only w.r.t. the offsets (autograd.grad): the shared field's parameters
-        # are never written, so concurrent queries on one map are safe.
-        for _ in range(steps):
-            t = torch.cat([t0[:, :2] + dt, t0[:, 2:]], 1)
-            q = _qmul(_yaw_quat(dyaw), q0)
-            mu, _ = self.field(torch.cat([t, q], 1))
-            sim = (mu * zt).sum(1)
-            dist = torch.sqrt((dt ** 2).sum(1) + 1e-12)
-            loss = (-(sim) + lam * dist).sum()
-            g_dt, g_yaw = torch.autograd.grad(loss, [dt, dyaw])
-            dt.grad, dyaw.grad = g_dt, g_yaw
-            opt.step()
-        with torch.no_grad():
-            t = torch.cat([t0[:, :2] + dt, t0[:, 2:]], 1)
-            q = _qmul(_yaw_quat(dyaw), q0)
-        out = torch.cat([t, q], 1).double().cpu().numpy()
-        out[:, 3:] = canonicalize_quat(out[:, 3:])
-        return out
+        return self.fine_stage.refine(Z, x0, steps, lr, lam)
+
+    def _fine_batch(self, jobs: list) -> list[tuple[np.ndarray, float, float]]:
+        return self.fine_stage.batch(jobs)
 
     # ---------------------------------------------------------------- query
     def query(self, goal: np.ndarray, start_pose: np.ndarray, config: PlannerConfig | None = None) -> QueryResult:
@@ -805,7 +442,7 @@ class Planner:
         d_end = np.diff(waypoints[:, :2], axis=0)
         moving = np.linalg.norm(d_end, axis=1) > 1e-6
         yaw0 = float(np.arctan2(d_end[moving][-1, 1], d_end[moving][-1, 0])) if moving.any() else yaw1
-        fine_poses, fine_len = self._fine_path(g_pt.point, gpose, yaw0, yaw1, cfg.fine_path_points)
+        fine_poses, fine_len = self.fine_stage.path(g_pt.point, gpose, yaw0, yaw1, cfg.fine_path_points)
         from .vmf import mean_cosine
 
         mc = float(mean_cosine(torch.tensor([gkappa], dtype=torch.float64), self.dim)[0])

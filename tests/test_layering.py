@@ -69,3 +69,10 @@ def test_one_query_runner():
 
     assert not hasattr(s, "run_site_query") and not hasattr(s, "site_answer")
     assert callable(q.run_query) and callable(s.Site.single)
+
+
+def test_no_file_over_600_lines():
+    root = Path(__file__).resolve().parents[1]
+    long = {str(f.relative_to(root)): n for d in ("lamp_core", "app", "web") for f in (root / d).rglob("*.py")
+            if (n := len(f.read_text().splitlines())) > 600}
+    assert not long, long
