@@ -19,6 +19,12 @@ Every map answers with a :class:`BaselineResult` and routes on a :class:`Router`
 C Dijkstra on a :class:`lamp_core.graph.TopoGraph`, like the planner). Memory is counted
 honestly: ``bytes_at_rest`` is what the map needs to answer (stored vectors, poses, cell
 indices and the routing graph's file), ``resident_nbytes`` the query-time caches.
+
+Precision: the stored vectors are kept at a storage precision (:data:`PRECISIONS`, default
+:data:`DEFAULT_PRECISION` = fp16, as the implicit map stores its field, keyframes and atoms)
+and charged at it; the map answers with those rounded values (held in RAM as a float32
+working copy, as the planner holds its float32 caches of the field's outputs). ``"fp32"``
+reproduces the earlier accounting.
 """
 
 from __future__ import annotations
@@ -66,6 +72,24 @@ def file_nbytes(write: Callable[[Path], Any], name: str = "part.npz") -> int:
 def graph_file_nbytes(graph) -> int:
     """Bytes at rest of ``graph`` as the bundle stores it (``graph.npz``)."""
     return file_nbytes(graph.save, "graph.npz")
+
+
+PRECISIONS: dict[str, type] = {"fp16": np.float16, "fp32": np.float32}
+"""Storage precisions of the baselines' vectors."""
+DEFAULT_PRECISION = "fp16"
+"""The baselines' default storage precision: the implicit map's (its field, keyframes and atoms are fp16)."""
+
+
+def precision_dtype(precision: str) -> type:
+    """The numpy dtype of a storage precision name (:data:`PRECISIONS`)."""
+    require(precision in PRECISIONS, "baseline", "precision", precision, f"must be one of {sorted(PRECISIONS)}")
+    return PRECISIONS[precision]
+
+
+def at_precision(a: np.ndarray, precision: str) -> np.ndarray:
+    """``a`` rounded to ``precision`` and held as float32 (the values the map stores, in a
+    working dtype the BLAS multiplies fast)."""
+    return np.asarray(a, dtype=np.float32).astype(precision_dtype(precision)).astype(np.float32)
 
 
 SKIP_ATTRS = ("graph", "field", "map", "meta")
@@ -152,16 +176,20 @@ class NodeMap:
     ``poses [M, 7]``, ``emb [M, d]`` (normalised here). Routing is on ``router``'s graph:
     when ``rows_are_nodes`` the rows are that graph's nodes (no poses stored beyond the
     graph's); otherwise the route ends at the node nearest the chosen pose and goes on
-    straight to it, and the poses are stored (float32) with the vectors.
+    straight to it, and the poses are stored (float32) with the vectors. The vectors are
+    stored at ``precision`` (:data:`PRECISIONS`): ``emb`` holds the rounded values.
     """
 
     def __init__(self, poses: np.ndarray, emb: np.ndarray, router: Router, *, rows_are_nodes: bool = False,
-                 graph_bytes: int | None = None, approach_m: float | None = None):
+                 graph_bytes: int | None = None, approach_m: float | None = None,
+                 precision: str = DEFAULT_PRECISION):
         emb = np.asarray(emb, dtype=np.float32)
         if emb.ndim != 2 or len(emb) != len(poses) or len(emb) == 0:
             raise QueryError(f"node map needs [M, d] embeddings for its {len(poses)} poses, got {emb.shape}",
                              code="NO_BASELINE")
-        self.emb = emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)  # [M, d]
+        self.precision = precision
+        self.emb = at_precision(emb / np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12),
+                                precision)  # [M, d] unit, rounded to the storage precision
         self.poses = np.asarray(poses, dtype=np.float64)  # [M, 7]
         self.dim = int(emb.shape[1])
         self.router = router
@@ -173,9 +201,13 @@ class NodeMap:
         self.approach_m = PlannerConfig.approach_m if approach_m is None else float(approach_m)
         require(self.approach_m >= 0, "NodeMap", "approach_m", approach_m, "must be >= 0")
 
+    def stored_vectors(self) -> np.ndarray:
+        """The vectors as stored at rest (``[M, d]`` at the storage precision)."""
+        return self.emb.astype(precision_dtype(self.precision))
+
     def nbytes(self) -> int:
-        """Bytes of the stored vectors (float32)."""
-        return int(self.emb.nbytes)
+        """Bytes of the stored vectors (at the storage precision)."""
+        return int(self.emb.size * np.dtype(precision_dtype(self.precision)).itemsize)
 
     def bytes_at_rest(self) -> int:
         """Vectors + poses not already in the graph (7 float32 each) + the routing graph's file."""
@@ -208,41 +240,55 @@ class ExplicitNodeMap(NodeMap):
     :class:`lamp_core.lampmap.LampMap` (the bundle's ``explicit.npy``, or ``node_embeddings``,
     e.g. ``capture.embeddings[graph.source_index]``), routed on the same graph."""
 
-    def __init__(self, lamp_map, node_embeddings: np.ndarray | None = None):
+    def __init__(self, lamp_map, node_embeddings: np.ndarray | None = None, precision: str = DEFAULT_PRECISION):
         emb = lamp_map.explicit if node_embeddings is None else node_embeddings
         if emb is None:
             raise QueryError("bundle has no explicit node embeddings (explicit.npy)", code="NO_BASELINE")
-        super().__init__(lamp_map.graph.poses, emb, Router(lamp_map.graph), rows_are_nodes=True)
+        super().__init__(lamp_map.graph.poses, emb, Router(lamp_map.graph), rows_are_nodes=True, precision=precision)
         self.map = lamp_map
 
 
 # --------------------------------------------------------------------------- grid maps
 class GridMap(SplatGrid):
-    """Mean embeddings of the observed cells of a 2-D grid; queries pick the best cell."""
+    """Mean embeddings of the observed cells of a 2-D grid; queries pick the best cell. The
+    cells' vectors are stored at ``precision`` (:data:`PRECISIONS`): ``emb`` holds the rounded values."""
 
     INDEX_BYTES = 4
     """Stored per observed cell beside its vector: its int32 index in the grid."""
 
     def __init__(self, origin: np.ndarray, shape: tuple[int, int], cells: np.ndarray, emb: np.ndarray,
                  counts: np.ndarray, cfg: GridConfig, height: float, *, router: Router,
-                 graph_bytes: int | None = None):
+                 graph_bytes: int | None = None, precision: str = DEFAULT_PRECISION):
         super().__init__(origin, shape, cells, emb, counts, cfg, height)
+        self.precision = precision
+        self.emb = at_precision(self.emb, precision)  # [C, d]
         self.router = router
         self._graph_bytes = graph_bytes
 
     @classmethod
     def build(cls, positions: np.ndarray, yaws: np.ndarray, emb: np.ndarray, lo: np.ndarray, hi: np.ndarray,
               router: Router, cfg: GridConfig | None = None, boxes: np.ndarray | None = None,
-              max_cells: int | None = None, progress: bool = False) -> "GridMap":
+              max_cells: int | None = None, progress: bool = False,
+              precision: str = DEFAULT_PRECISION) -> "GridMap":
         """:meth:`SplatGrid.build` with the routing graph the grid answers on."""
-        return super().build(positions, yaws, emb, lo, hi, cfg, boxes, max_cells, progress, router=router)
+        return super().build(positions, yaws, emb, lo, hi, cfg, boxes, max_cells, progress, router=router,
+                             precision=precision)
+
+    @staticmethod
+    def bytes_per_cell(dim: int, precision: str = DEFAULT_PRECISION) -> int:
+        """Bytes at rest of one observed cell: its vector at ``precision`` and its index."""
+        return dim * np.dtype(precision_dtype(precision)).itemsize + GridMap.INDEX_BYTES
 
     def cell_bytes(self) -> int:
-        return self.dim * 4 + self.INDEX_BYTES
+        return self.bytes_per_cell(self.dim, self.precision)
+
+    def stored_vectors(self) -> np.ndarray:
+        """The cells' vectors as stored at rest (``[C, d]`` at the storage precision)."""
+        return self.emb.astype(precision_dtype(self.precision))
 
     def bytes_at_rest(self) -> int:
-        """Observed cells (float32 vector + int32 index each), the grid's corner, cell size and
-        shape (4 × 8 bytes), and the routing graph's file."""
+        """Observed cells (a vector at the storage precision + an int32 index each), the grid's
+        corner, cell size and shape (4 × 8 bytes), and the routing graph's file."""
         if self._graph_bytes is None:
             self._graph_bytes = graph_file_nbytes(self.router.graph)
         return self.n_cells * self.cell_bytes() + 32 + self._graph_bytes
@@ -272,12 +318,14 @@ class GridMap(SplatGrid):
 
 # --------------------------------------------------------------------------- memory matching
 def match_grid_cells(positions, yaws, lo, hi, cfg: GridConfig, target_bytes: int, fixed_bytes: int,
-                     dim: int, boxes=None, iters: int = 14) -> tuple[GridConfig, int]:
+                     dim: int, boxes=None, iters: int = 14,
+                     precision: str = DEFAULT_PRECISION) -> tuple[GridConfig, int]:
     """Cell size and cell count of the grid whose bytes at rest equal ``target_bytes``
-    (``fixed_bytes``: the routing graph and header) within one cell: the coarsest cell size
+    (``fixed_bytes``: the routing graph and header) within one cell of vectors stored at
+    ``precision`` (:meth:`GridMap.bytes_per_cell`): the coarsest cell size
     (log bisection between ``cfg.cell_m`` and the site's extent) whose grid still observes at
     least that many cells; :meth:`GridMap.build` keeps the most observed of them."""
-    per = dim * 4 + GridMap.INDEX_BYTES
+    per = GridMap.bytes_per_cell(dim, precision)
     want = int((target_bytes - fixed_bytes - 32) // per)
     if want < 1:
         raise QueryError(f"a memory budget of {target_bytes} bytes leaves no room for a grid cell "

@@ -11,7 +11,9 @@ plus overrides. Adding a variant is one line in :func:`default_variants`:
   the graph is re-sampled from the same trained field;
 * ``baseline``: node maps ``{"nodes": "count" | "memory" | "dense" | "fraction", "select":
   <sampling method>[, "fraction": <share of the keyframes>][, "approach_m": <m, default the planner's>]}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
-  :class:`lamp_core.baselines.GridConfig` field.
+  :class:`lamp_core.baselines.GridConfig` field. Both take ``"precision": "fp16" | "fp32"``, the
+  storage precision of their vectors (default fp16, the implicit map's; ``"fp32"`` reproduces
+  the reports before the precision was matched).
 
 Variants whose overrides come to the same configuration are evaluated once.
 """
@@ -134,6 +136,9 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
               baseline={"nodes": "fraction", "fraction": f, "select": "random_node"}) for f in (0.25, 0.5)]
     out += [V("Node dense, goal at the stored pose (no approach step)", "sizes", "node",
               baseline={"nodes": "dense", "approach_m": 0.0})]
+    # The accounting before the precision was matched: fp32 vectors, so fewer nodes in the same bytes.
+    out += [V("Node sparse (memory-matched, random nodes, fp32 vectors)", "sizes", "node",
+              baseline={"nodes": "memory", "select": "random_node", "precision": "fp32"})]
     k = BuildConfig.preset(preset.build_preset).sampling.n_nodes
     if k:
         out += [V(f"Implicit (x{r:g} nodes)", "sizes", "implicit", sampling={"n_nodes": int(k * r)}) for r in (0.5, 2)]

@@ -22,8 +22,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..baselines import (BaselineResult, GridConfig, GridMap, NodeMap, Router, graph_file_nbytes,
-                         match_grid_cells, match_node_count, resident_nbytes)
+from ..baselines import (DEFAULT_PRECISION, BaselineResult, GridConfig, GridMap, NodeMap, Router,
+                         graph_file_nbytes, match_grid_cells, match_node_count, precision_dtype,
+                         resident_nbytes)
 from ..bundle import PART_ROLES, sha256_file
 from ..errors import ConfigError
 from ..evaluate import Scorer, truth_starts
@@ -233,41 +234,43 @@ class SeedRun:
             info.update(bytes_at_rest=implicit_bytes(m, None if g is m.graph else graph_file_nbytes(g)),
                         nodes=g.num_nodes)
             return lm, info
+        prec = v.baseline.get("precision", DEFAULT_PRECISION)  # the baselines' storage precision
         if v.kind == "node":
             mode = v.baseline.get("nodes", "count")
             ap = v.baseline.get("approach_m")  # None: the implicit map's default approach step
+            kw = {"approach_m": ap, "precision": prec}
             if mode == "count":
                 g = self.graph(build, sampling)
-                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, approach_m=ap)
+                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, **kw)
             elif mode == "memory":
                 target = implicit_bytes(m)
                 samp = {**sampling, "method": v.baseline.get("select", "lamp")}
-                per = self.dim * 4
+                per = self.dim * np.dtype(precision_dtype(prec)).itemsize
 
                 def bytes_of(k: int) -> int:
                     return graph_file_nbytes(self.graph(build, samp, k)) + k * per
 
                 k, got = match_node_count(bytes_of, target, self.full.num_nodes)
                 g = self.graph(build, samp, k)
-                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, approach_m=ap)
+                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, **kw)
                 info.update(target_bytes=target, matched_bytes=got)
             elif mode == "fraction":
                 k = max(1, int(round(float(v.baseline.get("fraction", 0.5)) * self.full.num_nodes)))
                 g = self.graph(build, {**sampling, "method": v.baseline.get("select", "random_node")}, k)
-                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, approach_m=ap)
+                nm = NodeMap(g.poses, self.emb[g.source_index], Router(g), rows_are_nodes=True, **kw)
             elif mode == "dense":
-                nm = NodeMap(self.capture.poses, self.emb, Router(m.graph), approach_m=ap)
+                nm = NodeMap(self.capture.poses, self.emb, Router(m.graph), **kw)
             else:
                 raise ConfigError(f"node baseline 'nodes' must be count, memory, fraction or dense, got {mode!r}",
                                   pointer="baseline.nodes")
-            info.update(bytes_at_rest=nm.bytes_at_rest(), nodes=len(nm.poses))
+            info.update(bytes_at_rest=nm.bytes_at_rest(), nodes=len(nm.poses), precision=prec)
             return nm, info
         # grid
         truth = self.truth
         boxes = np.array([[*o["min"][:2], *o["max"][:2]] for o in truth["obstacles"]], dtype=np.float64).reshape(-1, 4)
         lo, hi = np.asarray(truth["bounds"]["min"], float), np.asarray(truth["bounds"]["max"], float)
         hfov = float((self.capture.meta.get("sim_config") or {}).get("hfov_deg", 90.0))
-        opts = {k: val for k, val in v.baseline.items() if k != "cell_m"}
+        opts = {k: val for k, val in v.baseline.items() if k not in ("cell_m", "precision")}
         cell = v.baseline.get("cell_m", self.preset.grid_dense_cell_m)
         gcfg = GridConfig(**{"range_m": self.preset.grid_range_m, "hfov_deg": hfov, **opts,
                              "cell_m": self.preset.grid_dense_cell_m if cell == "memory" else float(cell)})
@@ -278,12 +281,12 @@ class SeedRun:
         if cell == "memory":
             target = implicit_bytes(m)
             gcfg = replace(gcfg, cell_m=max(gcfg.cell_m, 1.0))
-            gcfg, max_cells = match_grid_cells(pos, yaw, lo, hi, gcfg, target, gb, self.dim, boxes)
+            gcfg, max_cells = match_grid_cells(pos, yaw, lo, hi, gcfg, target, gb, self.dim, boxes, precision=prec)
             info["target_bytes"] = target
         gm = GridMap.build(pos, yaw, self.emb, lo, hi, router, gcfg, boxes, max_cells=max_cells,
-                           progress=self.progress)
+                           progress=self.progress, precision=prec)
         gm._graph_bytes = gb
-        info.update(bytes_at_rest=gm.bytes_at_rest(), cell_m=gcfg.cell_m, cells=gm.n_cells)
+        info.update(bytes_at_rest=gm.bytes_at_rest(), cell_m=gcfg.cell_m, cells=gm.n_cells, precision=prec)
         return gm, info
 
     # -- queries -----------------------------------------------------------------------

@@ -73,7 +73,9 @@ def test_grid_cells_hold_the_mean_of_the_cameras_that_saw_them(site):
     cap = site["cap"]
     sel = np.arange(0, len(cap), 7)
     pos, yaw, emb = cap.poses[sel, :3], site["yaw"][sel], cap.embeddings[sel]
-    g = GridMap.build(pos, yaw, emb, site["lo"], site["hi"], Router(site["map"].graph), cfg, site["boxes"])
+    # fp32 storage: the means themselves (fp16 rounds them, test_baseline_precision_is_stored_and_charged).
+    g = GridMap.build(pos, yaw, emb, site["lo"], site["hi"], Router(site["map"].graph), cfg, site["boxes"],
+                      precision="fp32")
     origin, shape = grid_shape(site["lo"], site["hi"], cfg.cell_m)
     seen: dict[int, list[int]] = {}
     for cam, cell in frustum_pairs(pos, yaw, origin, shape, cfg, site["boxes"]):
@@ -116,7 +118,7 @@ def test_node_map_picks_the_brute_force_best(site):
         np.testing.assert_allclose(a.path[-1], a.goal_pose[:3])
         np.testing.assert_allclose(a.path[:-1], res.path[:-1])  # the same route, then straight to the goal
         assert a.length_m == pytest.approx(np.linalg.norm(np.diff(a.path, axis=0), axis=1).sum())
-        assert res.goal_score == pytest.approx(sims[best], abs=1e-5)
+        assert res.goal_score == pytest.approx(sims[best], abs=1e-3)  # fp16 vectors (about 3 digits)
         assert res.goal_node == int(router.nearest(cap.poses[best, :3])[0])
     # On the graph's own nodes the route ends exactly at the chosen node.
     g = m.graph
@@ -124,8 +126,39 @@ def test_node_map_picks_the_brute_force_best(site):
     z = cap.embeddings[g.source_index[5]]
     res = nm.query(z, g.poses[0])
     assert res.goal_node == int(np.argmax(nm.emb @ z)) and res.coarse_nodes[-1] == res.goal_node
-    assert nm.bytes_at_rest() == nm.emb.nbytes + graph_file_nbytes(g)
-    assert dense.bytes_at_rest() == dense.emb.nbytes + len(cap) * 28 + graph_file_nbytes(g)
+    # Vectors are charged at their storage precision (fp16 by default): the stored arrays' bytes.
+    assert nm.bytes_at_rest() == nm.stored_vectors().nbytes + graph_file_nbytes(g)
+    assert dense.bytes_at_rest() == dense.stored_vectors().nbytes + len(cap) * 28 + graph_file_nbytes(g)
+
+
+def test_baseline_precision_is_stored_and_charged(site):
+    cap, m = site["cap"], site["map"]
+    g = m.graph
+    emb = cap.embeddings[g.source_index]
+    n16 = NodeMap(g.poses, emb, Router(g), rows_are_nodes=True)
+    n32 = NodeMap(g.poses, emb, Router(g), rows_are_nodes=True, precision="fp32")
+    assert n16.precision == "fp16" and n16.stored_vectors().dtype == np.float16
+    assert n16.nbytes() == n16.stored_vectors().nbytes == g.num_nodes * emb.shape[1] * 2
+    assert n32.nbytes() == n32.stored_vectors().nbytes == g.num_nodes * emb.shape[1] * 4
+    assert n32.bytes_at_rest() - n16.bytes_at_rest() == g.num_nodes * emb.shape[1] * 2
+    # The answers use the stored (rounded) values: fp16 vectors are the fp32 ones rounded.
+    np.testing.assert_array_equal(n16.emb, n32.emb.astype(np.float16).astype(np.float32))
+    assert not np.array_equal(n16.emb, n32.emb)
+    z = emb[3]
+    assert n16.query(z, g.poses[0]).goal_score == pytest.approx(float(n16.emb[int(np.argmax(n16.emb @ z))] @ z
+                                                                       / np.linalg.norm(z)), abs=1e-6)
+    # Grid cells likewise: a vector at the storage precision and an int32 index each.
+    pos, yaw = cap.poses[:, :3], site["yaw"]
+    cfg = GridConfig(cell_m=4.0, range_m=15.0)
+    g16 = GridMap.build(pos, yaw, cap.embeddings, site["lo"], site["hi"], Router(g), cfg, site["boxes"])
+    g32 = GridMap.build(pos, yaw, cap.embeddings, site["lo"], site["hi"], Router(g), cfg, site["boxes"],
+                        precision="fp32")
+    d = cap.embeddings.shape[1]
+    assert g16.cell_bytes() == d * 2 + 4 and g32.cell_bytes() == d * 4 + 4
+    assert g16.n_cells * g16.cell_bytes() == g16.stored_vectors().nbytes + g16.n_cells * GridMap.INDEX_BYTES
+    np.testing.assert_array_equal(g16.emb, g32.emb.astype(np.float16).astype(np.float32))
+    with pytest.raises(Exception, match="precision"):
+        NodeMap(g.poses, emb, Router(g), rows_are_nodes=True, precision="int8")
 
 
 def test_node_memory_matching_is_equal_within_one_node(site):
@@ -152,10 +185,13 @@ def test_grid_memory_matching_is_equal_within_one_cell(site):
     router = Router(m.graph)
     gb = graph_file_nbytes(m.graph)
     target = 300_000
-    cfg, want = match_grid_cells(cap.poses[:, :3], site["yaw"], site["lo"], site["hi"],
-                                 GridConfig(cell_m=1.0, range_m=15.0), target, gb, d, site["boxes"])
-    g = GridMap.build(cap.poses[:, :3], site["yaw"], cap.embeddings, site["lo"], site["hi"], router, cfg,
-                      site["boxes"], max_cells=want)
-    assert g.n_cells == want
-    assert 0 <= target - g.bytes_at_rest() < g.cell_bytes()
-    assert cfg.cell_m > 1.0  # coarser than the finest cell tried: the budget is small
+    for prec in ("fp16", "fp32"):
+        cfg, want = match_grid_cells(cap.poses[:, :3], site["yaw"], site["lo"], site["hi"],
+                                     GridConfig(cell_m=1.0, range_m=15.0), target, gb, d, site["boxes"],
+                                     precision=prec)
+        g = GridMap.build(cap.poses[:, :3], site["yaw"], cap.embeddings, site["lo"], site["hi"], router, cfg,
+                          site["boxes"], max_cells=want, precision=prec)
+        assert g.n_cells == want
+        assert 0 <= target - g.bytes_at_rest() < g.cell_bytes()
+        assert cfg.cell_m > 1.0  # coarser than the finest cell tried: the budget is small
+        assert want == (target - gb - 32) // GridMap.bytes_per_cell(d, prec)

@@ -182,7 +182,14 @@ def test_seed_run_prepares_every_kind_and_asks_every_query(seed_run):
     assert run.graph({}, {"n_nodes": 60}).num_nodes == 60 and run.graph({}, {"n_nodes": 90}).num_nodes == 90
     target = implicit_bytes(run.lamp_map({}))
     nm, info = run.prepare(Variant("n", "main", "node", baseline={"nodes": "memory", "select": "lamp"}), {}, {}, {})
-    assert info["bytes_at_rest"] <= target < info["bytes_at_rest"] + run.dim * 4 + 400
+    # fp16 vectors: within one node of the target, or every node of the full graph when all fit (tiny site).
+    assert info["bytes_at_rest"] <= target
+    assert target < info["bytes_at_rest"] + run.dim * 2 + 400 or info["nodes"] == run.full.num_nodes
+    assert info["precision"] == "fp16" and nm.nbytes() == nm.stored_vectors().nbytes == info["nodes"] * run.dim * 2
+    n32, i32 = run.prepare(Variant("n", "main", "node", baseline={"nodes": "memory", "select": "lamp",
+                                                                  "precision": "fp32"}), {}, {}, {})
+    assert i32["bytes_at_rest"] <= target < i32["bytes_at_rest"] + run.dim * 4 + 400
+    assert i32["nodes"] < info["nodes"]  # fp32 vectors: fewer nodes fit in the same bytes
     gm, info = run.prepare(Variant("g", "main", "grid", baseline={"cell_m": "memory"}), {}, {}, {})
     assert 0 <= target - info["bytes_at_rest"] < gm.cell_bytes()
     lm, info = run.prepare(Variant("i", "main", "implicit"), {}, {}, {"fine": False})
