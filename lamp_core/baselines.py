@@ -18,7 +18,8 @@
 Every map answers with a :class:`BaselineResult` and routes on a :class:`Router` (scipy's
 C Dijkstra on a :class:`lamp_core.graph.TopoGraph`, like the planner). Memory is counted
 honestly: ``bytes_at_rest`` is what the map needs to answer (stored vectors, poses, cell
-indices and the routing graph's file), ``resident_nbytes`` the query-time caches.
+indices and the routing graph's file), ``resident_nbytes`` the query-time caches and
+``ram_nbytes`` everything a loaded map holds in RAM to answer (:func:`ram_nbytes`).
 
 Precision: the stored vectors are kept at a storage precision (:data:`PRECISIONS`, default
 :data:`DEFAULT_PRECISION` = fp16, as the implicit map stores its field, keyframes and atoms)
@@ -94,34 +95,62 @@ def at_precision(a: np.ndarray, precision: str) -> np.ndarray:
 
 SKIP_ATTRS = ("graph", "field", "map", "meta")
 """Attributes :func:`resident_nbytes` does not follow: what is loaded from rest, not cached."""
+RAM_SKIP_ATTRS = ("map", "meta")
+"""Attributes :func:`ram_nbytes` does not follow (a count-matched node map's bundle, metadata)."""
 
 
-def resident_nbytes(obj: Any, _seen: set[int] | None = None) -> int:
+def resident_nbytes(obj: Any, _seen: set[int] | None = None, *, skip: tuple[str, ...] = SKIP_ATTRS,
+                    modules: bool = False) -> int:
     """Bytes held by the numpy arrays, scipy sparse matrices and KD-trees among ``obj``'s
-    attributes (and inside lists, tuples and dicts of them), not following
-    :data:`SKIP_ATTRS`: the query-time caches an object adds to what was loaded."""
+    attributes (and inside lists, tuples and dicts of them), not following ``skip``
+    (default :data:`SKIP_ATTRS`: the query-time caches an object adds to what was loaded).
+    ``modules``: count torch modules' parameters and buffers and torch tensors too
+    (:func:`ram_nbytes`); otherwise they are skipped."""
     seen = set() if _seen is None else _seen
     if id(obj) in seen:
         return 0
     seen.add(id(obj))
-    if isinstance(obj, np.ndarray):
-        return int(obj.nbytes)
+    if isinstance(obj, np.ndarray):  # a view counts its base array's buffer, once
+        root = obj
+        while isinstance(root.base, np.ndarray):
+            root = root.base
+        if root is obj:
+            return int(obj.nbytes)
+        if id(root) in seen:
+            return 0
+        seen.add(id(root))
+        return int(root.nbytes)
     if issparse(obj):
         return sum(int(getattr(obj, a).nbytes) for a in ("data", "indices", "indptr", "row", "col")
                    if hasattr(obj, a))
     if isinstance(obj, cKDTree):
         return int(obj.data.nbytes + obj.indices.nbytes)
     if isinstance(obj, dict):
-        return sum(resident_nbytes(v, seen) for v in obj.values())
+        return sum(resident_nbytes(v, seen, skip=skip, modules=modules) for v in obj.values())
     if isinstance(obj, (list, tuple)):
-        return sum(resident_nbytes(v, seen) for v in obj)
-    if hasattr(obj, "__dict__") and not isinstance(obj, type):
-        import torch
+        return sum(resident_nbytes(v, seen, skip=skip, modules=modules) for v in obj)
+    import torch
 
-        if isinstance(obj, torch.nn.Module):  # the field's weights are counted at rest
+    if isinstance(obj, torch.Tensor):
+        return int(obj.numel() * obj.element_size()) if modules else 0
+    if isinstance(obj, torch.nn.Module):  # the field's weights: at rest, and in RAM when ``modules``
+        if not modules:
             return 0
-        return sum(resident_nbytes(v, seen) for k, v in vars(obj).items() if k not in SKIP_ATTRS)
+        ts = [t for t in (*obj.parameters(), *obj.buffers()) if id(t) not in seen]
+        seen.update(id(t) for t in ts)
+        return sum(int(t.numel() * t.element_size()) for t in ts)
+    if hasattr(obj, "__dict__") and not isinstance(obj, type):
+        return sum(resident_nbytes(v, seen, skip=skip, modules=modules) for k, v in vars(obj).items()
+                   if k not in skip)
     return 0
+
+
+def ram_nbytes(obj: Any) -> int:
+    """Bytes a loaded map holds in RAM to answer a query: every numpy array, sparse matrix,
+    KD-tree, torch tensor and module weight reachable from ``obj`` (its graph, stored vectors,
+    field weights and query-time caches alike), not following :data:`RAM_SKIP_ATTRS`; each
+    object counted once. For the implicit map pass its planner."""
+    return resident_nbytes(obj, skip=RAM_SKIP_ATTRS, modules=True)
 
 
 # --------------------------------------------------------------------------- routing
@@ -219,6 +248,10 @@ class NodeMap:
     def resident_nbytes(self) -> int:
         return resident_nbytes(self.router) + int(self.row_node.nbytes)
 
+    def ram_nbytes(self) -> int:
+        """Everything held in RAM to answer (:func:`ram_nbytes`): vectors, poses, graph, caches."""
+        return ram_nbytes(self)
+
     def check_goal(self, goal: np.ndarray) -> np.ndarray:
         return Planner.check_goal(self, goal)  # the one goal check (uses self.dim only)
 
@@ -295,6 +328,10 @@ class GridMap(SplatGrid):
 
     def resident_nbytes(self) -> int:
         return resident_nbytes(self.router) + int(self.centres.nbytes + self.counts.nbytes)
+
+    def ram_nbytes(self) -> int:
+        """Everything held in RAM to answer (:func:`ram_nbytes`): cells, vectors, graph, caches."""
+        return ram_nbytes(self)
 
     def check_goal(self, goal: np.ndarray) -> np.ndarray:
         return Planner.check_goal(self, goal)

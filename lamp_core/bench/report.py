@@ -87,7 +87,7 @@ def _absent_stats(rows: list[dict], absent: list[dict]) -> dict[str, Any]:
 
 def aggregate(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """Per variant key: ``{subset: {metric: {mean, std, n}}, sr_ci: {subset: [lo, hi]},
-    time_ms: {mean, p50, p95}, bytes_at_rest, resident_bytes, prepare_s: {mean, std},
+    time_ms: {mean, p50, p95}, bytes_at_rest, ram_bytes, resident_bytes, prepare_s: {mean, std},
     absent: {stat: {mean, std}}, seeds}``."""
     nboot = int(doc.get("bench_preset", {}).get("bootstrap", 1000))
     out: dict[str, dict[str, Any]] = {}
@@ -110,7 +110,7 @@ def aggregate(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
         ms = np.array([r["ms"] for p in per.values() for r in p["rows"]], float)
         a["time_ms"] = {"mean": float(ms.mean()), "p50": float(np.percentile(ms, 50)),
                         "p95": float(np.percentile(ms, 95))} if len(ms) else None
-        for f in ("bytes_at_rest", "resident_bytes", "prepare_s", "nodes", "cells", "cell_m"):
+        for f in ("bytes_at_rest", "ram_bytes", "resident_bytes", "prepare_s", "nodes", "cells", "cell_m"):
             vals = [p.get(f) for p in per.values()]
             if any(v is not None for v in vals):
                 a[f] = _ms(vals)
@@ -163,14 +163,16 @@ def _rows(doc: dict, group: str, kind: str | None = None) -> list[tuple[dict, st
 
 
 def main_table(doc: dict, agg: dict) -> list[str]:
-    lines = ["| Method | Size | Memory (MB) | Caches (MB) | Time (ms) | SR easy | SPL easy | GDist easy (m) | "
-             "SR hard | SPL hard | GDist hard (m) | SR all (95% CI) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| Method | Size | At rest (MB) | RAM at query (MB) | Caches (MB) | Time (ms) | SR easy | SPL easy | "
+             "GDist easy (m) | SR hard | SPL hard | GDist hard (m) | SR all (95% CI) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for v, k in _rows(doc, "main"):
         a = agg.get(k)
         if a is None:
             continue
         e, h = a["easy"], a["hard"]
-        lines.append(f"| {v['name']} | {_size(v, a)} | {_mb(a.get('bytes_at_rest'))} | {_mb(a.get('resident_bytes'))} | "
+        lines.append(f"| {v['name']} | {_size(v, a)} | {_mb(a.get('bytes_at_rest'))} | {_mb(a.get('ram_bytes'))} | "
+                     f"{_mb(a.get('resident_bytes'))} | "
                      f"{_time(a)} | {_f(e['success_rate'])} | "
                      f"{_f(e['spl'])} | {_f(e['gdist_m'])} | {_f(h['success_rate'])} | {_f(h['spl'])} | "
                      f"{_f(h['gdist_m'])} | {_f(a['all']['success_rate'])} {_ci(a)} |")
@@ -190,13 +192,14 @@ def per_seed_table(doc: dict) -> list[str]:
 
 
 def ablation_table(doc: dict, agg: dict, group: str) -> list[str]:
-    lines = ["| Variant | Memory (MB) | Time (ms) | SR all (95% CI) | SR easy | SR hard | SPL | GDist (m) | seeds |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| Variant | At rest (MB) | RAM at query (MB) | Time (ms) | SR all (95% CI) | SR easy | SR hard | SPL | "
+             "GDist (m) | seeds |", "|---|---|---|---|---|---|---|---|---|---|"]
     for v, k in _rows(doc, group):
         a = agg.get(k)
         if a is None:
             continue
-        lines.append(f"| {v['name']} ({_size(v, a)}) | {_mb(a.get('bytes_at_rest'))} | {_time(a)} | "
+        lines.append(f"| {v['name']} ({_size(v, a)}) | {_mb(a.get('bytes_at_rest'))} | {_mb(a.get('ram_bytes'))} | "
+                     f"{_time(a)} | "
                      f"{_f(a['all']['success_rate'])} {_ci(a)} | {_f(a['easy']['success_rate'])} | "
                      f"{_f(a['hard']['success_rate'])} | {_f(a['all']['spl'])} | {_f(a['all']['gdist_m'])} | "
                      f"{len(a['seeds'])} |")
@@ -324,9 +327,14 @@ def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
           f"{si.get('capture_poses', '?')} capture poses. Success within {doc['success_radius_m']:g} m "
           "of the object's centre (floor plane); easy = large objects (≥ 1 m³), hard = small. Cells: mean ± "
           "standard deviation over seeds; the 95% interval of SR is a bootstrap over all asked queries "
-          "(resampled within each seed). Memory: bytes at rest of what answers a query (implicit: field + "
-          "graph + traversal + bundle.json; node maps: vectors + poses + routing graph; grids: observed "
-          "cells + routing graph). Time: one query, goal embedding given (text embedding "
+          "(resampled within each seed). At rest: bytes of what answers a query (implicit: field + "
+          "graph + traversal + keyframes + atoms + bundle.json; node maps: vectors + poses + routing graph; grids: "
+          "observed cells + routing graph); the baselines' vectors at their storage precision (fp16 unless the "
+          "row says fp32, as the implicit map's field, keyframes and atoms). RAM at query: everything the loaded "
+          "map holds to answer (implicit: the field's weights, the planner's float32 caches of the field at the "
+          "nodes' headings and edge support points, the keyframe memory, graph, KD-trees; baselines: their "
+          "vectors as a float32 working copy, poses, graph, KD-trees); caches: the part of it added at query "
+          "time beyond what was loaded. Time: one query, goal embedding given (text embedding "
           f"{si.get('timing', {}).get('text_embed_ms_per_query', float('nan')):.2f} ms a query, the same for "
           "every method).", "",
           "## Main comparison (the paper's table layout)", ""]
@@ -377,12 +385,13 @@ KIND_COLOURS = {"implicit": "tab:red", "node": "tab:blue", "grid": "tab:green"}
 
 
 def plot_memory(doc: dict, agg: dict, path: Path) -> None:
+    """Success rate against memory at rest (left) and RAM at query time (right, where recorded)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(11, 5.5))
+    fig, axes = plt.subplots(1, 2, figsize=(15, 5.5), sharey=True)
     seen: set[str] = set()
     names: list[str] = []
     for v in doc["variants"]:
@@ -394,20 +403,24 @@ def plot_memory(doc: dict, agg: dict, path: Path) -> None:
             continue
         seen.add(v["key"])
         names.append(f"{len(names) + 1:>2}  {v['name']}")
-        ax.errorbar(b / 1e6, sr["mean"], yerr=sr["std"] or 0, fmt="o", color=KIND_COLOURS[v["kind"]], capsize=3)
-        ax.annotate(str(len(names)), (b / 1e6, sr["mean"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
-    for k, c in KIND_COLOURS.items():
-        ax.plot([], [], "o", color=c, label=k)
-    ax.set_xscale("log")
-    ax.set_xlabel("memory at rest (MB, log scale)")
-    ax.set_ylabel("success rate (all queries)")
-    ax.set_ylim(0, 1)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="lower right")
-    ax.set_title(f"success against memory — {doc['preset']}, seeds {', '.join(map(str, doc['seeds']))} "
+        for ax, x in zip(axes, (b, (a.get("ram_bytes") or {}).get("mean"))):
+            if x is None:
+                continue
+            ax.errorbar(x / 1e6, sr["mean"], yerr=sr["std"] or 0, fmt="o", color=KIND_COLOURS[v["kind"]], capsize=3)
+            ax.annotate(str(len(names)), (x / 1e6, sr["mean"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
+    for ax, what in zip(axes, ("memory at rest", "RAM at query time")):
+        for k, c in KIND_COLOURS.items():
+            ax.plot([], [], "o", color=c, label=k)
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{what} (MB, log scale)")
+        ax.set_ylim(0, 1)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="lower right")
+    axes[0].set_ylabel("success rate (all queries)")
+    fig.suptitle(f"success against memory — {doc['preset']}, seeds {', '.join(map(str, doc['seeds']))} "
                  "(simulated sensor)", fontsize=9)
-    fig.text(0.70, 0.95, "\n".join(names), fontsize=7, va="top", family="monospace")
-    fig.tight_layout(rect=(0, 0, 0.69, 1))
+    fig.text(0.75, 0.95, "\n".join(names), fontsize=7, va="top", family="monospace")
+    fig.tight_layout(rect=(0, 0, 0.74, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

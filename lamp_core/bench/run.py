@@ -23,7 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..baselines import (DEFAULT_PRECISION, BaselineResult, GridConfig, GridMap, NodeMap, Router,
-                         graph_file_nbytes, match_grid_cells, match_node_count, precision_dtype,
+                         graph_file_nbytes, match_grid_cells, match_node_count, precision_dtype, ram_nbytes,
                          resident_nbytes)
 from ..bundle import PART_ROLES, sha256_file
 from ..errors import ConfigError
@@ -438,6 +438,10 @@ def run_bench(preset: str | BenchPreset, seeds: list[int], *, cache: str | Path,
             info["queries_s"] = time.perf_counter() - t
             info["resident_bytes"] = int(resident_nbytes(method.planner) if v.kind == "implicit"
                                          else method.resident_nbytes())
+            # Everything the loaded map holds in RAM to answer: for the implicit map the planner's
+            # float32 caches of the field (node headings, edge support points), the keyframe memory,
+            # the field's weights and the graph; for the baselines their vectors, poses, graph, caches.
+            info["ram_bytes"] = int(ram_nbytes(method.planner) if v.kind == "implicit" else method.ram_nbytes())
             results[key]["per_seed"][str(seed)] = {**info, "rows": rows, "absent": absent}
             if figs:
                 figures[key] = {"seed": seed, "paths": figs}

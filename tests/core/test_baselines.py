@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lamp_core.baselines import (GridConfig, GridMap, NodeMap, Router, frustum_pairs, graph_file_nbytes,
-                                 grid_shape, match_grid_cells, match_node_count)
+                                 grid_shape, match_grid_cells, match_node_count, ram_nbytes, resident_nbytes)
 from lamp_core.geometry import wrap_angle, yaw_from_camera_quat
 from lamp_core.sim import segments_hit_boxes
 
@@ -195,3 +195,19 @@ def test_grid_memory_matching_is_equal_within_one_cell(site):
         assert 0 <= target - g.bytes_at_rest() < g.cell_bytes()
         assert cfg.cell_m > 1.0  # coarser than the finest cell tried: the budget is small
         assert want == (target - gb - 32) // GridMap.bytes_per_cell(d, prec)
+
+
+def test_ram_counter_on_a_fixture():
+    """RAM at query time counts every array, tensor and module weight once; the caches counter
+    skips what was loaded (graph, field)."""
+    import types
+
+    import torch
+
+    shared = np.zeros((10, 4), np.float32)  # 160 bytes, reachable twice (once through a view)
+    lin = torch.nn.Linear(3, 2)  # 8 parameters, float32: 32 bytes
+    graph = types.SimpleNamespace(poses=np.zeros((5, 7)))  # 280 bytes
+    obj = types.SimpleNamespace(a=shared, b=[shared[:, None], {"c": np.zeros(3, np.int64)}], field=lin, graph=graph,
+                                net=lin, t=torch.zeros(4, dtype=torch.float16), meta={"x": np.zeros(100)})
+    assert ram_nbytes(obj) == 160 + 24 + 32 + 280 + 8
+    assert resident_nbytes(obj) == 160 + 24

@@ -80,6 +80,7 @@ def _fixture_doc() -> dict:
             absent = [{"absent": j, "name": "x", "text": "t", "start": 0, "score": 0.4 + 0.01 * j, "found": j % 2 == 0,
                        "confidence": 0.3, "ms": 1.0} for j in range(5)]
             per[seed] = {"rows": rows, "absent": absent, "bytes_at_rest": int(1e6 * (i + 1)), "resident_bytes": 1000,
+                         "ram_bytes": int(3e6 * (i + 1)),
                          "prepare_s": 0.1, "nodes": 100, "queries_s": 0.1,
                          **({"cells": 500, "cell_m": 2.0} if '"grid"' in k else {})}
         results[k] = {"per_seed": per}
@@ -124,6 +125,11 @@ def test_report_writer_produces_every_table(tmp_path):
     assert agg[k]["absent"]["auc"]["mean"] is not None
     assert agg[k]["absent"]["rejected_absent"]["mean"] == pytest.approx(0.4)
     assert f"{agg[k]['all']['success_rate']['mean']:.2f} ± " in md
+    # RAM at query time beside the bytes at rest, in the main table and the ablation tables.
+    assert agg[k]["ram_bytes"]["mean"] == 3e6 and agg[k]["bytes_at_rest"]["mean"] == 1e6
+    assert md.count("| At rest (MB) | RAM at query (MB) |") == 1 + sum(
+        any(v["group"] == g for v in doc["variants"]) for g in GROUPS if g not in ("main", "samplers"))
+    assert "| 1 | 3 | 0.001 |" in md  # row 0: at rest, RAM, caches (MB)
     assert aggregate(doc).keys() == agg.keys()
 
 
@@ -194,6 +200,16 @@ def test_seed_run_prepares_every_kind_and_asks_every_query(seed_run):
     assert 0 <= target - info["bytes_at_rest"] < gm.cell_bytes()
     lm, info = run.prepare(Variant("i", "main", "implicit"), {}, {}, {"fine": False})
     assert info["bytes_at_rest"] == target and not lm.planner_config.fine
+    # RAM at query time: the planner's caches of the field, its weights and graph; the baselines' vectors.
+    import torch
+
+    from lamp_core.baselines import ram_nbytes, resident_nbytes
+
+    pl = lm.planner
+    w = sum(t.numel() * t.element_size() for t in (*pl.field.parameters(), *pl.field.buffers()))
+    assert ram_nbytes(pl) >= (pl.heading_mu.nbytes + pl.sup_mu.nbytes + pl.kf_emb.nbytes + pl.graph.poses.nbytes + w)
+    assert ram_nbytes(pl) > resident_nbytes(pl) > 0 and isinstance(pl.field, torch.nn.Module)
+    assert nm.ram_nbytes() >= nm.emb.nbytes + nm.row_node.nbytes and gm.ram_nbytes() >= gm.emb.nbytes + gm.cells.nbytes
     rows, absent, figs = run.ask(gm, figures=True)
     assert len(rows) == len(run.present) * len(run.start_poses) and len(absent) == len(run.absent)
     assert len(figs) == len(run.figure_queries) and figs[0]["map"]
