@@ -9,6 +9,8 @@ plus overrides. Adding a variant is one line in :func:`default_variants`:
   retrained (and cached) for each distinct set;
 * ``sampling``: :class:`lamp_core.sampling.SamplingConfig` fields (``method``, ``weights``):
   the graph is re-sampled from the same trained field;
+* ``without``: bundle parts the implicit map answers without (``"keyframes"``, ``"atoms"``):
+  neither loaded nor charged (the paper's map has neither);
 * ``baseline``: node maps ``{"nodes": "count" | "memory" | "dense" | "fraction", "select":
   <sampling method>[, "fraction": <share of the keyframes>][, "approach_m": <m, default the planner's>]}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
   :class:`lamp_core.baselines.GridConfig` field. Both take ``"precision": "fp16" | "fp32"``, the
@@ -29,6 +31,8 @@ from ..config import require, require_int
 from ..presets import fields as preset_fields
 
 KINDS = ("implicit", "node", "grid")
+OPTIONAL_PARTS = ("keyframes", "atoms")
+"""Bundle part roles an implicit row can answer without (:attr:`Variant.without`)."""
 GROUPS = ("main", "sizes", "samplers", "coarse", "fine", "prior", "field")
 """Tables of the report, in order."""
 
@@ -45,9 +49,14 @@ class Variant:
     build: dict[str, Any] = field(default_factory=dict)
     sampling: dict[str, Any] = field(default_factory=dict)
     baseline: dict[str, Any] = field(default_factory=dict)
+    without: tuple[str, ...] = ()
+    """Bundle parts (of :data:`OPTIONAL_PARTS`) the implicit map answers without: not loaded, not charged."""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "without", tuple(self.without))
         require(self.kind in KINDS, "Variant", "kind", self.kind, f"must be one of {KINDS}")
+        require(set(self.without) <= set(OPTIONAL_PARTS) and (self.kind == "implicit" or not self.without),
+                "Variant", "without", self.without, f"implicit rows only, parts of {OPTIONAL_PARTS}")
         require(self.group in GROUPS, "Variant", "group", self.group, f"must be one of {GROUPS}")
         require(self.kind == "implicit" or not self.planner, "Variant", "planner", self.planner,
                 "planner overrides apply to the implicit map only")
@@ -114,6 +123,12 @@ SAMPLERS: tuple[tuple[str, dict[str, Any]], ...] = (
 """The paper's node-selection study: four graph samplers and the LAMP score's ablations."""
 
 
+HEADLINE = "Implicit: field + keyframe memory (this project's default; a hybrid: keyframes are stored raw embeddings)"
+"""The headline row's label: what this project's default map adds beyond the paper's."""
+PAPER_LAMP = "Implicit: LAMP as in the paper (field only, nodes store poses; sampled search + Adam)"
+"""The paper's LAMP as its own row."""
+
+
 def default_variants(preset: BenchPreset) -> list[Variant]:
     """Every row of the report (see the module docstring to add one)."""
     from ..build import BuildConfig
@@ -127,7 +142,13 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V("Node sparse (memory-matched, random nodes)", "main", "node",
           baseline={"nodes": "memory", "select": "random_node"}),
         V("Node sparse (same nodes as implicit)", "main", "node", baseline={"nodes": "count"}),
-        V("Implicit (LAMP)", "main", "implicit"),
+        V(HEADLINE, "main", "implicit"),
+        # The paper's LAMP: nodes store poses only (no keyframe memory, no site atoms, no edge support
+        # points, the stored heading only); its fine stage: sampled local search, then 15 Adam steps on
+        # sim − λ·dist; the goal is the refined viewing pose (no approach step).
+        V(PAPER_LAMP, "main", "implicit", without=("keyframes", "atoms"),
+          planner={"keyframes": False, "edge_support_m": 0.0, "coarse_headings": 1, "fine": True,
+                   "refine_steps": 15, "approach_m": 0.0}),
         V(f"Grid dense ({dense:g} m)", "main", "grid", baseline={"cell_m": dense}),
         V("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"}),
     ]
@@ -149,7 +170,7 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V("paper: nodes only", "coarse", "implicit", planner={"coarse_headings": 1, "edge_support_m": 0.0}),
         V("+ rig headings", "coarse", "implicit", planner={"edge_support_m": 0.0}),
         V("+ edge support points", "coarse", "implicit"),
-        V("without the keyframe memory", "coarse", "implicit", planner={"keyframes": False}),
+        V("without the keyframe memory", "coarse", "implicit", planner={"keyframes": False}, without=("keyframes",)),
         V("+ splat region (2 m cells, 10 m)", "coarse", "implicit",
           planner={"coarse_splat_cell_m": 2.0, "coarse_splat_range_m": 10.0}),
         V("coarse pose (no approach step, no field search)", "fine", "implicit", planner={"approach_m": 0.0}),

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..evaluate import summarize
 from ..fsio import atomic_write_text
-from .config import GROUPS, SAMPLERS
+from .config import GROUPS, HEADLINE, SAMPLERS
 
 SUBSETS = ("all", "easy", "hard")
 METRICS = ("success_rate", "spl", "gdist_m")
@@ -273,11 +273,11 @@ def paired_difference(doc: dict, key_a: str, key_b: str, sub: str = "all", n: in
 
 CLAIMS = (
     # (claim, row a, row b, the paper's SR easy a - b)
-    ("implicit beats the memory-matched sparse node map", "Implicit (LAMP)",
+    ("implicit beats the memory-matched sparse node map", HEADLINE,
      "Node sparse (memory-matched, LAMP nodes)", 0.67 - 0.41),
-    ("implicit beats the memory-matched sparse grid", "Implicit (LAMP)", "Grid sparse (memory-matched)", 0.67 - 0.08),
-    ("the dense grid beats implicit (at many times its memory)", "Grid dense (0.5 m)", "Implicit (LAMP)", 0.83 - 0.67),
-    ("implicit is on a par with the dense node map", "Implicit (LAMP)", "Node dense (every capture pose)", 0.67 - 0.67),
+    ("implicit beats the memory-matched sparse grid", HEADLINE, "Grid sparse (memory-matched)", 0.67 - 0.08),
+    ("the dense grid beats implicit (at many times its memory)", "Grid dense (0.5 m)", HEADLINE, 0.83 - 0.67),
+    ("implicit is on a par with the dense node map", HEADLINE, "Node dense (every capture pose)", 0.67 - 0.67),
     ("LAMP's score (all three) beats random nodes for the implicit map", "all three", "RN", 0.51 - 0.48),
 )
 

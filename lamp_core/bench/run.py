@@ -80,7 +80,7 @@ def normalise(v: Variant, base_build) -> tuple[dict, dict, dict]:
 def variant_key(v: Variant, base_build) -> str:
     b, s, p = normalise(v, base_build)
     return canonical({"kind": v.kind, "build": b, "sampling": s if v.kind != "grid" else {},
-                      "planner": p, "baseline": v.baseline})
+                      "planner": p, "baseline": v.baseline, **({"without": sorted(v.without)} if v.without else {})})
 
 
 # --------------------------------------------------------------------------- caching
@@ -124,13 +124,15 @@ ANSWERING_ROLES = ("field", "graph", "traversal", "keyframes", "atoms")
 """Bundle part roles (``lamp_core.bundle.PART_ROLES``) that answer a query."""
 
 
-def implicit_bytes(lamp_map, graph_bytes: int | None = None) -> int:
+def implicit_bytes(lamp_map, graph_bytes: int | None = None, without: tuple[str, ...] = ()) -> int:
     """Bytes at rest of what the implicit map answers with: the bundle's parts of the roles in
     :data:`ANSWERING_ROLES` (field, graph, traversal: the fine stage's visited positions, the
     keyframe memory, the site atoms) and bundle.json (normalisation, rig); no evaluation or display files.
-    ``graph_bytes`` replaces the bundle graph's (a re-sampled graph)."""
+    ``graph_bytes`` replaces the bundle graph's (a re-sampled graph); ``without``: roles left out
+    (a row that answers without the keyframe memory or the site atoms)."""
     sizes = lamp_map.meta.get("sizes") or {}
-    b = sum(int(n) for f, n in sizes.items() if PART_ROLES.get(f) in ANSWERING_ROLES and f != "graph.npz")
+    roles = tuple(r for r in ANSWERING_ROLES if r not in without)
+    b = sum(int(n) for f, n in sizes.items() if PART_ROLES.get(f) in roles and f != "graph.npz")
     b += int(sizes.get("graph.npz", 0)) if graph_bytes is None else int(graph_bytes)
     if lamp_map.path is not None and (Path(lamp_map.path) / "bundle.json").is_file():
         b += (Path(lamp_map.path) / "bundle.json").stat().st_size
@@ -228,10 +230,12 @@ class SeedRun:
         info: dict[str, Any] = {}
         if v.kind == "implicit":
             g = self.graph(build, sampling)
-            lm = LampMap(m.meta, m.field, g, traversal=m.traversal, path=m.path, keyframes=m.keyframes, atoms=m.atoms,
+            wo = tuple(v.without)
+            lm = LampMap(m.meta, m.field, g, traversal=m.traversal, path=m.path,
+                         keyframes=None if "keyframes" in wo else m.keyframes, atoms=None if "atoms" in wo else m.atoms,
                          planner_config=PlannerConfig().replace(**planner))
             _ = lm.planner  # the coarse-stage caches, outside the query timings
-            info.update(bytes_at_rest=implicit_bytes(m, None if g is m.graph else graph_file_nbytes(g)),
+            info.update(bytes_at_rest=implicit_bytes(m, None if g is m.graph else graph_file_nbytes(g), wo),
                         nodes=g.num_nodes)
             return lm, info
         prec = v.baseline.get("precision", DEFAULT_PRECISION)  # the baselines' storage precision

@@ -9,7 +9,8 @@ import pytest
 
 from lamp_core.bench.config import BENCH_PRESETS, GROUPS, SAMPLERS, Variant, default_variants
 from lamp_core.bench.report import GROUP_TITLES, aggregate, auc, bootstrap_ci, write_report
-from lamp_core.bench.run import build_config, reweighted, variant_key
+from lamp_core.bench.run import build_config, normalise, reweighted, variant_key
+from lamp_core.bundle import PART_ROLES
 from lamp_core.build import BuildConfig
 
 
@@ -210,6 +211,19 @@ def test_seed_run_prepares_every_kind_and_asks_every_query(seed_run):
     assert ram_nbytes(pl) >= (pl.heading_mu.nbytes + pl.sup_mu.nbytes + pl.kf_emb.nbytes + pl.graph.poses.nbytes + w)
     assert ram_nbytes(pl) > resident_nbytes(pl) > 0 and isinstance(pl.field, torch.nn.Module)
     assert nm.ram_nbytes() >= nm.emb.nbytes + nm.row_node.nbytes and gm.ram_nbytes() >= gm.emb.nbytes + gm.cells.nbytes
+    # The paper's LAMP: no keyframe memory, no site atoms (neither loaded nor charged), nodes only.
+    from lamp_core.bench.config import PAPER_LAMP
+
+    pv = next(v for v in default_variants(BENCH_PRESETS["tiny"]) if v.name == PAPER_LAMP)
+    sizes = run.lamp_map({}).meta["sizes"]
+    kept = sum(int(n) for f, n in sizes.items() if PART_ROLES.get(f) in ("keyframes", "atoms"))
+    pm, pinfo = run.prepare(pv, {}, {}, normalise(pv, run.base_cfg)[2])
+    assert pinfo["bytes_at_rest"] == target - kept and pm.keyframes is None and pm.atoms is None
+    pp = pm.planner
+    assert len(pp.kf_emb) == 0 and len(pp.sup_pos) == 0 and pp.heading_mu.shape[1] == 1 and pp.atoms is None
+    assert pp.config.fine and pp.config.refine_steps == 15 and pp.config.approach_m == 0.0
+    assert variant_key(pv, run.base_cfg) != variant_key(Variant("x", "main", "implicit", planner=pv.planner),
+                                                        run.base_cfg)
     rows, absent, figs = run.ask(gm, figures=True)
     assert len(rows) == len(run.present) * len(run.start_poses) and len(absent) == len(run.absent)
     assert len(figs) == len(run.figure_queries) and figs[0]["map"]
