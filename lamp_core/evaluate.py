@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .baselines import ExplicitNodeMap
+from .baselines import DEFAULT_PRECISION, ExplicitNodeMap, precision_dtype
 from .config import require_int
 from .encoders import get_encoder
 from .geometry import camera_quat_from_yaw
@@ -158,7 +158,8 @@ def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, 
     memory = {
         "implicit_bytes": field_b + graph_b,
         "explicit_bytes": graph_b + (explicit.nbytes() if explicit is not None else 0),
-        "dense_explicit_bytes": graph_b + n_caps * lamp_map.dim * 4,
+        # At the baselines' storage precision (fp16 by default, as the field; lamp_core.baselines).
+        "dense_explicit_bytes": graph_b + n_caps * lamp_map.dim * np.dtype(precision_dtype(DEFAULT_PRECISION)).itemsize,
         "field_bytes": field_b, "graph_bytes": graph_b,
     }
     out: dict[str, Any] = {
