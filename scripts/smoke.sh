@@ -79,13 +79,14 @@ p, q = g["pose"]["position"], g["pose"]["orientation"]
 assert all(math.isfinite(p[k]) for k in "xyz"), g
 assert abs(math.sqrt(sum(q[k] ** 2 for k in "xyzw")) - 1) < 1e-5, g
 assert isinstance(g["yaw"], float) and g["level_name"], g
-assert len(d["coarse_path"]["nodes"]) > 0 and len(d["coarse_path"]["waypoints"]) > 0, d["coarse_path"]
+assert len(d["coarse_path"]["node_ids"]) > 0 and len(d["coarse_path"]["waypoints"]) > 0, d["coarse_path"]
+assert d["detail"] == "lean" and d["candidates"] is None and d["legs"] == [], "a lean one-level answer (0.2.0)"
 assert len(d["fine_path"]["poses"]) > 0, d["fine_path"]
 assert d["simulated"] is True
 nav = d["nav_path"]  # nav_msgs/Path for Nav2: map frame, ends at the goal's base_link pose
 assert nav["header"]["frame_id"] == "map" and nav["poses"] and nav["poses"][-1]["pose"] == g["pose"], nav["header"]
 print(f"smoke: goal at ({p['x']:.2f}, {p['y']:.2f}, {p['z']:.2f}) yaw {g['yaw']:.2f} score {g['score']:.3f}; "
-      f"coarse {len(d['coarse_path']['nodes'])} nodes / {d['coarse_path']['length_m']:.1f} m; "
+      f"coarse {len(d['coarse_path']['node_ids'])} nodes / {d['coarse_path']['length_m']:.1f} m; "
       f"fine {len(d['fine_path']['poses'])} poses; {d['timing_ms']['total']:.0f} ms")
 PY
 
