@@ -83,7 +83,7 @@ def cmd_build(args) -> int:
 def cmd_query(args) -> int:
     from .bundle import load_bundle
     from .query import default_start, run_query
-    from .site import Site, find_site_file, load_site
+    from .site import Site, find_site_file, load_site  # per command, as every command here: `lamp --help` stays light
 
     site_file = None if (Path(args.bundle) / "bundle.json").is_file() else find_site_file(args.bundle)
     # A site file's every level, or the bundle as a one-level site: one runner either way.

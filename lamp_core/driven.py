@@ -78,11 +78,6 @@ class EdgeLocator:
         self._node_tree = cKDTree(self.node_pos[:, :2]) if len(self.node_pos) else None
         self.spacing_m = float(spacing_m)
 
-    def nbytes(self) -> int:
-        """Resident bytes of the index (for memory accounting)."""
-        arrays = (self.seg_a, self.seg_b, self.seg_edge, self.seg_arc, self._owner, self.lengths)
-        return int(sum(a.nbytes for a in arrays) + (self._tree.data.nbytes * 2 if self._tree is not None else 0))
-
     def locate(self, position) -> GraphPoint:
         """The point of the graph nearest ``position`` (``[>=2]``, floor plane)."""
         p = np.asarray(position, dtype=np.float64).reshape(-1)
@@ -145,12 +140,27 @@ class Route:
     length_m: float
 
 
-def _ends(locator: EdgeLocator, gp: GraphPoint) -> list[tuple[int, float]]:
+def nearer_end(edges: np.ndarray, lengths: np.ndarray, edge: int, arc: float) -> int:
+    """The end of ``edge`` nearer, along the edge, to the point ``arc`` metres from its ``u`` end."""
+    u, v = (int(x) for x in edges[edge])
+    return u if float(arc) <= float(lengths[edge]) - float(arc) else v
+
+
+def edge_ends(locator: EdgeLocator, gp: GraphPoint) -> list[tuple[int, float]]:
     """``(node, metres along the edge from the point to it)`` for the ends a point can leave by."""
     if gp.node >= 0 or gp.edge < 0:
         return [(gp.node, 0.0)]
     u, v = (int(x) for x in locator.edges[gp.edge])
     return [(u, gp.arc), (v, float(locator.lengths[gp.edge]) - gp.arc)]
+
+
+def to_end(locator: EdgeLocator, polylines: list[np.ndarray], gp: GraphPoint, end: int) -> np.ndarray:
+    """The driven points from graph point ``gp`` along its edge to the edge's end ``end`` (``[0, 3]`` when
+    ``gp`` is a node)."""
+    if gp.node >= 0 or gp.edge < 0:
+        return np.zeros((0, 3))
+    u = int(locator.edges[gp.edge][0])
+    return locator.piece(polylines[gp.edge], gp.edge, gp.arc, 0.0 if end == u else float(locator.lengths[gp.edge]))
 
 
 def route_between(locator: EdgeLocator, polylines: list[np.ndarray], shortest_paths: ShortestPaths,
@@ -166,23 +176,15 @@ def route_between(locator: EdgeLocator, polylines: list[np.ndarray], shortest_pa
     if a.edge >= 0 and a.edge == b.edge and a.node < 0 and b.node < 0:
         pts = locator.piece(polylines[a.edge], a.edge, a.arc, b.arc)
         best = (abs(b.arc - a.arc), [], pts)
-    for na, la in _ends(locator, a):
+    for na, la in edge_ends(locator, a):
         dist, _ = shortest_paths(na)
-        for nb, lb in _ends(locator, b):
+        for nb, lb in edge_ends(locator, b):
             c = la + float(dist[nb]) + lb
             if not math.isfinite(c) or (best is not None and c >= best[0] - 1e-9):
                 continue
             nodes = path_nodes(na, nb)
-            parts = []
-            if a.node < 0 and a.edge >= 0:
-                u = int(locator.edges[a.edge][0])
-                parts.append(locator.piece(polylines[a.edge], a.edge, a.arc, 0.0 if na == u else
-                                           float(locator.lengths[a.edge])))
-            parts.append(node_polyline(nodes))
-            if b.node < 0 and b.edge >= 0:
-                u = int(locator.edges[b.edge][0])
-                parts.append(locator.piece(polylines[b.edge], b.edge, 0.0 if nb == u else
-                                           float(locator.lengths[b.edge]), b.arc))
+            parts = [to_end(locator, polylines, a, na), node_polyline(nodes)]
+            parts.append(to_end(locator, polylines, b, nb)[::-1])
             best = (c, nodes, np.concatenate(parts, 0))
     if best is None:
         return None

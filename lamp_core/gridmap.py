@@ -18,6 +18,7 @@ from scipy.sparse import csr_matrix
 
 from .config import require, require_nonneg, require_positive
 from .errors import QueryError
+from .geometry import segments_hit_boxes
 
 
 @dataclass(frozen=True)
@@ -53,8 +54,6 @@ def frustum_pairs(positions: np.ndarray, yaws: np.ndarray, origin: np.ndarray, s
     ``cfg.occlusion``) the segment camera -> centre crosses no box interior
     (:func:`lamp_core.geometry.segments_hit_boxes`). Cells are ``iy * nx + ix`` of a grid of
     ``shape = (ny, nx)`` cells of side ``cfg.cell_m`` whose corner is ``origin [2]``."""
-    from .geometry import segments_hit_boxes
-
     ny, nx = shape
     c = cfg.cell_m
     pos = np.asarray(positions, dtype=np.float64)[:, :2]  # [N, 2]

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from .errors import QueryError
 from .confidence import FOUND_CALIBRATION, FOUND_CALIBRATION_ATOMS, calibration_for, confidence, found_features  # noqa: F401
 from .coarse import keyframe_memory, splat_grid, splat_region, support_points, turned
-from .driven import EdgeLocator, GraphPoint, Route, route_between
+from .driven import EdgeLocator, GraphPoint, Route, nearer_end, route_between
 from .fine import FineStage
 from .planner_config import PlannerConfig
 from .geometry import quat_to_matrix, yaw_from_camera_quat
@@ -201,8 +201,7 @@ class Planner:
         """The node at graph point ``gp``, or the end of its edge nearer along the edge."""
         if gp.node >= 0 or gp.edge < 0:
             return int(gp.node)
-        u, v = (int(x) for x in self.graph.edges[gp.edge])
-        return u if gp.arc <= float(self.locator.lengths[gp.edge]) - gp.arc else v
+        return nearer_end(self.graph.edges, self.locator.lengths, gp.edge, gp.arc)
 
     def shortest_paths(self, start: int) -> tuple[np.ndarray, np.ndarray]:
         """Shortest traversed distance from ``start`` to every node and the predecessor tree
@@ -409,9 +408,7 @@ class Planner:
 
     def _support_end(self, j: int) -> int:
         """The end of support point ``j``'s edge nearer along the edge (the node it is reported by)."""
-        e = int(self.sup_edge[j])
-        u, v = (int(x) for x in self.graph.edges[e])
-        return u if float(self.sup_arc[j]) <= float(self.graph.lengths[e]) - float(self.sup_arc[j]) else v
+        return nearer_end(self.graph.edges, self.graph.lengths, int(self.sup_edge[j]), float(self.sup_arc[j]))
 
     def _finish(self, start: np.ndarray, cfg: PlannerConfig, co: dict, fine: list | None,
                 timing: dict[str, float]) -> QueryResult:

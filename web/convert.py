@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from lamp_core.errors import LampError
-from lamp_core.query import ros_pose
+from lamp_core.ros import ros_pose
 
 
 class ResponseError(LampError, ValueError):
@@ -108,7 +108,7 @@ def path_points(response: dict) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(response, dict) and response.get("coarse_path") is None and legs:
         src, ptr = legs[-1], f"/legs/{len(legs) - 1}"
     coarse = _member(src, "coarse_path", ptr)
-    fine = src.get("fine_path") or {} if isinstance(src, dict) else {}
+    fine = src.get("fine_path") or {}
     return (_positions(coarse.get("waypoints"), f"{ptr}/coarse_path/waypoints"),
             _positions(fine.get("poses"), f"{ptr}/fine_path/poses"))
 

@@ -9,7 +9,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from .. import presets
 from ..errors import ConfigError
+from .config import GROUPS
 
 
 def _seeds(s: str) -> list[int]:
@@ -57,8 +59,6 @@ def cmd_bench_paper(args) -> int:
 
 
 def add_bench_subparser(sub) -> None:
-    from .. import presets
-    from .config import GROUPS
 
     b = sub.add_parser("bench", help="benchmarks (simulated sites)")
     bs = b.add_subparsers(dest="bench_command", required=True)

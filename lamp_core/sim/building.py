@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from ..encoders import MINILM_ID, get_encoder
 from ..config import require, require_int, require_positive
 from ..errors import LampError
 from .catalogue import CATALOGUE, Category, _c
@@ -203,8 +204,6 @@ def simulate_building(seed: int = 0, encoder=None, *, bcfg: BuildingConfig | Non
     bcfg = bcfg or BuildingConfig()
     base = sim_config("building", seed, **(cfg_overrides or {}))
     if encoder is None:
-        from ..encoders import MINILM_ID, get_encoder
-
         encoder = get_encoder(MINILM_ID)
     plan = object_plan(base, bcfg, seed)
     captures, truths = {}, {}

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from ..encoders import MINILM_ID, get_encoder
 from ..capture import Capture
 from ..errors import ConfigError
 from ..floorplan import plan_from_boxes
@@ -31,8 +32,6 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None,
     if seed is not None:
         cfg = replace(cfg, seed=seed)
     if encoder is None:
-        from ..encoders import MINILM_ID, get_encoder
-
         encoder = get_encoder(MINILM_ID)
     streams = _rng_streams(cfg.seed)
     if world is None:

@@ -11,7 +11,9 @@ from typing import Any
 
 import numpy as np
 
+from ..driven import edge_ends, to_end
 from ..errors import QueryError
+from ..geometry import camera_quat_from_yaw
 from .joined import JoinedGraph
 from .spec import DoorPose, SiteConfig, SiteError, SiteLevel, SiteSpec, load_site_file, write_site_file
 
@@ -157,8 +159,6 @@ class Site:
         key = (level, pose.x, pose.y, pose.yaw)
         hit = self._door_poses.get(key)
         if hit is None:
-            from ..geometry import camera_quat_from_yaw
-
             z = float(np.median(self.maps[level].graph.poses[:, 2]))
             hit = np.concatenate([[pose.x, pose.y, z], camera_quat_from_yaw(float(pose.yaw))])
             self._door_poses[key] = hit
@@ -185,9 +185,11 @@ class Site:
         goal_lv = max(self.levels, key=lambda lv: (scores[lv], lv == lv0)) if scores else lv0
         t1 = time.perf_counter()
         if goal_lv == lv0:
-            # The planner checks and normalises the goal itself: a one-level site hands it on as received
-            # (normalising a unit float32 vector twice can move its last bit, and the answer with it).
-            res = plan(m0, z if self.from_file else goal, start, **options)
+            # The planner normalises the goal itself. A one-level map hands it on as received, as a map
+            # query always did; a site file's search keeps its own normalised z, as it always did.
+            # Normalising a unit float32 vector once more moves its last bit, and the answer with it:
+            # measured with benchmarks/answer_snapshot.py (either single choice changed 1 of 56 answers).
+            res = plan(m0, goal if not self.from_file else z, start, **options)
             leg = Leg(lv0, list(res.coarse_nodes), np.asarray(res.coarse_waypoints), float(res.coarse_length_m), res)
             t2 = time.perf_counter()
             return SiteQueryResult(goal_lv, lv0, res, [leg], [], scores, float(res.length_m),
@@ -196,11 +198,8 @@ class Site:
         # The start lies on the driven graph of its level, on a node or mid-edge: leave by the edge end
         # from which the goal level is reached more cheaply.
         sp = m0.planner.locate(start[:3])
-        ends = [(sp.node, 0.0)] if sp.node >= 0 or sp.edge < 0 else \
-            [(int(m0.graph.edges[sp.edge][0]), sp.arc), (int(m0.graph.edges[sp.edge][1]),
-                                                         float(m0.planner.locator.lengths[sp.edge]) - sp.arc)]
         tried = []
-        for end, along in ends:
+        for end, along in edge_ends(m0.planner.locator, sp):
             d_, p_ = J.shortest_paths(J.node(lv0, end), allow)
             tried.append((end, along, d_, p_))
         dist = np.min([along + d_ for _, along, d_, _ in tried], axis=0)
@@ -225,12 +224,9 @@ class Site:
             arrival = arrivals[0]
         end, along, _, _ = min(tried, key=lambda t: t[1] + t[2][arrival])
         path = J.path(J.node(lv0, end), arrival, allow)
-        entry = np.asarray(start[None, :3], dtype=np.float64)
-        if sp.edge >= 0 and sp.node < 0:  # along the start's edge to the end it leaves by
-            u = int(m0.graph.edges[sp.edge][0])
-            entry = np.concatenate([entry, m0.planner.locator.piece(
-                m0.graph.polylines[sp.edge], sp.edge, sp.arc,
-                0.0 if end == u else float(m0.planner.locator.lengths[sp.edge]))], 0)
+        # the start, then along its edge to the end it leaves by
+        entry = np.concatenate([np.asarray(start[None, :3], dtype=np.float64),
+                                to_end(m0.planner.locator, m0.graph.polylines, sp, end)], 0)
         legs, transitions = self._split(path, entry, lv0)
         apose = J.portals[arrival - J.portal_base].pose
         res = plan(goal_map, z, self.door_start_pose(goal_lv, apose), **options)
@@ -290,7 +286,7 @@ class Site:
 
 def load_site(path: str | os.PathLike, *, config: SiteConfig | None = None, device: str = "cpu") -> Site:
     """Load a site file and every level's bundle it names."""
-    from ..bundle import load_bundle
+    from ..bundle import load_bundle  # late: a loaded map pulls in torch; a site file alone does not
 
     spec = load_site_file(path)
     maps = {}
@@ -313,6 +309,7 @@ def build_site(source: str | os.PathLike, out_dir: str | os.PathLike, *, preset:
     ``out_dir/site.yaml`` naming the bundles. Returns ``(site file, {level: build report})``."""
     from dataclasses import replace as dc_replace
 
+    # late: building imports training (torch); querying a site never needs it
     from ..build import BuildConfig, build_map
     from ..capture import read_capture
 
@@ -336,7 +333,7 @@ def build_site(source: str | os.PathLike, out_dir: str | os.PathLike, *, preset:
         levels[lv] = dc_replace(spec.levels[lv], bundle=lv, capture=None)
     built = SiteSpec(site=spec.site, levels=levels, lifts=spec.lifts, stairs=spec.stairs,
                      robot_speed_mps=spec.robot_speed_mps, source=str(out / "site.yaml"), root=out)
-    from ..graph import TopoGraph
+    from ..graph import TopoGraph  # late, with the build above (networkx)
 
     JoinedGraph(built, {lv: TopoGraph.load(out / lv / "graph.npz") for lv in levels})  # doors on the maps
     return write_site_file(built, out / "site.yaml"), reports

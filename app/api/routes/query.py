@@ -10,7 +10,7 @@ from fastapi import APIRouter, Body, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 
-from lamp_core.query import base_pose
+from lamp_core.ros import base_pose
 
 from ...errors import ApiError
 from ...logs import annotate

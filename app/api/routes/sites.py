@@ -11,7 +11,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import func, select
 from sqlalchemy.orm import selectinload
 
-from lamp_core.query import base_pose
+from lamp_core.ros import base_pose
 
 from ...errors import ApiError, not_ready
 from ...heatmap import png_bytes
