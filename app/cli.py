@@ -61,9 +61,11 @@ def run_serve(args: argparse.Namespace) -> int:
     common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
                   timeout_graceful_shutdown=10, access_log=False, log_config=None)
     if settings.workers > 1:  # uvicorn's supervisor: one socket, N spawned workers (app.workers)
+        from .metrics import prepare_multiprocess_dir
         from .workers import export_overrides
 
         export_overrides(overrides)
+        prepare_multiprocess_dir()  # before the workers are spawned: one /metrics scrape covers them all
         configure_logging(settings)
         logging.getLogger("lamp.app").info("starting %d worker processes on %s:%d", settings.workers,
                                            settings.host, settings.port)

@@ -22,6 +22,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from .db import make_engine, make_session_factory, run_migrations
 from .errors import ApiError, UnhandledErrorMiddleware, install_error_handlers, problem_body
 from .logs import RequestIdMiddleware, set_levels
+from .metrics import HttpMetricsMiddleware
 from .services import Services
 from .settings import Settings, load_settings
 
@@ -148,6 +149,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(UnhandledErrorMiddleware)  # innermost: errors become responses, keep-alive holds
     app.add_middleware(BodyLimitMiddleware, max_body=settings.max_body_bytes, max_upload=settings.max_upload_bytes)
     app.add_middleware(RequestIdMiddleware)
+    app.add_middleware(HttpMetricsMiddleware)  # outermost: every answer counted, the middlewares' own too
 
     _install_openapi(app)
     return app

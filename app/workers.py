@@ -18,8 +18,9 @@ consistent keeps workers consistent:
 Each worker claims a **slot** ``0..N-1`` (an ``flock`` on ``<data_dir>/workers/slot-<i>.lock``
 held for the process's lifetime; a restarted worker takes the slot its predecessor left).
 Only slot 0 starts the 3D viewer (one viewer port), so the viewer's live list shows the
-queries that worker answered. ``/metrics`` is per worker too (each scrape reaches one of
-them); ``/healthz`` names the worker's slot and pid.
+queries that worker answered. ``/metrics`` covers every worker in one scrape
+(prometheus-client's multiprocess mode, ``app.metrics``); ``/healthz`` names the worker's slot
+and pid.
 
 Memory: every worker holds its own copy of torch, the text encoder and the maps (about
 0.9–1.3 GB RSS each with the small demo); the default stays one worker.
