@@ -14,6 +14,10 @@
   centre must not cross one). A query picks the best cell; the path is the route to the
   graph node nearest that cell, then at most ``approach_m`` straight towards it.
   Cell size: dense (about 0.5 m) or memory-matched (:func:`match_grid_cells`).
+  The image-level splat cannot say where in the frustum an object was; the grid that
+  localises (:meth:`GridMap.build_observed`) splats a capture's per-object observations
+  (each visible object's embedding at its bearing and range, :mod:`lamp_core.observations`)
+  at their cells instead, the background over the frustum, as VLMaps projects pixels with depth.
 
 Every map answers with a :class:`BaselineResult` and routes on a :class:`Router` (scipy's
 C Dijkstra on a :class:`lamp_core.graph.TopoGraph`, like the planner). Memory is counted
@@ -305,6 +309,33 @@ class GridMap(SplatGrid):
               precision: str = DEFAULT_PRECISION) -> "GridMap":
         """:meth:`SplatGrid.build` with the routing graph the grid answers on."""
         return super().build(positions, yaws, emb, lo, hi, cfg, boxes, max_cells, progress, router=router,
+                             precision=precision)
+
+    @classmethod
+    def build_observed(cls, positions: np.ndarray, yaws: np.ndarray, obs, lo: np.ndarray, hi: np.ndarray,
+                       router: Router, cfg: GridConfig | None = None, boxes: np.ndarray | None = None,
+                       max_cells: int | None = None, progress: bool = False,
+                       precision: str = DEFAULT_PRECISION) -> "GridMap":
+        """The grid that localises: splat a capture's per-object observations
+        (:class:`lamp_core.observations.Observations`) at their ranges, as VLMaps projects
+        per-pixel features with depth. Each camera's image is split as its image-level mixture
+        splits it: an observed object's share (its weight over the camera's total) goes to the
+        one cell at its bearing and range (within ``cfg.range_m``); the background's share is
+        spread evenly over the camera's frustum cells (its ground and facade embedding, each
+        cell ``cell_m² / (range_m² · hfov / 2)`` of it: the cell's part of the frustum's area)."""
+        cfg = cfg or GridConfig()
+        if obs.num_cameras != len(positions):
+            raise QueryError(f"observations of {obs.num_cameras} cameras for a capture of {len(positions)}",
+                             code="NO_BASELINE")
+        total = obs.background_weight + np.bincount(obs.camera, weights=obs.weight, minlength=obs.num_cameras)  # [N]
+        total = np.maximum(total, 1e-12)
+        sector = cfg.range_m ** 2 * math.radians(cfg.hfov_deg) / 2
+        cam_w = (obs.background_weight / total) * (cfg.cell_m ** 2 / sector)  # [N]
+        near = obs.range_m <= cfg.range_m
+        xy = obs.points(positions, yaws)[near]
+        pw = (obs.weight / total[obs.camera])[near]
+        return super().build(positions, yaws, obs.background_vectors(), lo, hi, cfg, boxes, max_cells, progress,
+                             cam_weight=cam_w, points=(xy, obs.item[near], pw, obs.items), router=router,
                              precision=precision)
 
     @staticmethod

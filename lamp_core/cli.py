@@ -42,7 +42,9 @@ def _start_arg(v, where: str = "--start") -> dict | None:
 def cmd_sim(args) -> int:
     from .sim import write_sim
 
-    out = write_sim(args.out, preset=args.preset, seed=args.seed)
+    over = {"vocabulary": args.vocabulary} if args.vocabulary != "tuning" else None
+    kw = {"observations": True} if args.object_observations else {}
+    out = write_sim(args.out, preset=args.preset, seed=args.seed, cfg_overrides=over, **kw)
     site = Path(out) / "site.yaml"  # a multi-level preset: one capture per level + the site file
     print(json.dumps({"capture": str(out), "truth": str(Path(out) / "truth.json"),
                       **({"site": str(site)} if site.is_file() else {})}))
@@ -181,6 +183,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim", help="simulate a site (simulated semantic camera) as a lamp-capture/1 directory")
     s.add_argument("--preset", default="tiny", choices=presets.names("sim"), help=presets.describe("sim"))
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--vocabulary", default="tuning", choices=("tuning", "heldout"),
+                   help="query phrasings of the truth: the catalogue's (tuning) or the held-out set "
+                        "(other words for the same categories, plus new categories placed too)")
+    s.add_argument("--object-observations", action="store_true",
+                   help="also write observations.npz: each visible object's embedding at its bearing and range "
+                        "(optional; the build ignores it, the per-object grid baseline splats it)")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_sim)
 

@@ -137,11 +137,16 @@ class SplatGrid:
     @classmethod
     def build(cls, positions: np.ndarray, yaws: np.ndarray, emb: np.ndarray, lo: np.ndarray, hi: np.ndarray,
               cfg: GridConfig | None = None, boxes: np.ndarray | None = None,
-              max_cells: int | None = None, progress: bool = False, **extra) -> "SplatGrid":
+              max_cells: int | None = None, progress: bool = False, *, cam_weight: np.ndarray | None = None,
+              points: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+              **extra) -> "SplatGrid":
         """Splat ``emb [N, d]`` of cameras at ``positions [N, 3]`` looking along ``yaws [N]``
         over a grid covering ``[lo, hi]``. ``max_cells`` keeps only that many observed cells
-        (the most observed; ties to the lower index): memory matching. ``extra`` goes to the
-        constructor (a subclass's own arguments)."""
+        (the most observed; ties to the lower index): memory matching. ``cam_weight [N]``: each
+        camera's frustum cells get ``cam_weight · emb`` (default 1). ``points = (xy [P, 2], item
+        [P], weight [P], items [T, d])``: observations at known floor positions (with depth),
+        ``weight · items[item]`` credited to the one cell holding each (those outside the grid
+        are dropped). ``extra`` goes to the constructor (a subclass's own arguments)."""
         cfg = cfg or GridConfig()
         origin, shape = grid_shape(lo, hi, cfg.cell_m)
         n_cells = shape[0] * shape[1]
@@ -163,8 +168,20 @@ class SplatGrid:
                 continue
             uc, local = np.unique(cell, return_inverse=True)
             c0 = int(cam.min())
-            A = csr_matrix((np.ones(len(cam), np.float32), (local, cam - c0)), shape=(len(uc), int(cam.max()) - c0 + 1))
+            w = np.ones(len(cam), np.float32) if cam_weight is None else np.asarray(cam_weight, np.float32)[cam]
+            A = csr_matrix((w, (local, cam - c0)), shape=(len(uc), int(cam.max()) - c0 + 1))
             sums[uc] += A @ emb[c0:int(cam.max()) + 1]
+            counts[uc] += np.bincount(local, minlength=len(uc))
+        if points is not None and len(points[0]):
+            xy, item, pw, items = points
+            ij = np.floor((np.asarray(xy, dtype=np.float64) - origin) / cfg.cell_m).astype(np.int64)  # [P, 2]
+            inside = (ij[:, 0] >= 0) & (ij[:, 0] < shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < shape[0])
+            cell = ij[inside, 1] * shape[1] + ij[inside, 0]
+            uc, local = np.unique(cell, return_inverse=True)
+            items = np.asarray(items, dtype=np.float32)
+            A = csr_matrix((np.asarray(pw, np.float32)[inside], (local, np.asarray(item)[inside])),
+                           shape=(len(uc), len(items)))
+            sums[uc] += A @ items
             counts[uc] += np.bincount(local, minlength=len(uc))
         seen = np.flatnonzero(counts > 0)
         if max_cells is not None and len(seen) > max_cells:

@@ -42,6 +42,10 @@ def cmd_bench_paper(args) -> int:
         preset = replace(preset, queries_per_object=args.queries_per_object)
     if args.retrain_seeds is not None:
         preset = replace(preset, retrain_seeds=args.retrain_seeds or None)
+    if args.no_object_grid:
+        preset = replace(preset, object_grid=False)
+    if args.vocabulary != "tuning":
+        preset = replace(preset, vocabulary=args.vocabulary)
     variants = default_variants(preset)
     if args.extra_variants:
         variants += load_variants(args.extra_variants)
@@ -74,6 +78,12 @@ def add_bench_subparser(sub) -> None:
     p.add_argument("--queries-per-object", type=int, default=None, help="phrasings per object (default: the preset's)")
     p.add_argument("--retrain-seeds", type=int, default=None,
                    help="run the rows that retrain the field on the first N seeds only (0: all; default: the preset's)")
+    p.add_argument("--vocabulary", default="tuning", choices=("tuning", "heldout"),
+                   help="query phrasings of the sites: the catalogue's (tuning) or the held-out set (other "
+                        "words for the same categories, plus new categories the sites place)")
+    p.add_argument("--no-object-grid", action="store_true",
+                   help="leave out the 'Grid (per-object, depth)' rows (the grid that splats each visible "
+                        "object's embedding at its range)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (overrides LAMP_TORCH_THREADS; default: the cores available)")
     p.add_argument("--extra-variants", default=None,

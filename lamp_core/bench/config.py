@@ -13,7 +13,9 @@ plus overrides. Adding a variant is one line in :func:`default_variants`:
   neither loaded nor charged (the paper's map has neither);
 * ``baseline``: node maps ``{"nodes": "count" | "memory" | "dense" | "fraction", "select":
   <sampling method>[, "fraction": <share of the keyframes>][, "approach_m": <m, default the planner's>]}``; grid maps ``{"cell_m": <m> | "memory"}`` plus any
-  :class:`lamp_core.baselines.GridConfig` field. Both take ``"precision": "fp16" | "fp32"``, the
+  :class:`lamp_core.baselines.GridConfig` field, and ``"observe": "image"`` (default: the image-level
+  embedding over the frustum) | ``"objects"`` (the capture's per-object observations at their
+  ranges, :meth:`lamp_core.baselines.GridMap.build_observed`). Both take ``"precision": "fp16" | "fp32"``, the
   storage precision of their vectors (default fp16, the implicit map's; ``"fp32"`` reproduces
   the reports before the precision was matched).
 
@@ -94,12 +96,19 @@ class BenchPreset:
     retrain_seeds: int | None = None
     """Rows that retrain the field (prior, field size) run on the first this many seeds only
     (None: every seed); the others reuse one training per seed."""
+    object_grid: bool = True
+    """Run the grid rows that splat the per-object observations (:data:`OBJECT_GRID`)."""
+    vocabulary: str = "tuning"
+    """Query phrasings of the sites (``lamp_core.sim.vocabulary``): ``tuning`` (the catalogue's) or
+    ``heldout`` (other words for the same categories, plus new categories the sites place)."""
 
     def __post_init__(self) -> None:
         require_int(self, "queries_per_object", "starts", "absent_starts", "bootstrap")
         require(all(g in GROUPS for g in self.groups), "BenchPreset", "groups", self.groups,
                 f"must be a subset of {GROUPS}")
         require_int(self, "retrain_seeds", optional=True)
+        require(self.vocabulary in ("tuning", "heldout"), "BenchPreset", "vocabulary", self.vocabulary,
+                "must be tuning or heldout")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -123,6 +132,10 @@ SAMPLERS: tuple[tuple[str, dict[str, Any]], ...] = (
 """The paper's node-selection study: four graph samplers and the LAMP score's ablations."""
 
 
+OBJECT_GRID = "Grid (per-object, depth)"
+"""Label of the grid rows that splat the capture's per-object observations at their ranges."""
+OBSERVE = {"observe": "objects"}
+"""A grid row's ``baseline`` entry for the per-object observations (default ``"image"``)."""
 HEADLINE = "Implicit: field + keyframe memory (this project's default; a hybrid: keyframes are stored raw embeddings)"
 """The headline row's label: what this project's default map adds beyond the paper's."""
 PAPER_LAMP = "Implicit: LAMP as in the paper (field only, nodes store poses; sampled search + Adam)"
@@ -152,7 +165,13 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V(f"Grid dense ({dense:g} m)", "main", "grid", baseline={"cell_m": dense}),
         V("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"}),
     ]
+    if preset.object_grid:  # the grid that localises: per-object observations splatted at their ranges
+        out += [V(f"{OBJECT_GRID} sparse (memory-matched)", "main", "grid", baseline={"cell_m": "memory", **OBSERVE}),
+                V(f"{OBJECT_GRID} dense ({dense:g} m)", "main", "grid", baseline={"cell_m": dense, **OBSERVE})]
     out += [V(f"Grid ({c:g} m)", "sizes", "grid", baseline={"cell_m": float(c)}) for c in preset.grid_sizes_m]
+    if preset.object_grid:
+        out += [V(f"{OBJECT_GRID} ({c:g} m)", "sizes", "grid", baseline={"cell_m": float(c), **OBSERVE})
+                for c in preset.grid_sizes_m]
     out += [V(f"Node sparse ({f:g} of the keyframes, random)", "sizes", "node",
               baseline={"nodes": "fraction", "fraction": f, "select": "random_node"}) for f in (0.25, 0.5)]
     out += [V("Node dense, goal at the stored pose (no approach step)", "sizes", "node",

@@ -28,6 +28,7 @@ from ..baselines import (DEFAULT_PRECISION, BaselineResult, GridConfig, GridMap,
 from ..bundle import PART_ROLES, sha256_file
 from ..errors import ConfigError
 from ..evaluate import Scorer, truth_starts
+from ..observations import read_observations
 from .config import BENCH_PRESETS, BenchPreset, Variant, canonical, default_variants
 
 log = logging.getLogger(__name__)
@@ -94,14 +95,16 @@ def _code_fingerprint(*modules: str) -> str:
     return h.hexdigest()[:10]
 
 
-def cached_site(cache: Path, sim_preset: str, seed: int) -> Path:
-    """The simulated capture of ``(sim_preset, seed)`` (with truth.json), simulated once per
-    version of the simulator's source."""
+def cached_site(cache: Path, sim_preset: str, seed: int, vocabulary: str = "tuning") -> Path:
+    """The simulated capture of ``(sim_preset, seed)`` (with truth.json) in the query phrasings of
+    ``vocabulary``, simulated once per version of the simulator's source."""
     from ..sim import write_sim
 
-    d = cache / f"{sim_preset}-seed{seed}-sim{_code_fingerprint(*SIM_SOURCES)}" / "capture"
+    voc = "" if vocabulary == "tuning" else f"-{vocabulary}"
+    d = cache / f"{sim_preset}-seed{seed}{voc}-sim{_code_fingerprint(*SIM_SOURCES)}" / "capture"
     if not (d / "truth.json").is_file():
-        write_sim(d, preset=sim_preset, seed=seed)
+        write_sim(d, preset=sim_preset, seed=seed, cfg_overrides={"vocabulary": vocabulary} if voc else None,
+                  observations=sim_preset != "building")  # the per-object grid's input
     return d
 
 
@@ -160,7 +163,7 @@ class SeedRun:
         self.preset, self.seed, self.cache, self.progress = preset, seed, cache, progress
         self.timing: dict[str, float] = {}
         t = time.perf_counter()
-        self.cap_dir = cached_site(cache, preset.sim_preset, seed)
+        self.cap_dir = cached_site(cache, preset.sim_preset, seed, preset.vocabulary)
         self.capture = read_capture(self.cap_dir)
         self.truth = json.loads((self.cap_dir / "truth.json").read_text())
         self.timing["site_s"] = time.perf_counter() - t
@@ -274,7 +277,7 @@ class SeedRun:
         boxes = np.array([[*o["min"][:2], *o["max"][:2]] for o in truth["obstacles"]], dtype=np.float64).reshape(-1, 4)
         lo, hi = np.asarray(truth["bounds"]["min"], float), np.asarray(truth["bounds"]["max"], float)
         hfov = float((self.capture.meta.get("sim_config") or {}).get("hfov_deg", 90.0))
-        opts = {k: val for k, val in v.baseline.items() if k not in ("cell_m", "precision")}
+        opts = {k: val for k, val in v.baseline.items() if k not in ("cell_m", "precision", "observe")}
         cell = v.baseline.get("cell_m", self.preset.grid_dense_cell_m)
         gcfg = GridConfig(**{"range_m": self.preset.grid_range_m, "hfov_deg": hfov, **opts,
                              "cell_m": self.preset.grid_dense_cell_m if cell == "memory" else float(cell)})
@@ -287,8 +290,20 @@ class SeedRun:
             gcfg = replace(gcfg, cell_m=max(gcfg.cell_m, 1.0))
             gcfg, max_cells = match_grid_cells(pos, yaw, lo, hi, gcfg, target, gb, self.dim, boxes, precision=prec)
             info["target_bytes"] = target
-        gm = GridMap.build(pos, yaw, self.emb, lo, hi, router, gcfg, boxes, max_cells=max_cells,
-                           progress=self.progress, precision=prec)
+        observe = v.baseline.get("observe", "image")
+        if observe == "objects":  # the grid that localises: per-object observations splatted at their ranges
+            obs = read_observations(self.cap_dir)
+            if obs is None:
+                raise ConfigError(f"{self.cap_dir}: no observations.npz (the per-object grid's input); "
+                                  f"simulate the site again (lamp sim --object-observations)", pointer="baseline.observe")
+            gm = GridMap.build_observed(pos, yaw, obs, lo, hi, router, gcfg, boxes, max_cells=max_cells,
+                                        progress=self.progress, precision=prec)
+        elif observe == "image":
+            gm = GridMap.build(pos, yaw, self.emb, lo, hi, router, gcfg, boxes, max_cells=max_cells,
+                               progress=self.progress, precision=prec)
+        else:
+            raise ConfigError(f"grid baseline 'observe' must be image or objects, got {observe!r}",
+                              pointer="baseline.observe")
         gm._graph_bytes = gb
         info.update(bytes_at_rest=gm.bytes_at_rest(), cell_m=gcfg.cell_m, cells=gm.n_cells, precision=prec)
         return gm, info

@@ -126,10 +126,13 @@ class SemanticCamera:
         return ground, facade, frac
 
     # -- embeddings -------------------------------------------------------------------
-    def clean_mixture(self, positions: np.ndarray, yaws: np.ndarray) -> np.ndarray:
-        """``[N, d]`` float64 unnormalised mixture ``Σ w e(desc) + w_bg ((1-f) e(ground) + f e(facade))``."""
+    def clean_mixture(self, positions: np.ndarray, yaws: np.ndarray, parts: list | None = None) -> np.ndarray:
+        """``[N, d]`` float64 unnormalised mixture ``Σ w e(desc) + w_bg ((1-f) e(ground) + f e(facade))``.
+        ``parts``: a list to append this batch's terms to, ``(W [N, O], ground [N], facade [N], f [N])``."""
         W = self.object_weights(positions, yaws)  # [N, O]
         ground, facade, f = self.background(positions, yaws)
+        if parts is not None:
+            parts.append((W, ground, facade, f))
         mix = W @ self.obj_emb if self.obj_emb.size else np.zeros((len(W), self.dim))  # [N, d]
         bg = (1.0 - f)[:, None] * self.bg_emb[ground]
         has = facade >= 0
@@ -137,14 +140,20 @@ class SemanticCamera:
         return mix + self.cfg.background_weight * bg
 
     def render(self, positions: np.ndarray, yaws: np.ndarray,
-               rng: np.random.Generator | None = None) -> np.ndarray:
-        """``[N, d]`` float32 unit embeddings (noise from ``rng``; none when ``cfg.noise == 0``)."""
+               rng: np.random.Generator | None = None, observations: list | None = None) -> np.ndarray:
+        """``[N, d]`` float32 unit embeddings (noise from ``rng``; none when ``cfg.noise == 0``).
+        ``observations``: a list to append the per-object observations of each batch to
+        (:meth:`observations_of`), computed from the same terms as the image-level embeddings."""
         positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         yaws = np.asarray(yaws, dtype=np.float64).reshape(-1)
         out = np.zeros((len(positions), self.dim), dtype=np.float32)  # [N, d]
         rng = rng or np.random.default_rng(self.cfg.seed)
         for a in range(0, len(positions), CHUNK):
-            u = self.clean_mixture(positions[a:a + CHUNK], yaws[a:a + CHUNK])  # [C, d]
+            parts: list | None = [] if observations is not None else None
+            u = self.clean_mixture(positions[a:a + CHUNK], yaws[a:a + CHUNK], parts)  # [C, d]
+            if observations is not None and parts:
+                observations.append(self._batch_observations(positions[a:a + CHUNK], yaws[a:a + CHUNK], a,
+                                                             *parts[0]))
             n = np.linalg.norm(u, axis=1, keepdims=True)
             if np.any(n < 1e-12):
                 raise LampError("semantic camera produced an empty view (background_weight 0 and no "
@@ -154,3 +163,31 @@ class SemanticCamera:
                 u = u + self.cfg.noise * rng.standard_normal(u.shape) / math.sqrt(self.dim)
             out[a:a + CHUNK] = (u / np.linalg.norm(u, axis=1, keepdims=True)).astype(np.float32)
         return out
+
+    # -- per-object observations (optional capture output) ------------------------------
+    def _batch_observations(self, pos: np.ndarray, yaw: np.ndarray, first: int, W: np.ndarray,
+                            ground: np.ndarray, facade: np.ndarray, f: np.ndarray) -> dict[str, np.ndarray]:
+        ci, oi = np.nonzero(W > 0)  # visible (camera, object) pairs
+        dxy = self.centers[oi, :2] - pos[ci, :2]
+        return {"camera": (ci + first).astype(np.int32), "object": oi.astype(np.int32),
+                "bearing": wrap_angle(np.arctan2(dxy[:, 1], dxy[:, 0]) - yaw[ci]).astype(np.float32),
+                "range_m": np.linalg.norm(dxy, axis=1).astype(np.float32),
+                "weight": W[ci, oi].astype(np.float32), "ground": ground.astype(np.int32),
+                "facade": facade.astype(np.int32), "facade_frac": f.astype(np.float32)}
+
+    def observations_of(self, batches: list[dict[str, np.ndarray]]):
+        """The :class:`lamp_core.observations.Observations` of a :meth:`render`'s ``observations``
+        batches: each visible object's description embedding at its bearing and range from the
+        camera (the centre's, floor plane; exact: an idealised per-object detector with depth),
+        with its weight in the image-level mixture, and each camera's background terms. The
+        item table is the objects' description embeddings, then the background texts'."""
+        from ..observations import Observations
+
+        cat = {k: np.concatenate([b[k] for b in batches]) if batches else np.zeros(0)
+               for k in ("camera", "object", "bearing", "range_m", "weight", "ground", "facade", "facade_frac")}
+        O = len(self.obj_emb)
+        table = np.concatenate([self.obj_emb, self.bg_emb], 0).astype(np.float32)  # [O + T, d]
+        return Observations(camera=cat["camera"], item=cat["object"], bearing=cat["bearing"],
+                            range_m=cat["range_m"], weight=cat["weight"], items=table,
+                            ground=cat["ground"] + O, facade=np.where(cat["facade"] >= 0, cat["facade"] + O, -1),
+                            facade_frac=cat["facade_frac"], background_weight=float(self.cfg.background_weight))

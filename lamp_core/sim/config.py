@@ -13,6 +13,7 @@ from ..config import is_int, require, require_nonneg, require_positive
 from ..errors import ConfigError
 from ..presets import fields as preset_fields
 from .catalogue import LARGE_CATEGORIES, MAX_HALF_DEPTH_M, SMALL_CATEGORIES
+from .vocabulary import VOCABULARIES
 
 OBJECT_CLEARANCE_M = 0.5
 """Minimum gap between an object's footprint and the road surface, a building or another object."""
@@ -84,9 +85,14 @@ class SimConfig:
     """Start poses written to truth.json (on the roads)."""
     seed: int = 0
     """Seed of every random choice (layout, objects, trajectory, noise)."""
+    vocabulary: str = "tuning"
+    """Query phrasings of the truth (:mod:`lamp_core.sim.vocabulary`): ``tuning`` (the catalogue's)
+    or ``heldout`` (other words for the same categories, and a few new categories placed too)."""
 
     def __post_init__(self) -> None:
         cls = "SimConfig"
+        require(self.vocabulary in VOCABULARIES, cls, "vocabulary", self.vocabulary,
+                f"must be one of {', '.join(VOCABULARIES)}")
         for f in ("preset", "site", "level"):
             v = getattr(self, f)
             require(isinstance(v, str) and bool(v.strip()), cls, f, v, "must be a non-empty string")

@@ -12,6 +12,7 @@ from ..encoders import MINILM_ID, get_encoder
 from ..capture import Capture
 from ..errors import ConfigError
 from ..floorplan import plan_from_boxes
+from ..observations import Observations
 from .camera import SemanticCamera
 from .config import SimConfig
 from .trajectory import build_trajectory, camera_rig
@@ -27,6 +28,15 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None,
     Returns the capture (embeddings from the simulated semantic camera, encoder ``encoder.id``;
     default the offline MiniLM) and the ground-truth dict (``lamp-sim-truth/1``).
     """
+    cap, truth, _ = simulate_observed(cfg, encoder, seed=seed, world=world, observe=False)
+    return cap, truth
+
+
+def simulate_observed(cfg: SimConfig, encoder=None, *, seed: int | None = None, world: World | None = None,
+                      observe: bool = True) -> tuple[Capture, dict[str, Any], Observations | None]:
+    """:func:`simulate`, and (``observe``) the per-object observations of the same cameras
+    (:class:`lamp_core.observations.Observations`; the capture's embeddings are the same
+    either way)."""
     if not isinstance(cfg, SimConfig):
         raise ConfigError(f"simulate needs a SimConfig, got {type(cfg).__name__}; use sim_config(preset)")
     if seed is not None:
@@ -39,7 +49,9 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None,
     traj = build_trajectory(cfg, streams["trajectory"])
     poses, steps, yaws = camera_rig(cfg, traj)
     camera = SemanticCamera(world, cfg, encoder)
-    emb = camera.render(poses[:, :3], yaws, streams["noise"])  # [N, d]
+    batches: list | None = [] if observe else None
+    emb = camera.render(poses[:, :3], yaws, streams["noise"], observations=batches)  # [N, d]
+    obs = camera.observations_of(batches) if batches is not None else None
     idx = np.sort(streams["trajectory"].choice(len(traj.centreline), size=min(cfg.n_starts, len(traj.centreline)),
                                                replace=False))
     starts = np.concatenate([traj.centreline[idx], np.full((len(idx), 1), cfg.camera_height_m),
@@ -51,7 +63,7 @@ def simulate(cfg: SimConfig, encoder=None, *, seed: int | None = None,
     cap = Capture(site=cfg.site, level=cfg.level, encoder=encoder.id, poses=poses,
                   ids=[f"p{i:06d}" for i in range(len(poses))], embeddings=emb, trajectory_step=steps,
                   stamp=stamp, embedding_dim=int(encoder.dim), meta=meta)
-    return cap, truth
+    return cap, truth, obs
 
 
 FLOORPLAN_RESOLUTION_M = 0.5

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from .catalogue import CATALOGUE
+from .vocabulary import vocabulary_catalogue
 from .config import SimConfig
 from .trajectory import Trajectory
 from .world import World
@@ -21,12 +21,13 @@ ABSENT_CATEGORIES = 20
 
 def absent_queries(cfg: SimConfig, world: World, n: int = ABSENT_CATEGORIES) -> list[dict[str, Any]]:
     """Queries for catalogue categories that were **not** placed on this site, phrased like the
-    real ones (their catalogue query phrasings): at most ``n`` categories, picked by a
-    generator of their own (``seed``, 1) so that no other random stream moves. Each entry is
-    ``{"id", "name", "size_class", "queries"}``; a benchmark asks them to see what a map
+    real ones (their query phrasings in ``cfg.vocabulary``; held out, the new categories are
+    in the pool too): at most ``n`` categories, picked by a generator of their own (``seed``,
+    1) so that no other random stream moves. Each entry is ``{"id", "name", "size_class",
+    "queries"}``; a benchmark asks them to see what a map
     answers for something it does not hold."""
     placed = {o.name for o in world.objects}
-    pool = [c for c in CATALOGUE if c.name not in placed]
+    pool = [c for c in vocabulary_catalogue(cfg.vocabulary) if c.name not in placed]
     rng = np.random.default_rng([cfg.seed, 1])
     pick = np.sort(rng.choice(len(pool), size=min(n, len(pool)), replace=False)) if pool else []
     return [{"id": f"absent-{i:02d}", "name": pool[j].name, "size_class": pool[j].size_class,
@@ -38,7 +39,7 @@ def truth_dict(cfg: SimConfig, world: World, traj: Trajectory, starts: np.ndarra
     """The ``lamp-sim-truth/1`` document."""
     return {
         "format": TRUTH_FORMAT, "site": cfg.site, "level": cfg.level, "preset": cfg.preset, "seed": cfg.seed,
-        "simulated": True, "sensor": SENSOR_NOTE, "encoder": encoder_id,
+        "simulated": True, "sensor": SENSOR_NOTE, "encoder": encoder_id, "vocabulary": cfg.vocabulary,
         "success_radius_m": cfg.success_radius_m,
         "bounds": {"min": world.bounds_min.tolist(), "max": world.bounds_max.tolist()},
         "obstacles": [{"min": b[:2].tolist(), "max": b[2:].tolist(), "height": float(h), "facade": f}

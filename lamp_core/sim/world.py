@@ -11,6 +11,7 @@ from ..errors import LampError
 from .catalogue import (FACADES, LARGE_CATEGORIES, OPEN_GROUNDS, ROAD_GROUND, SIDEWALK_GROUND, SMALL_CATEGORIES,
                         Category)
 from .config import ALLEY_M, OBJECT_CLEARANCE_M, SimConfig
+from .vocabulary import HELDOUT_CATEGORIES, heldout_swaps, rephrase
 
 
 @dataclass
@@ -152,14 +153,38 @@ def _road_strips(cfg: SimConfig) -> np.ndarray:
     return np.array([[0, y - rh, s, y + rh] for y in p] + [[x - rh, 0, x + rh, s] for x in p])
 
 
+def _swap_in_new(cfg: SimConfig, large: list[Category], small: list[Category]
+                 ) -> tuple[list[Category], list[Category]]:
+    """A held-out site: :func:`~lamp_core.sim.vocabulary.heldout_swaps` of each size class's drawn
+    categories replaced by categories never in the tuning catalogue (a generator of its own,
+    ``(seed, 3)``, so the draw of the catalogue's categories does not move)."""
+    rng = np.random.default_rng([cfg.seed, 3])
+    out = []
+    for drawn, cls in ((large, "large"), (small, "small")):
+        new = [c for c in HELDOUT_CATEGORIES if c.size_class == cls]
+        k = min(heldout_swaps(len(drawn)), len(new))
+        drawn = list(drawn)
+        if k:
+            slots = rng.choice(len(drawn), k, replace=False)
+            picks = rng.choice(len(new), k, replace=False)
+            for s, j in zip(slots, picks):
+                drawn[int(s)] = new[int(j)]
+        out.append(drawn)
+    return out[0], out[1]
+
+
 def _place_objects(cfg: SimConfig, world: World, rng: np.random.Generator,
                    categories: list[Category] | None = None) -> list[SimObject]:
     if categories is None:
         large = [LARGE_CATEGORIES[i] for i in rng.choice(len(LARGE_CATEGORIES), cfg.n_large, replace=False)]
         small = [SMALL_CATEGORIES[i] for i in rng.choice(len(SMALL_CATEGORIES), cfg.n_small, replace=False)]
+        if cfg.vocabulary == "heldout":
+            large, small = _swap_in_new(cfg, large, small)
     else:
         large = [c for c in categories if c.size_class == "large"]
         small = [c for c in categories if c.size_class != "large"]
+    large = [rephrase(c, cfg.vocabulary) for c in large]
+    small = [rephrase(c, cfg.vocabulary) for c in small]
     p, rh = cfg.road_lines, cfg.road_width_m / 2
     strips = _road_strips(cfg)
     placed: list[np.ndarray] = []

@@ -9,26 +9,35 @@ from pathlib import Path
 from typing import Any
 
 from ..capture import write_capture
+from ..errors import ConfigError
 from ..floorplan import plan_from_boxes, write_nav2_map
 from ..fsio import replace_dir, staging_dir
+from ..observations import write_observations
 from .building import SITE_TRUTH_FORMAT, BuildingConfig, simulate_building
 from .config import sim_config
-from .level import FLOORPLAN_RESOLUTION_M, simulate, world_floorplan
+from .level import FLOORPLAN_RESOLUTION_M, simulate_observed, world_floorplan
 
 
 def write_sim(out_dir, preset: str = "tiny", seed: int = 0, cfg_overrides: dict[str, Any] | None = None,
-              encoder=None) -> Path:
+              encoder=None, *, observations: bool = False) -> Path:
     """Simulate a preset and write the capture directory with ``truth.json`` inside (atomically).
+    ``observations``: also write the per-object observations (``observations.npz``,
+    :mod:`lamp_core.observations`; optional, the default build ignores it).
 
     ``building`` (several levels) writes one capture per level plus the site file instead
     (:func:`lamp_core.sim.write.write_building`)."""
     if preset == "building":
+        if (cfg_overrides or {}).get("vocabulary", "tuning") != "tuning":
+            raise ConfigError("vocabulary 'heldout' is written for the outdoor presets' catalogue; the "
+                              "building's indoor catalogue has the tuning phrasings only", pointer="vocabulary")
         return write_building(out_dir, seed=seed, encoder=encoder, cfg_overrides=cfg_overrides)
     cfg = sim_config(preset, seed, **(cfg_overrides or {}))
-    cap, truth = simulate(cfg, encoder)
+    cap, truth, obs = simulate_observed(cfg, encoder, observe=observations)
     out = Path(out_dir)
     with staging_dir(out) as tmp_parent:
         tmp = write_capture(cap, tmp_parent / "capture")
+        if obs is not None:
+            write_observations(obs, tmp)
         (tmp / "truth.json").write_text(json.dumps(truth, indent=1))
         write_nav2_map(world_floorplan(cfg), tmp)  # map.yaml + map.pgm, as a real site's Nav2 map
         replace_dir(tmp, out)
