@@ -43,6 +43,12 @@ def cmd_sim(args) -> int:
     from .sim import write_sim
 
     over = {"vocabulary": args.vocabulary} if args.vocabulary != "tuning" else None
+    if args.scenario:
+        from .sim.scenario import write_scenario
+
+        out = write_scenario(args.out, preset=args.preset, seed=args.seed, kind=args.scenario, cfg_overrides=over)
+        print(json.dumps({k: str(Path(out) / k) for k in ("original", "update", "scenario.json")}))
+        return 0
     kw = {"observations": True} if args.object_observations else {}
     out = write_sim(args.out, preset=args.preset, seed=args.seed, cfg_overrides=over, **kw)
     site = Path(out) / "site.yaml"  # a multi-level preset: one capture per level + the site file
@@ -186,6 +192,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--vocabulary", default="tuning", choices=("tuning", "heldout"),
                    help="query phrasings of the truth: the catalogue's (tuning) or the held-out set "
                         "(other words for the same categories, plus new categories placed too)")
+    s.add_argument("--scenario", choices=("extend", "change"), default=None,
+                   help="an update scenario: the original capture and a second drive (a new area, or a "
+                        "revisit after objects moved, went or came) in OUT/original and OUT/update, "
+                        "each with its truth (lamp_core.sim.scenario)")
     s.add_argument("--object-observations", action="store_true",
                    help="also write observations.npz: each visible object's embedding at its bearing and range "
                         "(optional; the build ignores it, the per-object grid baseline splats it)")

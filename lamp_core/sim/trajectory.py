@@ -58,10 +58,13 @@ def route_waypoints(cfg: SimConfig) -> np.ndarray:
     return arr[keep]
 
 
-def build_trajectory(cfg: SimConfig, rng: np.random.Generator | None = None) -> Trajectory:
-    """Resample the route every ``step_m`` and add lateral wander and heading jitter."""
+def build_trajectory(cfg: SimConfig, rng: np.random.Generator | None = None,
+                     waypoints: np.ndarray | None = None) -> Trajectory:
+    """Resample the route every ``step_m`` and add lateral wander and heading jitter.
+    ``waypoints [W, 2]``: drive these road-centreline corners instead of :func:`route_waypoints`
+    (the update scenarios of :mod:`lamp_core.sim.scenario`)."""
     rng = _rng_streams(cfg.seed)["trajectory"] if rng is None else rng
-    wps = route_waypoints(cfg)  # [W, 2]
+    wps = route_waypoints(cfg) if waypoints is None else np.asarray(waypoints, dtype=np.float64)  # [W, 2]
     seg = np.diff(wps, axis=0)  # [W-1, 2]
     seg_len = np.linalg.norm(seg, axis=1)
     cum = np.r_[0.0, np.cumsum(seg_len)]
