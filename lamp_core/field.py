@@ -45,7 +45,10 @@ from .vmf import MIN_DIM
 FIELD_ARCH = "lamp-field/2"
 """Architecture tag written by ``describe`` and checked by ``from_description``. ``/2`` added the
 floor-plane feature grid (``grid_*``) and fp16 weights at rest; ``/1`` fields still load."""
-READABLE_ARCHS = ("lamp-field/1", FIELD_ARCH)
+MIXTURE_ARCH = "lamp-field/3"
+"""Tag of a field with a vMF mixture head (``components > 1``; ``lamp_core.mixture``). A
+one-component field keeps writing ``/2`` without the ``components`` key, byte for byte as before."""
+READABLE_ARCHS = ("lamp-field/1", FIELD_ARCH, MIXTURE_ARCH)
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,10 @@ class FieldConfig:
     """Cell size (m) of the coarsest grid level."""
     grid_finest_m: float = 1.0
     """Cell size (m) of the finest grid level (levels are geometric in between)."""
+    components: int = 1
+    """vMF mixture components per pose (``lamp_core.mixture``): C mean directions with their own κ
+    and softmax weights, trained on the mixture likelihood; a query scores a pose by its best
+    component. 1: the single vMF of the paper."""
 
     def __post_init__(self) -> None:
         c = "FieldConfig"
@@ -105,6 +112,8 @@ class FieldConfig:
         require(is_int(self.grid_levels) and 0 <= self.grid_levels <= 24, c, "grid_levels", self.grid_levels,
                 "must be an integer in [0, 24]")
         require_int(self, "grid_features")
+        require(is_int(self.components) and 1 <= self.components <= 8, c, "components", self.components,
+                "must be an integer in [1, 8]")
         require(is_int(self.grid_log2_size) and 8 <= self.grid_log2_size <= 24, c, "grid_log2_size",
                 self.grid_log2_size, "must be an integer in [8, 24]")
         for f in ("grid_coarsest_m", "grid_finest_m"):
@@ -307,8 +316,14 @@ class LanguageField(nn.Module):
                 fan_in = cfg.hidden + enc
             layers.append(nn.Linear(fan_in, cfg.hidden))
         self.layers = nn.ModuleList(layers)
-        self.mu_head = nn.Linear(cfg.hidden, cfg.dim)
-        self.kappa_head = nn.Linear(cfg.hidden, 1)
+        C = cfg.components
+        self.mu_head = nn.Linear(cfg.hidden, cfg.dim * C)
+        self.kappa_head = nn.Linear(cfg.hidden, C)
+        # Mixture weights: uniform at init (zero weight and bias); one component has no weight head.
+        self.weight_head = nn.Linear(cfg.hidden, C) if C > 1 else None
+        if self.weight_head is not None:
+            nn.init.zeros_(self.weight_head.weight)
+            nn.init.zeros_(self.weight_head.bias)
         # κ ≈ initial_kappa everywhere at init: zero weight, bias = logit of its place in [ℓmin, ℓmax].
         frac = (math.log(cfg.initial_kappa) - cfg.log_kappa_min) / (cfg.log_kappa_max - cfg.log_kappa_min)
         nn.init.zeros_(self.kappa_head.weight)
@@ -329,11 +344,7 @@ class LanguageField(nn.Module):
             parts.append(self.grid(p))  # [N, L·F]
         return torch.cat(parts, dim=-1)
 
-    def forward(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``poses [N, 7]`` (xyz + quaternion xyzw, any dtype) -> ``(μ [N, d] unit, log κ [N])``.
-
-        Differentiable with respect to ``poses`` (the fine planner optimises them).
-        """
+    def _hidden(self, poses: torch.Tensor) -> torch.Tensor:
         if poses.ndim != 2 or poses.shape[1] != 7:
             raise QueryError(f"LanguageField.forward: poses must be [N, 7], got {tuple(poses.shape)}",
                              code="BAD_POSE")
@@ -344,13 +355,69 @@ class LanguageField(nn.Module):
             if i == self.cfg.skip_at:
                 h = torch.cat([h, x], dim=-1)  # [N, hidden + E]
             h = torch.relu(layer(h))  # [N, hidden]
-        mu = F.normalize(self.mu_head(h), dim=-1)  # [N, d]
+        return h
+
+    def forward(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``poses [N, 7]`` (xyz + quaternion xyzw, any dtype) -> ``(μ [N, d] unit, log κ [N])``.
+
+        Differentiable with respect to ``poses`` (the fine planner optimises them). A mixture
+        field (``components > 1``) answers with each pose's dominant (highest-weight) component;
+        :meth:`forward_mixture` gives all of them.
+        """
+        if self.weight_head is None:
+            h = self._hidden(poses)
+            mu = F.normalize(self.mu_head(h), dim=-1)  # [N, d]
+            lo, hi = self.cfg.log_kappa_min, self.cfg.log_kappa_max
+            log_kappa = lo + (hi - lo) * torch.sigmoid(self.kappa_head(h)[:, 0])  # [N]
+            return mu, log_kappa
+        mu, log_kappa, log_w = self.forward_mixture(poses)
+        top = log_w.argmax(1)  # [N]
+        rows = torch.arange(len(top), device=top.device)
+        return mu[rows, top], log_kappa[rows, top]
+
+    def forward_mixture(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``poses [N, 7]`` -> ``(μ [N, C, d] unit, log κ [N, C], log w [N, C])`` (C = 1: log w = 0)."""
+        h = self._hidden(poses)
+        C, d = self.cfg.components, self.cfg.dim
+        mu = F.normalize(self.mu_head(h).reshape(-1, C, d), dim=-1)  # [N, C, d]
         lo, hi = self.cfg.log_kappa_min, self.cfg.log_kappa_max
-        log_kappa = lo + (hi - lo) * torch.sigmoid(self.kappa_head(h)[:, 0])  # [N]
-        return mu, log_kappa
+        log_kappa = lo + (hi - lo) * torch.sigmoid(self.kappa_head(h))  # [N, C]
+        log_w = torch.zeros_like(log_kappa) if self.weight_head is None else \
+            torch.log_softmax(self.weight_head(h), dim=1)  # [N, C]
+        return mu, log_kappa, log_w
+
+    def predict_mixture(self, poses: np.ndarray, batch_size: int = 16384
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``poses [N, 7]`` numpy -> ``(μ [N, C, d], κ [N, C], w [N, C])`` float32, batched, without autograd."""
+        arr = self._check_predict(poses, batch_size)
+        C, d = self.cfg.components, self.cfg.dim
+        out: list[list[np.ndarray]] = [[np.zeros((0, C, d), np.float32)], [np.zeros((0, C), np.float32)],
+                                       [np.zeros((0, C), np.float32)]]
+        with torch.inference_mode():
+            for i in range(0, len(arr), batch_size):
+                t = torch.as_tensor(arr[i:i + batch_size], dtype=torch.float32, device=self.device)
+                mu, lk, lw = self.forward_mixture(t)
+                for o, x in zip(out, (mu, torch.exp(lk), torch.exp(lw))):
+                    o.append(x.float().cpu().numpy())
+        mu_all, k_all, w_all = (np.concatenate(o) for o in out)
+        return mu_all, k_all, w_all
 
     def predict(self, poses: np.ndarray, batch_size: int = 16384) -> tuple[np.ndarray, np.ndarray]:
-        """``poses [N, 7]`` numpy -> ``(μ float32 [N, d], κ float32 [N])``, batched, without autograd."""
+        """``poses [N, 7]`` numpy -> ``(μ float32 [N, d], κ float32 [N])``, batched, without autograd
+        (a mixture field: each pose's dominant component)."""
+        arr = self._check_predict(poses, batch_size)
+        mus = [np.zeros((0, self.cfg.dim), np.float32)]
+        kappas = [np.zeros((0,), np.float32)]
+        with torch.inference_mode():
+            for i in range(0, len(arr), batch_size):
+                t = torch.as_tensor(arr[i:i + batch_size], dtype=torch.float32, device=self.device)
+                mu, lk = self(t)
+                mus.append(mu.float().cpu().numpy())
+                kappas.append(torch.exp(lk).float().cpu().numpy())
+        return np.concatenate(mus), np.concatenate(kappas)
+
+    @staticmethod
+    def _check_predict(poses: np.ndarray, batch_size: int) -> np.ndarray:
         arr = np.asarray(poses, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[1] != 7:
             raise QueryError(f"LanguageField.predict: poses must be [N, 7], got {arr.shape}", code="BAD_POSE")
@@ -362,19 +429,15 @@ class LanguageField(nn.Module):
             raise QueryError(f"LanguageField.predict: pose row {bad} has a zero quaternion", code="BAD_POSE")
         require(isinstance(batch_size, int) and batch_size >= 1, "LanguageField.predict", "batch_size",
                 batch_size, "must be an integer >= 1")
-        mus = [np.zeros((0, self.cfg.dim), np.float32)]
-        kappas = [np.zeros((0,), np.float32)]
-        with torch.inference_mode():
-            for i in range(0, len(arr), batch_size):
-                t = torch.as_tensor(arr[i:i + batch_size], dtype=torch.float32, device=self.device)
-                mu, lk = self(t)
-                mus.append(mu.float().cpu().numpy())
-                kappas.append(torch.exp(lk).float().cpu().numpy())
-        return np.concatenate(mus), np.concatenate(kappas)
+        return arr
 
     def describe(self) -> dict[str, Any]:
-        """JSON-able description: ``arch``, every ``FieldConfig`` field, ``pos_offset``, ``pos_scale``."""
-        return {"arch": FIELD_ARCH, **dataclasses.asdict(self.cfg),
+        """JSON-able description: ``arch``, every ``FieldConfig`` field, ``pos_offset``, ``pos_scale``
+        (a one-component field: without ``components``, as ``/2`` wrote it)."""
+        cfg = dataclasses.asdict(self.cfg)
+        if self.cfg.components == 1:
+            cfg.pop("components")
+        return {"arch": FIELD_ARCH if self.cfg.components == 1 else MIXTURE_ARCH, **cfg,
                 "pos_offset": [float(x) for x in self.pos_offset.cpu()],
                 "pos_scale": [float(x) for x in self.pos_scale.cpu()]}
 
@@ -388,6 +451,8 @@ class LanguageField(nn.Module):
                               f"{list(READABLE_ARCHS)}: rebuild the map with this version of lamp",
                               pointer="arch")
         names = {f.name for f in dataclasses.fields(FieldConfig)}
+        if desc.get("arch") != MIXTURE_ARCH:
+            names.discard("components")  # one component before /3
         known = names | {"arch", "pos_offset", "pos_scale"}
         unknown = sorted(set(desc) - known)
         if unknown:
@@ -416,7 +481,7 @@ def save_field(field: LanguageField, path: str | Path, weights_dtype: str = "flo
     params = {n for n, _ in field.named_parameters()}
     tensors = {k: v.detach().to("cpu", copy=True).to(WEIGHT_DTYPES[weights_dtype] if k in params else v.dtype)
                .contiguous() for k, v in field.state_dict().items()}
-    save_file(tensors, str(path), metadata={"arch": FIELD_ARCH, "lamp_field": json.dumps(field.describe()),
+    save_file(tensors, str(path), metadata={"arch": field.describe()["arch"], "lamp_field": json.dumps(field.describe()),
                                             "weights_dtype": weights_dtype})
 
 

@@ -23,9 +23,15 @@ KEYFRAMES_FILE = "keyframes.safetensors"
 
 def field_fit(field_model, poses: np.ndarray, embeddings: np.ndarray, batch: int = 16384) -> np.ndarray:
     """Cosine between the field's mean direction and the embedding at every pose ``[N]`` (the field
-    evaluated ``batch`` poses at a time)."""
+    evaluated ``batch`` poses at a time; a mixture field: its best component's, as a query scores)."""
+    z = normalize_rows(embeddings)
+    if getattr(getattr(field_model, "cfg", None), "components", 1) > 1:
+        from .mixture import SCORE_MIN_WEIGHT, scoring_directions
+
+        mu, _, w = field_model.predict_mixture(poses, batch_size=batch)
+        return np.einsum("ncd,nd->nc", scoring_directions(mu, w, SCORE_MIN_WEIGHT), z).max(1)
     mu, _ = field_model.predict(poses, batch_size=batch)
-    return (normalize_rows(mu) * normalize_rows(embeddings)).sum(1)
+    return (normalize_rows(mu) * z).sum(1)
 
 
 def select_keyframes(fit: np.ndarray, count: int) -> np.ndarray:

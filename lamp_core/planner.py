@@ -29,6 +29,7 @@ from .confidence import FOUND_CALIBRATION, FOUND_CALIBRATION_ATOMS, calibration_
 from .coarse import keyframe_memory, splat_grid, splat_region, support_points, turned
 from .driven import EdgeLocator, GraphPoint, Route, nearer_end, route_between
 from .fine import FineStage
+from .mixture import SCORE_MIN_WEIGHT, best_component_scores, scoring_directions
 from .planner_config import PlannerConfig
 from .geometry import quat_to_matrix, yaw_from_camera_quat
 
@@ -118,6 +119,7 @@ class Planner:
         self.node_pos = np.asarray(graph.poses[:, :3], dtype=np.float64)
         (self.sup_pos, self.sup_edge, self.sup_arc, self.sup_mu, self.sup_kappa,
          self.sup_poses) = support_points(graph, self.config.edge_support_m, self.heading_offsets, field_model, self.dim)
+        self.set_mixture(SCORE_MIN_WEIGHT)
         cfg = self.config
         self.splat = None if cfg.coarse_splat_cell_m <= 0 else splat_grid(
             cfg.coarse_splat_cell_m, cfg.coarse_splat_range_m,
@@ -151,9 +153,33 @@ class Planner:
         """Heading offsets (rad, first 0): ``n`` evenly spaced, or the rig's when None."""
         return self.rig_offsets if n is None else np.arange(n) * 2 * np.pi / n
 
+    def set_mixture(self, min_weight: float) -> None:
+        """The coarse caches of a mixture field (``components > 1``, ``lamp_core.mixture``): every
+        component's direction at the node headings and support points, ``heading_mix [K, H, C, d]``
+        and ``sup_mix [S, H, C, d]``, those below ``min_weight`` replaced by the pose's dominant one
+        (None for a one-component field). The coarse stage scores a pose by its best component."""
+        self.heading_mix = self.sup_mix = None
+        if getattr(getattr(self.field, "cfg", None), "components", 1) <= 1:
+            return
+        for name, poses in (("heading_mix", self.heading_poses), ("sup_mix", self.sup_poses)):
+            mu, _, w = self.field.predict_mixture(poses.reshape(-1, 7))
+            mix = scoring_directions(mu, w, min_weight)
+            setattr(self, name, mix.reshape(*poses.shape[:2], *mix.shape[1:]))
+
+    def _coarse_scores(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Coarse scores of unit goals ``Z [d, B]`` (or ``[d]``): nodes ``[K, H, B]`` and support
+        points ``[S, H, B]`` (a mixture field: the best component's)."""
+        if self.heading_mix is not None:
+            return best_component_scores(self.heading_mix, Z), best_component_scores(self.sup_mix, Z)
+        if Z.ndim == 1:
+            return self.heading_mu @ Z, self.sup_mu @ Z
+        K, H, d = self.heading_mu.shape
+        return ((self.heading_mu.reshape(K * H, d) @ Z).reshape(K, H, Z.shape[1]),
+                (self.sup_mu.reshape(-1, d) @ Z).reshape(len(self.sup_mu), H, Z.shape[1]))
+
     def heading_similarities(self, z: np.ndarray) -> np.ndarray:
         """Cosine of every node at every heading to unit ``z``: ``[K, H]``."""
-        return self.heading_mu @ z
+        return self._coarse_scores(z)[0]
 
     def node_similarities(self, goal: np.ndarray) -> np.ndarray:
         """Best cosine over the coarse headings at every node ``[K]``."""
@@ -267,7 +293,7 @@ class Planner:
         coarse headings, edge support points, and keyframes less ``keyframe_margin``."""
         best = float(self.heading_similarities(z).max())
         if len(self.sup_pos):
-            best = max(best, float((self.sup_mu @ z).max()))
+            best = max(best, float(self._coarse_scores(z)[1].max()))
         if self.config.keyframes and len(self.kf_emb):
             best = max(best, float((self.kf_emb @ z).max()) - self.config.keyframe_margin)
         return best
@@ -326,9 +352,7 @@ class Planner:
         if not ok:
             return out
         Z = np.stack([z for _, z, _, _ in ok], 1)  # [d, B]
-        K, H, d = self.heading_mu.shape
-        HS = (self.heading_mu.reshape(K * H, d) @ Z).reshape(K, H, len(ok))  # [K, H, B]
-        SS = (self.sup_mu.reshape(-1, d) @ Z).reshape(len(self.sup_mu), H, len(ok))  # [S, H, B]
+        HS, SS = self._coarse_scores(Z)  # [K, H, B], [S, H, B]
         KS = self.kf_emb @ Z if len(self.kf_emb) else None  # [M, B]
         coarse = []
         for b, (i, z, start, cfg) in enumerate(ok):

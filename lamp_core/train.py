@@ -27,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from . import vmf
+from . import mixture, vmf
 from .config import require, require_int
 from .errors import CaptureError, ConfigError
 from .field import FieldConfig, LanguageField, bounds_normalisation
@@ -209,13 +209,17 @@ def rare_view_weights(poses: np.ndarray, z: np.ndarray, strength: float, k: int 
 
 def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: TrainConfig,
                weights: torch.Tensor | None = None) -> torch.Tensor:
-    """Scalar loss ``mean(w · (NLL − log prior)) / d`` of one batch (see the module docstring)."""
-    mu, log_kappa = field(poses)  # [B, d], [B]
-    nll = vmf.nll(mu, torch.exp(log_kappa), z, normalize=False)  # [B]
-    obj = nll
+    """Scalar loss ``mean(w · (NLL − log prior)) / d`` of one batch (see the module docstring);
+    a mixture field: the mixture NLL, the prior on every component's κ."""
+    if field.cfg.components > 1:
+        mu, log_kappa, log_w = field.forward_mixture(poses)  # [B, C, d], [B, C], [B, C]
+        obj = mixture.mixture_nll(mu, torch.exp(log_kappa), log_w, z, normalize=False)  # [B]
+    else:
+        mu, log_kappa = field(poses)  # [B, d], [B]
+        obj = vmf.nll(mu, torch.exp(log_kappa), z, normalize=False)  # [B]
     if cfg.prior_scaling != "none":
-        obj = obj - vmf.gamma_log_prior(log_kappa, field.cfg.dim, cfg.prior_alpha, cfg.prior_beta,
-                                        cfg.prior_scaling)
+        prior = vmf.gamma_log_prior(log_kappa, field.cfg.dim, cfg.prior_alpha, cfg.prior_beta, cfg.prior_scaling)
+        obj = obj - (prior.sum(1) if prior.ndim == 2 else prior)
     if weights is not None:
         obj = obj * weights
     return obj.mean() / field.cfg.dim
@@ -224,13 +228,21 @@ def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: 
 @torch.no_grad()
 def _evaluate(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, batch: int = 16384
               ) -> tuple[float, float, float]:
-    """``(mean NLL, mean cos(μ, z), median κ)`` over all rows."""
+    """``(mean NLL, mean cos(μ, z), median κ)`` over all rows (a mixture field: its NLL, the best
+    component's cosine, the dominant component's κ)."""
     nlls, coss, kappas = [], [], []
     for i in range(0, len(poses), batch):
+        zb = z[i:i + batch]
+        if field.cfg.components > 1:
+            mu, lk, lw = field.forward_mixture(poses[i:i + batch])
+            nlls.append(mixture.mixture_nll(mu, torch.exp(lk), lw, zb, normalize=False))
+            coss.append((mu * zb[:, None, :]).sum(-1).max(1).values)
+            kappas.append(torch.exp(lk.gather(1, lw.argmax(1, keepdim=True))[:, 0]))
+            continue
         mu, lk = field(poses[i:i + batch])
         k = torch.exp(lk)
-        nlls.append(vmf.nll(mu, k, z[i:i + batch], normalize=False))
-        coss.append((mu * z[i:i + batch]).sum(-1))
+        nlls.append(vmf.nll(mu, k, zb, normalize=False))
+        coss.append((mu * zb).sum(-1))
         kappas.append(k)
     return (float(torch.cat(nlls).mean()), float(torch.cat(coss).mean()), float(torch.cat(kappas).median()))
 
