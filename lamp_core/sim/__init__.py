@@ -55,6 +55,23 @@ Semantic camera (:class:`SemanticCamera`, vectorised over cameras in chunks). Fo
 - ``e_c = normalize(u_c + σ ξ)``, ``u_c = normalize(Σ_o w_co e(desc_o) + w_bg ((1 - f) e(ground)
   + f e(facade)))``, ``ξ ~ N(0, I/d)`` (so ``‖σ ξ‖ ≈ σ``), ``σ = noise``.
 
+Per-object observations (optional, ``write_sim(..., observations=True)``, ``lamp sim
+--object-observations``; the benchmark's sites always have them): ``observations.npz``
+(:mod:`lamp_core.observations`) beside the capture, one row per visible (camera, object)
+pair: the object's description embedding at its bearing and range from the camera (its
+centre, floor plane, exact: an idealised per-object detector with depth) and its weight
+``w_co`` in the image-level mixture, plus each camera's ground and facade. Computed from the
+same terms as the image-level embeddings, which are unchanged by it. The map build ignores
+it (the implicit map trains on image-level embeddings, as in the paper); the grid baseline
+that localises splats it (:meth:`lamp_core.baselines.GridMap.build_observed`).
+
+Vocabularies (:mod:`.vocabulary`, ``SimConfig.vocabulary``): ``tuning`` asks for each
+object by its catalogue query phrasings; ``heldout`` by a second set written once, before
+any run on it (other words for the same categories), and swaps a quarter (1–4) of each size
+class's drawn categories for categories never in the tuning catalogue. The sensor
+descriptions do not change: only how the truth's queries are phrased, and which objects a
+held-out site holds.
+
 Success radius. The robot only ever drives the road centrelines, so the closest any node
 of a map comes to an object is the object's lateral offset from the nearest centreline,
 up to ``max_object_offset_m`` = 6 m in every preset (road half-width 3 m + 0.5 m clearance
@@ -78,6 +95,7 @@ objects, the trajectory and the sensor noise).
 The package, one concern a module (each imports only those above it in this list):
 
 - :mod:`.catalogue`: the object kinds and background texts;
+- :mod:`.vocabulary`: the held-out phrasings and the new categories;
 - :mod:`.config`: :class:`SimConfig`, the presets and :func:`sim_config`;
 - :mod:`.world`: :class:`World` and :func:`build_world` (roads, buildings, objects);
 - :mod:`.trajectory`: the driven route and the camera rig;
@@ -102,14 +120,16 @@ from .catalogue import (CATALOGUE, FACADES, LARGE_CATEGORIES, MAX_HALF_DEPTH_M, 
                         SIDEWALK_GROUND, SMALL_CATEGORIES, Category)
 from .config import ALLEY_M, OBJECT_CLEARANCE_M, SIM_PRESETS, SimConfig, sim_config
 from .distance import free_space_distance, segment_hits_obstacle
-from .level import FLOORPLAN_RESOLUTION_M, simulate, world_floorplan
+from .level import FLOORPLAN_RESOLUTION_M, simulate, simulate_observed, world_floorplan
 from .trajectory import Trajectory, build_trajectory, camera_rig, plan_counts, route_waypoints
 from .truth import ABSENT_CATEGORIES, SENSOR_NOTE, TRUTH_FORMAT, absent_queries, truth_dict
+from .vocabulary import HELDOUT_CATEGORIES, HELDOUT_QUERIES, VOCABULARIES, vocabulary_catalogue
 from .world import SimObject, World, _rng_streams, build_world
 from .write import write_building, write_sim
 
 __all__ = [
-    "ABSENT_CATEGORIES", "ALLEY_M", "CATALOGUE", "CHUNK", "FACADES", "FLOORPLAN_RESOLUTION_M", "INDOOR_CATALOGUE",
+    "ABSENT_CATEGORIES", "ALLEY_M", "CATALOGUE", "CHUNK", "FACADES", "FLOORPLAN_RESOLUTION_M", "HELDOUT_CATEGORIES",
+    "HELDOUT_QUERIES", "INDOOR_CATALOGUE", "VOCABULARIES", "simulate_observed", "vocabulary_catalogue",
     "INDOOR_LARGE", "INDOOR_SMALL", "LARGE_CATEGORIES", "MAX_HALF_DEPTH_M", "OBJECT_CLEARANCE_M", "OPEN_GROUNDS",
     "ROAD_GROUND", "SENSOR_NOTE", "SIDEWALK_GROUND", "SIM_PRESETS", "SITE_TRUTH_FORMAT", "SMALL_CATEGORIES",
     "TRUTH_FORMAT", "BuildingConfig", "Category", "SemanticCamera", "SimConfig", "SimObject", "Trajectory", "World",

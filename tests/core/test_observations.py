@@ -99,3 +99,24 @@ def test_bad_observations_are_refused(scene, tmp_path):
     o = scene["obs"]
     with pytest.raises(LampError, match="indices"):
         replace(o, item=o.item + len(o.items))
+
+
+def test_bench_has_the_per_object_grid_rows_and_the_flags():
+    import argparse
+
+    from lamp_core.bench.cli import add_bench_subparser
+    from lamp_core.bench.config import BENCH_PRESETS, OBJECT_GRID, default_variants
+
+    preset = BENCH_PRESETS["tiny"]
+    rows = [v for v in default_variants(preset) if v.name.startswith(OBJECT_GRID)]
+    assert {v.group for v in rows} == {"main", "sizes"} and all(v.baseline["observe"] == "objects" for v in rows)
+    assert {v.baseline["cell_m"] for v in rows if v.group == "main"} == {"memory", preset.grid_dense_cell_m}
+    image = [v for v in default_variants(preset) if v.kind == "grid" and "observe" not in v.baseline]
+    assert len(image) == len(rows)  # the image-level splat keeps its own rows
+    assert not any(v.name.startswith(OBJECT_GRID) for v in default_variants(replace(preset, object_grid=False)))
+    p = argparse.ArgumentParser()
+    add_bench_subparser(p.add_subparsers())
+    a = p.parse_args(["bench", "paper", "--vocabulary", "heldout", "--no-object-grid"])
+    assert a.vocabulary == "heldout" and a.no_object_grid
+    with pytest.raises(SystemExit):
+        p.parse_args(["bench", "paper", "--vocabulary", "other"])
