@@ -55,10 +55,63 @@ def cmd_bench_paper(args) -> int:
     doc = run_bench(preset, _seeds(args.seeds), cache=cache, variants=variants, progress=not args.quiet,
                     threads=args.threads)
     doc["preset"] = args.preset
+    doc["found_thresholds"] = _thresholds(args.found_thresholds, args.preset)
     written = write_report(doc, out, plots=not args.no_plots)
     print(json.dumps({"report": str(written["report"]), "results": str(written["results"]),
                       "plots": [str(p) for k, p in written.items() if k not in ("report", "results")],
                       "wall_s": round(time.perf_counter() - t, 1)}))
+    return 0
+
+
+def _thresholds(arg: str | None, preset: str):
+    """The baselines' 'found' calibration: ``arg`` a thresholds file, ``none``, or None for the
+    committed one of ``preset`` (``lamp_core.bench.found``)."""
+    from .found import THRESHOLDS_FILE, load_thresholds
+
+    if arg == "none":
+        return None
+    path = Path(arg) if arg else THRESHOLDS_FILE
+    if arg and not path.is_file():
+        raise ConfigError(f"--found-thresholds {arg}: no such file", pointer="found_thresholds")
+    return load_thresholds(preset, path)
+
+
+def _read_results(path: str) -> tuple[Path, dict]:
+    p = Path(path)
+    p = p / "results.json" if p.is_dir() else p
+    try:
+        return p, json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read a results document: {e}", pointer="results") from None
+
+
+def cmd_bench_report(args) -> int:
+    """Write the report again from a results.json (the tables, plots and claims of the current
+    report code; the baselines' 'found' calibration as given)."""
+    from .report import write_report
+
+    p, doc = _read_results(args.results)
+    doc.pop("aggregate", None)
+    doc["found_thresholds"] = _thresholds(args.found_thresholds, doc["preset"])
+    written = write_report(doc, Path(args.out) if args.out else p.parent, plots=not args.no_plots)
+    print(json.dumps({"report": str(written["report"]), "results": str(written["results"])}))
+    return 0
+
+
+def cmd_bench_calibrate_found(args) -> int:
+    """Fit the baselines' 'found' thresholds on a results.json of the tuning seeds."""
+    from .found import THRESHOLDS_FILE, calibrate, write_thresholds
+    from .report import TUNING_SEEDS
+
+    p, doc = _read_results(args.results)
+    bad = [s for s in doc["seeds"] if int(s) not in TUNING_SEEDS]
+    if bad:
+        raise ConfigError(f"{p}: seeds {bad} are not tuning seeds {list(TUNING_SEEDS)}: calibrate on those only",
+                          pointer="seeds")
+    entry = calibrate(doc, commit=(doc.get("source") or {}).get("commit"))
+    path = write_thresholds(entry, Path(args.into) if args.into else THRESHOLDS_FILE)
+    print(json.dumps({"thresholds": str(path), "preset": entry["preset"],
+                      "rows": {k: v["threshold"] for k, v in entry["rows"].items()}}, ensure_ascii=False))
     return 0
 
 
@@ -88,6 +141,19 @@ def add_bench_subparser(sub) -> None:
                    help="torch intra-op threads (overrides LAMP_TORCH_THREADS; default: the cores available)")
     p.add_argument("--extra-variants", default=None,
                    help="JSON file: a list of extra rows, each {name, group, kind[, planner, build, sampling, baseline]}")
+    p.add_argument("--found-thresholds", default=None,
+                   help="the baselines' 'found' calibration file ('none': no detector; default: the committed "
+                        "lamp_core/bench/found_thresholds.json, the preset's entry)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_bench_paper)
+    r = bs.add_parser("report", help="write a report again from its results.json")
+    r.add_argument("results", help="results.json or the directory holding it")
+    r.add_argument("--out", default=None, help="output directory (default: the results' directory)")
+    r.add_argument("--found-thresholds", default=None, help="as for `lamp bench paper`")
+    r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.set_defaults(func=cmd_bench_report)
+    c = bs.add_parser("calibrate-found", help="fit the baselines' 'found' thresholds on a tuning-seed results.json")
+    c.add_argument("results", help="results.json (or its directory) of `lamp bench paper --seeds 0,4 --groups main`")
+    c.add_argument("--into", default=None, help="thresholds file to merge into (default: the committed one)")
+    c.set_defaults(func=cmd_bench_calibrate_found)

@@ -35,7 +35,7 @@ from ..presets import fields as preset_fields
 KINDS = ("implicit", "node", "grid")
 OPTIONAL_PARTS = ("keyframes", "atoms")
 """Bundle part roles an implicit row can answer without (:attr:`Variant.without`)."""
-GROUPS = ("main", "sizes", "samplers", "coarse", "fine", "prior", "field")
+GROUPS = ("main", "sizes", "samplers", "coarse", "fine", "paper", "prior", "field")
 """Tables of the report, in order."""
 
 
@@ -142,6 +142,16 @@ PAPER_LAMP = "Implicit: LAMP as in the paper (field only, nodes store poses; sam
 """The paper's LAMP as its own row."""
 
 
+PAPER_PLANNER: dict[str, Any] = {"keyframes": False, "edge_support_m": 0.0, "coarse_headings": 1, "fine": True,
+                                 "refine_steps": 15, "approach_m": 0.0}
+"""The paper's LAMP row's planner: the field at the stored node poses, its fine stage (the sampled
+search, then 15 Adam steps at the default lr 0.03 and λ 5 /m), the refined viewing pose as the goal."""
+PAPER_SWEEP: tuple[tuple[int, float], ...] = ((15, 0.03), (15, 0.1), (60, 0.03), (60, 0.1), (60, 0.3))
+"""(Adam steps, learning rate) of the paper's fine-stage sweep (the ``paper`` table)."""
+PAPER_LAMBDAS: tuple[float, ...] = (0.0, 0.1, 5.0)
+"""λ (per metre of offset) of the paper's fine-stage sweep; 5 is the paper's."""
+
+
 def default_variants(preset: BenchPreset) -> list[Variant]:
     """Every row of the report (see the module docstring to add one)."""
     from ..build import BuildConfig
@@ -159,9 +169,7 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         # The paper's LAMP: nodes store poses only (no keyframe memory, no site atoms, no edge support
         # points, the stored heading only); its fine stage: sampled local search, then 15 Adam steps on
         # sim − λ·dist; the goal is the refined viewing pose (no approach step).
-        V(PAPER_LAMP, "main", "implicit", without=("keyframes", "atoms"),
-          planner={"keyframes": False, "edge_support_m": 0.0, "coarse_headings": 1, "fine": True,
-                   "refine_steps": 15, "approach_m": 0.0}),
+        V(PAPER_LAMP, "main", "implicit", without=("keyframes", "atoms"), planner=dict(PAPER_PLANNER)),
         V(f"Grid dense ({dense:g} m)", "main", "grid", baseline={"cell_m": dense}),
         V("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"}),
     ]
@@ -196,10 +204,15 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         V("approach 2 m, field search off (default)", "fine", "implicit", planner={"fine": False}),
         V("fine: sampled local search only", "fine", "implicit", planner={"fine": True, "refine_steps": 0}),
     ]
-    # The paper's fine stage: the sampled search, then 15 Adam steps on sim − λ·dist.
-    out += [V(f"fine: + Adam, λ = {lam:g} /m", "fine", "implicit",
-              planner={"fine": True, "refine_steps": 15, "lambda_dist": float(lam)})
-            for lam in (0.0, 0.1, 0.5, 1.0, 5.0)]
+    # The paper's fine stage on the paper's LAMP row: the sampled search alone, then Adam on
+    # sim − λ·dist over steps x learning rate x λ (15 steps at lr 0.03 cap travel near 0.45 m
+    # whatever λ is, so λ alone shows nothing).
+    out += [V("paper's LAMP, sampled search only (0 Adam steps)", "paper", "implicit",
+              without=("keyframes", "atoms"), planner={**PAPER_PLANNER, "refine_steps": 0})]
+    out += [V(f"paper's LAMP, Adam {n} steps, lr {lr:g}, λ {lam:g} /m", "paper", "implicit",
+              without=("keyframes", "atoms"),
+              planner={**PAPER_PLANNER, "refine_steps": n, "refine_lr": lr, "lambda_dist": lam})
+            for n, lr in PAPER_SWEEP for lam in PAPER_LAMBDAS]
     out += [V("rare-view weighting 1.0", "prior", "implicit", build={"rare_view_weight": 1.0})]
     out += [
         V("prior on κ/d (default)", "prior", "implicit", build={"prior_scaling": "kappa_over_d"}),

@@ -186,6 +186,7 @@ class SeedRun:
         self._scores: dict[str, dict[str, np.ndarray]] = {}
         self._graphs: dict[tuple[str, str], Any] = {}
         self.builds: dict[str, dict[str, Any]] = {}
+        self.batch_check: dict[str, Any] | None = None
 
     # -- builds ------------------------------------------------------------------------
     def lamp_map(self, build: dict[str, Any]):
@@ -317,31 +318,78 @@ class SeedRun:
 
     def ask(self, method, figures: bool = False) -> tuple[list[dict], list[dict], list[dict]]:
         """Every present query from every start, every absent one from ``absent_starts``.
-        Returns ``(present rows, absent rows, figure paths)``."""
+        Returns ``(present rows, absent rows, figure paths)``.
+
+        An implicit map whose fine stage runs the field search (:func:`batched`) is asked in
+        batches (``Planner.query_batch``: one field pass and one Adam pass over the candidates of
+        :data:`BATCH` queries; the answers are those of single queries); its per-query times are
+        then those of :data:`TIMED` single queries (the first start of the first queries), each
+        checked against its batched answer (``batch_check`` in the variant's facts)."""
         fig_q = set(self.figure_queries) if figures else set()
+        pairs = [(qi, si, z, sp) for qi, z in enumerate(self.z_present) for si, sp in enumerate(self.start_poses)]
+        apairs = [(ai, si, z, sp) for ai, z in enumerate(self.z_absent)
+                  for si, sp in enumerate(self.start_poses[: self.preset.absent_starts])]
+        if batched(method):
+            answers, ams, self.batch_check = self._ask_batched(method, pairs + apairs)
+        else:
+            answers, ams, self.batch_check = [], [], None
+            for _, _, z, sp in pairs + apairs:
+                t = time.perf_counter()
+                answers.append(answer_of(method.query(z, sp)))
+                ams.append((time.perf_counter() - t) * 1e3)
         rows, absent, figs = [], [], []
-        for qi, ((obj, text), z) in enumerate(zip(self.present, self.z_present)):
-            for si, sp in enumerate(self.start_poses):
-                t = time.perf_counter()
-                res = method.query(z, sp)
-                ms = (time.perf_counter() - t) * 1e3
-                a = answer_of(res)
-                row = self.scorer.score(obj, si, a["goal"][:2], a["length"])
-                row.update(query=qi, score=a["score"], found=a["found"], confidence=a["confidence"],
-                           ms=ms)
-                rows.append(row)
-                if qi in fig_q and si == 0:
-                    figs.append({"query": qi, "text": text, "object": obj["id"], "goal": a["goal"][:2].tolist(),
-                                 "path": np.asarray(a["path"])[:, :2].round(2).tolist(), "success": row["success"],
-                                 "map": map_points(method, z)})
-        for ai, z in enumerate(self.z_absent):
-            for si, sp in enumerate(self.start_poses[: self.preset.absent_starts]):
-                t = time.perf_counter()
-                a = answer_of(method.query(z, sp))
-                absent.append({"absent": ai, "start": si, "score": a["score"],
-                               "found": a["found"], "confidence": a["confidence"],
-                               "ms": (time.perf_counter() - t) * 1e3})
+        for (qi, si, _, _), a, ms in zip(pairs, answers, ams):
+            obj, text = self.present[qi]
+            row = self.scorer.score(obj, si, a["goal"][:2], a["length"])
+            row.update(query=qi, score=a["score"], found=a["found"], confidence=a["confidence"], ms=ms)
+            if a.get("coarse_goal") is not None:  # the fine stage's input: did it move the goal closer?
+                c = np.asarray(obj["center"], dtype=np.float64)[:2]
+                row.update(coarse_dist=float(np.linalg.norm(a["coarse_goal"][:2] - c)),
+                           fine_travel_m=float(np.linalg.norm(a["coarse_goal"][:2] - a["goal"][:2])))
+            rows.append(row)
+            if qi in fig_q and si == 0:
+                figs.append({"query": qi, "text": text, "object": obj["id"], "goal": a["goal"][:2].tolist(),
+                             "path": np.asarray(a["path"])[:, :2].round(2).tolist(), "success": row["success"],
+                             "map": map_points(method, self.z_present[qi])})
+        for (ai, si, _, _), a, ms in zip(apairs, answers[len(pairs):], ams[len(pairs):]):
+            absent.append({"absent": ai, "start": si, "score": a["score"],
+                           "found": a["found"], "confidence": a["confidence"], "ms": ms})
         return rows, absent, figs
+
+    def _ask_batched(self, method, items: list[tuple]) -> tuple[list[dict], list[float | None], dict[str, Any]]:
+        """Answers of ``items`` (``(query, start, z, start pose)``) in batches of :data:`BATCH`;
+        times of the first :data:`TIMED` items from start 0, asked one by one, and the largest
+        distance between such a single answer's goal and its batched one."""
+        answers: list[dict] = []
+        for i in range(0, len(items), BATCH):
+            chunk = items[i: i + BATCH]
+            for res in method.query_batch([(z, sp, {}) for _, _, z, sp in chunk]):
+                if isinstance(res, BaseException):
+                    raise res
+                answers.append(answer_of(res))
+        ms: list[float | None] = [None] * len(items)
+        diffs = []
+        for i in [i for i, it in enumerate(items) if it[1] == 0][:TIMED]:
+            t = time.perf_counter()
+            a = answer_of(method.query(items[i][2], items[i][3]))
+            ms[i] = (time.perf_counter() - t) * 1e3
+            diffs.append(float(np.linalg.norm(a["goal"] - answers[i]["goal"])))
+        return answers, ms, {"timed": len(diffs), "batch": BATCH,
+                             "max_goal_diff_m": max(diffs) if diffs else None,
+                             "differing": int(sum(d > 1e-6 for d in diffs))}
+
+
+BATCH = 64
+"""Queries per ``query_batch`` call of a batched implicit row (:meth:`SeedRun.ask`)."""
+TIMED = 8
+"""Single queries timed (and checked against their batched answers) per batched row and seed."""
+
+
+def batched(method) -> bool:
+    """Whether :meth:`SeedRun.ask` asks ``method`` in batches: an implicit map whose fine stage
+    runs the field search (the sampled candidates and the Adam steps dominate its time)."""
+    cfg = getattr(method, "planner_config", None)
+    return bool(getattr(cfg, "fine", False)) and hasattr(method, "query_batch")
 
 
 def map_points(method, z: np.ndarray, most: int = 3000) -> list[list[float]]:
@@ -373,9 +421,12 @@ def answer_of(res) -> dict[str, Any]:
         path = np.concatenate([res.coarse_waypoints, res.fine_poses[:, :3]], 0)
     found = getattr(res, "found", None)
     conf = getattr(res, "confidence", None)
+    cands = getattr(res, "candidates", None)
     return {"goal": np.asarray(res.goal_pose, dtype=np.float64)[:3], "length": float(res.length_m),
             "score": float(res.goal_score), "path": path,
-            "found": None if found is None else bool(found), "confidence": None if conf is None else float(conf)}
+            "found": None if found is None else bool(found), "confidence": None if conf is None else float(conf),
+            # the coarse stage's viewing pose (the fine stage's input; implicit maps)
+            "coarse_goal": np.asarray(cands[0].pose, dtype=np.float64)[:3] if cands else None}
 
 
 def machine_info(threads: int | None) -> dict[str, Any]:
@@ -396,6 +447,22 @@ def machine_info(threads: int | None) -> dict[str, Any]:
     return {"cpu": cpu, "cores": cores, "machine": platform.machine(), "python": platform.python_version(),
             "torch": torch.__version__, "torch_threads": threads if threads is not None else torch.get_num_threads(),
             "gpu": None}
+
+
+def source_info() -> dict[str, Any]:
+    """The git commit of the code that ran (and whether lamp_core/ differed from it), or nulls
+    outside a git checkout."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--", "."], capture_output=True,
+                               text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": sha, "dirty": bool(dirty)}
 
 
 def set_bench_threads(threads: int | None) -> int:
@@ -455,6 +522,8 @@ def run_bench(preset: str | BenchPreset, seeds: list[int], *, cache: str | Path,
             t = time.perf_counter()
             rows, absent, figs = run.ask(method, key in fig_keys and key not in figures)
             info["queries_s"] = time.perf_counter() - t
+            if run.batch_check is not None:
+                info["batch_check"] = run.batch_check
             info["resident_bytes"] = int(resident_nbytes(method.planner) if v.kind == "implicit"
                                          else method.resident_nbytes())
             # Everything the loaded map holds in RAM to answer: for the implicit map the planner's
@@ -477,7 +546,7 @@ def run_bench(preset: str | BenchPreset, seeds: list[int], *, cache: str | Path,
         if str(seeds[0]) == str(seed):
             figures["_site"] = site_figure_context(run)
     return {"format": FORMAT, "preset": name, "bench_preset": preset.to_dict(), "seeds": [int(s) for s in seeds],
-            "machine": machine_info(n_threads), "variants": [{**v.to_dict(), "key": k} for v, k in zip(variants, keys)],
+            "machine": machine_info(n_threads), "source": source_info(), "variants": [{**v.to_dict(), "key": k} for v, k in zip(variants, keys)],
             "results": results, "seed_info": seeds_info, "figures": figures,
             "success_radius_m": float(run.truth["success_radius_m"]), "wall_s": time.perf_counter() - t_all,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -144,7 +144,7 @@ def test_paired_difference_over_the_same_queries():
                     for x, y in zip(doc["results"][a]["per_seed"][s]["rows"], doc["results"][b]["per_seed"][s]["rows"])])
     assert d["diff"] == pytest.approx(want) and d["n"] == 16 and d["ci"][0] <= d["diff"] <= d["ci"][1]
     lines = claims_table(doc)
-    assert len(lines) == 2 + 5 and all(ln.rstrip().endswith(("yes |", "no |", "not resolved |")) for ln in lines[2:])
+    assert len(lines) == 2 + 5 and all(ln.split("|")[-3].strip() in ("yes", "no", "tie") for ln in lines[2:])
 
 
 def test_extra_variants_from_a_file(tmp_path):
@@ -175,7 +175,7 @@ def seed_run(tiny_site, tmp_path_factory):
     import lamp_core.bench.run as run_mod
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(run_mod, "cached_site", lambda cache, preset, seed: tiny_site["capture"])
+    mp.setattr(run_mod, "cached_site", lambda cache, preset, seed, *_: tiny_site["capture"])
     mp.setattr(run_mod, "cached_bundle", lambda cache, cap, cap_dir, cfg, progress: (tiny_site["bundle"], None))
     run = run_mod.SeedRun(BENCH_PRESETS["tiny"], 0, tmp_path_factory.mktemp("bench-cache"), progress=False)
     yield run
@@ -228,3 +228,28 @@ def test_seed_run_prepares_every_kind_and_asks_every_query(seed_run):
     assert len(rows) == len(run.present) * len(run.start_poses) and len(absent) == len(run.absent)
     assert len(figs) == len(run.figure_queries) and figs[0]["map"]
     assert all(r["found"] is None for r in rows)  # baselines carry no 'found'
+
+
+def test_batched_rows_answer_as_single_queries(seed_run):
+    """The paper's LAMP row (field search + Adam) is asked in batches: its answers are those of
+    single queries (up to float32 rounding of a batch's products), and its rows say how far the
+    fine stage moved the goal from the coarse viewing pose."""
+    from lamp_core.bench.config import PAPER_LAMP
+    from lamp_core.bench.run import answer_of, batched
+
+    run = seed_run
+    pv = next(v for v in default_variants(BENCH_PRESETS["tiny"]) if v.name == PAPER_LAMP)
+    pm, _ = run.prepare(pv, {}, {}, normalise(pv, run.base_cfg)[2])
+    nm, _ = run.prepare(Variant("n", "main", "node", baseline={"nodes": "dense"}), {}, {}, {})
+    assert batched(pm) and not batched(nm)
+    items = [(q, s, z, sp) for q, z in enumerate(run.z_present[:3]) for s, sp in enumerate(run.start_poses)]
+    answers, ms, check = run._ask_batched(pm, items)
+    for (_, _, z, sp), a in zip(items, answers):
+        single = answer_of(pm.query(z, sp))
+        np.testing.assert_allclose(a["goal"], single["goal"], atol=1e-3)
+        assert a["score"] == pytest.approx(single["score"], abs=1e-4) and a["coarse_goal"] is not None
+    assert check["timed"] == 3 and check["max_goal_diff_m"] < 1e-3
+    assert [m is not None for m in ms] == [s == 0 for _, s, _, _ in items]  # start 0 timed
+    rows, _, _ = run.ask(pm)
+    assert all(r["coarse_dist"] >= 0 and r["fine_travel_m"] >= 0 for r in rows)
+    assert sum(r["ms"] is not None for r in rows) == min(8, len(run.present))
