@@ -310,10 +310,12 @@ def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
     md += ["", "How this setting differs from the paper's: the sites are simulated (roads on a grid, "
            "buildings as boxes, objects within 6 m of a road) and much smaller than its 1.6 km × 1.8 km city; "
            f"success needs {doc['success_radius_m']:g} m, not 20 m; the sensor mixes MiniLM text embeddings of "
-           "what is in view instead of CLIP on photographs; the robot carries 4 cameras 90° apart; the grid "
-           "baselines splat one embedding per image over its view frustum (CoW style) rather than "
-           "per-pixel features projected by depth (VLMaps), because the simulated camera has no pixels; "
-           "every method routes on the implicit map's graph or its own sparse graph, not on an occupancy map.",
+           "what is in view instead of CLIP on photographs; the robot carries 4 cameras 90° apart; the simulated "
+           "camera has no pixels, so the image-level grid rows (\"Grid ...\") splat one embedding per image over "
+           "its view frustum (CoW style), and the per-object rows (\"Grid (per-object, depth) ...\") stand in "
+           "for VLMaps' per-pixel features projected by depth: each visible object's description embedding at "
+           "its range (an idealised detector: the exact range to the object's centre, clean embeddings), the "
+           "background over the frustum; every method routes on the implicit map's graph or its own sparse graph, not on an occupancy map.",
            "", "The paper's figures (city 1.6 km × 1.8 km, success within 20 m), for reference:", "",
            "| Method | Memory | Time (s) | SR easy | SPL easy | GDist easy | SR hard | SPL hard | GDist hard |",
            "|---|---|---|---|---|---|---|---|---|"]
