@@ -16,6 +16,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from .geometry import camera_quat_from_yaw, canonicalize_quat, step_along_view
+from .mixture import best_component_torch
 
 if TYPE_CHECKING:  # pragma: no cover
     from .planner_config import PlannerConfig
@@ -57,6 +58,8 @@ class FineStage:
         self._visited_tree = cKDTree(visited)
         self.offsets = offsets
         self.device = next(field_model.parameters()).device
+        self.mixture = getattr(getattr(field_model, "cfg", None), "components", 1) > 1
+        """A mixture field (``lamp_core.mixture``): poses score by their best component."""
 
     def candidates(self, node: int, base: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
         """Candidate poses ``[C, 7]`` around ``base`` (the best-heading pose of coarse goal ``node``)."""
@@ -84,7 +87,13 @@ class FineStage:
         of each pose to the job's goal ``goals[j] [d]`` (and, with ``with_kappa``, κ): lists of ``[N_j]``."""
         sizes = [len(p) for p in poses]
         with torch.inference_mode():
-            mu, logk = self.field(torch.as_tensor(np.concatenate(poses), dtype=torch.float32, device=self.device))
+            P = torch.as_tensor(np.concatenate(poses), dtype=torch.float32, device=self.device)
+            if self.mixture:  # the best component's cosine, as the coarse stage scores
+                Zr = torch.as_tensor(np.repeat(np.stack(goals), sizes, 0), dtype=torch.float32, device=self.device)
+                sim, logk = best_component_torch(self.field, P, Zr)
+                s = [x.cpu().numpy() for x in torch.split(sim, sizes)]
+                return s if not with_kappa else (s, [k.cpu().numpy() for k in torch.split(torch.exp(logk), sizes)])
+            mu, logk = self.field(P)
             s = [(m @ torch.as_tensor(z, device=self.device)).cpu().numpy()
                  for m, z in zip(torch.split(mu, sizes), goals)]
             if not with_kappa:
@@ -170,8 +179,11 @@ class FineStage:
         for _ in range(steps):
             t = torch.cat([t0[:, :2] + dt, t0[:, 2:]], 1)
             q = _qmul(_yaw_quat(dyaw), q0)
-            mu, _ = self.field(torch.cat([t, q], 1))
-            sim = (mu * zt).sum(1)
+            if self.mixture:
+                sim = best_component_torch(self.field, torch.cat([t, q], 1), zt)[0]
+            else:
+                mu, _ = self.field(torch.cat([t, q], 1))
+                sim = (mu * zt).sum(1)
             dist = torch.sqrt((dt ** 2).sum(1) + 1e-12)
             loss = (-(sim) + lam * dist).sum()
             g_dt, g_yaw = torch.autograd.grad(loss, [dt, dyaw])

@@ -76,3 +76,11 @@ def best_component_scores(mix: np.ndarray, Z: np.ndarray) -> np.ndarray:
     """Best-component cosine ``[..., B]`` of ``mix [..., C, d]`` to unit goals ``Z [d, B]`` (``[d]``: ``[...]``)."""
     flat = mix.reshape(-1, mix.shape[-1]) @ Z  # [(...)·C, B] or [(...)·C]
     return flat.reshape(*mix.shape[:-1], *Z.shape[1:]).max(axis=mix.ndim - 2)
+
+
+def best_component_torch(field, poses: "torch.Tensor", Z: "torch.Tensor") -> tuple["torch.Tensor", "torch.Tensor"]:
+    """Differentiable best-component cosine ``[N]`` of the field at ``poses [N, 7]`` to unit goals
+    ``Z [N, d]`` (row by row) and the log κ ``[N]`` of that component (the fine stage of a mixture field)."""
+    mu, log_kappa, _ = field.forward_mixture(poses)  # [N, C, d], [N, C]
+    sim, best = (mu * Z[:, None, :]).sum(-1).max(1)  # [N]
+    return sim, log_kappa.gather(1, best[:, None])[:, 0]

@@ -134,6 +134,9 @@ def test_planted_small_component_is_recovered_by_a_query():
         if c == 2:
             assert res.goal_pose[0] > 14 and res.goal_pose[1] > 14
             assert res.goal_score > 0.9
+            # The fine stage scores and refines by the best component too.
+            fine = pl.query(b, g.poses[0], PlannerConfig(fine=True, refine_steps=5, approach_m=0.0))
+            assert fine.goal_score > 0.9 and fine.goal_pose[0] > 13 and fine.goal_pose[1] > 13
     assert scores[1] < scores[2] - 0.2
 
 
