@@ -58,8 +58,8 @@ def run_serve(args: argparse.Namespace) -> int:
 
     # uvicorn's loggers propagate to the root handler (configure_logging: LAMP_LOG_FORMAT); its own
     # access log is off: app.logs writes one with the request id, site and duration.
-    common = dict(host=settings.host, port=settings.port, log_level=settings.log_level,
-                  timeout_graceful_shutdown=10, access_log=False, log_config=None)
+    common = dict(host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False,
+                  log_config=None, **uvicorn_limits(settings))
     if settings.workers > 1:  # uvicorn's supervisor: one socket, N spawned workers (app.workers)
         from .metrics import prepare_multiprocess_dir
         from .workers import export_overrides
@@ -77,6 +77,27 @@ def run_serve(args: argparse.Namespace) -> int:
     app = create_app(settings)
     uvicorn.run(app, workers=1, **common)
     return 0
+
+
+def uvicorn_limits(settings) -> dict:
+    """uvicorn's limits, set on purpose (docs/operations.md, "Limits"; rehearsed by
+    benchmarks/rehearse_slow_clients.py and rehearse_drain.py):
+
+    - ``limit_concurrency`` (``LAMP_LIMIT_CONCURRENCY``, 1000): beyond it uvicorn answers 503 at
+      once, but open connections count, slow clients that never finish their headers included;
+      too low and a few hundred of them lock every normal client out;
+    - ``backlog`` (``LAMP_BACKLOG``, 2048): bursts of new connections queue in the kernel;
+    - ``timeout_keep_alive`` (``LAMP_TIMEOUT_KEEP_ALIVE_S``, 5 s): idle connections go;
+    - ``h11_max_incomplete_event_size`` 16 KiB: a request line plus headers larger than that is
+      refused (httptools, the default parser, has its own limit of the same order); uvicorn has
+      no time limit on headers: a proxy in front cuts slow ones (deploy/haproxy.cfg
+      ``timeout http-request``);
+    - ``timeout_graceful_shutdown`` (``LAMP_GRACEFUL_TIMEOUT_S``, 10 s) after the drain of
+      ``app.drain`` (``LAMP_DRAIN_S``)."""
+    return dict(limit_concurrency=settings.limit_concurrency, backlog=settings.backlog,
+                timeout_keep_alive=max(1, round(settings.timeout_keep_alive_s)),
+                h11_max_incomplete_event_size=16 * 1024,
+                timeout_graceful_shutdown=max(1, round(settings.graceful_timeout_s)))
 
 
 def main(argv: list[str] | None = None) -> int:

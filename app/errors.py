@@ -52,8 +52,14 @@ _TYPES = [
                 "The body is not valid JSON or does not match the schema; `errors` lists each "
                 "offending member as a JSON pointer."),
     ProblemType("UNAUTHORIZED", 401, "Authentication required",
-                "Admin endpoints need `Authorization: Bearer <key>` (RFC 6750)."),
-    ProblemType("FORBIDDEN", 403, "Forbidden", "The Bearer key is not one of the configured admin keys."),
+                "Admin endpoints, and the reads when `LAMP_READ_KEYS` is set (queries, heatmaps, site listings, "
+                "`/metrics`), need `Authorization: Bearer <key>` (RFC 6750)."),
+    ProblemType("FORBIDDEN", 403, "Forbidden",
+                "The Bearer key is not one of the configured keys (`LAMP_ADMIN_KEYS` for admin endpoints; "
+                "`LAMP_READ_KEYS` or an admin key for the reads)."),
+    ProblemType("CORS_REJECTED", 400, "CORS preflight rejected",
+                "A browser's preflight named an origin, method or header the service does not allow "
+                "(`LAMP_CORS_ORIGINS`)."),
     ProblemType("NOT_FOUND", 404, "Not found", "No such resource."),
     ProblemType("UNKNOWN_SITE", 404, "Unknown site", "No site with this `site_id` is loaded."),
     ProblemType("UNKNOWN_MAP", 404, "Unknown map", "No map is imported for this site and level."),
@@ -64,6 +70,9 @@ _TYPES = [
                 "The request body exceeds `LAMP_MAX_BODY_BYTES` (or `LAMP_MAX_UPLOAD_BYTES` for uploads)."),
     ProblemType("UNSUPPORTED_MEDIA_TYPE", 415, "Unsupported media type",
                 "Send `application/json`, `multipart/form-data` or a `.tar.gz` / `.zip` archive."),
+    ProblemType("RATE_LIMITED", 429, "Too many queries",
+                "This client sent more queries than `LAMP_QUERY_RATE_LIMIT` allows (a client is its read key, "
+                "else its `client_id`, else its address); retry after `Retry-After` seconds."),
     ProblemType("UNKNOWN_LEVEL", 422, "Unknown level", "The site has no level of this `level_name`."),
     ProblemType("BAD_POSE", 422, "Bad pose",
                 "A pose is malformed, has non-finite numbers or a zero quaternion, or is not in the "
@@ -113,6 +122,9 @@ _TYPES = [
                 "The database cannot be reached (restarting, or the network to it is down). Queries on "
                 "loaded maps keep answering from memory; imports, deletes, site files and listings need the "
                 "database: retry after `Retry-After` seconds."),
+    ProblemType("SHUTTING_DOWN", 503, "Shutting down",
+                "The service is draining before it stops (SIGTERM): requests in flight finish, new ones are "
+                "refused; retry after `Retry-After` seconds on another replica."),
     ProblemType("INSUFFICIENT_STORAGE", 507, "Insufficient storage",
                 "The disk holding `LAMP_DATA_DIR` (or the database) is full; the import was rolled back and "
                 "the previous version keeps serving. Free space, then retry."),
@@ -259,6 +271,22 @@ def problem_response(request: Request | None, *, code: str, status: int, detail:
                      headers: dict[str, str] | None = None) -> JSONResponse:
     body = problem_body(request, code=code, status=status, detail=detail, title=title, errors=errors)
     return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_JSON)
+
+
+async def send_problem(scope, send, status: int, code: str, detail: str,
+                       headers: tuple[tuple[bytes, bytes], ...] = ()) -> None:
+    """A problem+json answer straight from an ASGI middleware (before routing: the body limit,
+    the drain), closing the connection."""
+    body = problem_body(None, code=code, status=status, detail=detail)
+    body["instance"] = scope.get("path")
+    rid = (scope.get("state") or {}).get("request_id")
+    if rid:
+        body["request_id"] = rid
+    data = json.dumps(body).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(data)).encode()),
+                            (b"connection", b"close"), *headers]})
+    await send({"type": "http.response.body", "body": data})
 
 
 # ---------------------------------------------------------------------- handlers

@@ -13,16 +13,18 @@ import logging
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .db import make_engine, make_session_factory, run_migrations
-from .errors import ApiError, UnhandledErrorMiddleware, install_error_handlers, problem_body
+from .drain import Drain, DrainMiddleware
+from .errors import ApiError, UnhandledErrorMiddleware, install_error_handlers, send_problem
 from .logs import RequestIdMiddleware, set_levels
 from .metrics import HttpMetricsMiddleware
+from .security import install_access, require_read
 from .services import Services
 from .settings import Settings, load_settings
 
@@ -68,7 +70,7 @@ class BodyLimitMiddleware:
                 except ValueError:
                     n = -1
                 if n > limit:
-                    await _send_problem(scope, send, 413, "PAYLOAD_TOO_LARGE",
+                    await send_problem(scope, send, 413, "PAYLOAD_TOO_LARGE",
                                         f"request body of {n} bytes exceeds the limit of {limit} bytes")
                     return
         seen = 0
@@ -85,19 +87,6 @@ class BodyLimitMiddleware:
         await self.app(scope, limited_receive, send)
 
 
-async def _send_problem(scope: Scope, send: Send, status: int, code: str, detail: str) -> None:
-    body = problem_body(None, code=code, status=status, detail=detail)
-    body["instance"] = scope.get("path")
-    rid = (scope.get("state") or {}).get("request_id")
-    if rid:
-        body["request_id"] = rid
-    data = json.dumps(body).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/problem+json"),
-                            (b"content-length", str(len(data)).encode()), (b"connection", b"close")]})
-    await send({"type": "http.response.body", "body": data})
-
-
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the service app. Nothing touches the disk until the app's lifespan starts."""
     settings = settings or load_settings()
@@ -112,6 +101,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         services = Services.create(settings, db, make_session_factory(db))
         services.store.recover()  # leftovers of earlier crashes (logged, counted in /metrics)
         app.state.services = services
+        if app.state.drain.install():  # SIGTERM: LAMP_DRAIN_S of 503 SHUTTING_DOWN, then uvicorn's shutdown
+            log.debug("SIGTERM drains for %.1f s", settings.drain_s)
         services.start_background()
         log.info("LAMP service up on http://%s:%d (data dir %s)", settings.host, settings.port, data_dir)
         try:
@@ -135,12 +126,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ],
     )
     app.state.settings = settings
+    app.state.drain = Drain(settings.drain_s)
     install_error_handlers(app)
 
     from .api.routes import admin, health, pages, query, site_files, sites
 
-    app.include_router(query.router)
-    app.include_router(sites.router)
+    read = [Depends(require_read)]  # LAMP_READ_KEYS (open when none are set); /metrics: its own route
+    from .api.routes.common import problems
+
+    app.include_router(query.router, dependencies=read, responses=problems(401, 403, 429))
+    app.include_router(sites.router, dependencies=read, responses=problems(401, 403))
     app.include_router(admin.router)
     app.include_router(site_files.router)
     app.include_router(health.router)
@@ -148,6 +143,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.add_middleware(UnhandledErrorMiddleware)  # innermost: errors become responses, keep-alive holds
     app.add_middleware(BodyLimitMiddleware, max_body=settings.max_body_bytes, max_upload=settings.max_upload_bytes)
+    app.add_middleware(DrainMiddleware)  # after SIGTERM: 503 SHUTTING_DOWN for new requests
+    install_access(app, settings)  # the query rate limiter; CORS (LAMP_CORS_ORIGINS) outside the body limit
     app.add_middleware(RequestIdMiddleware)
     app.add_middleware(HttpMetricsMiddleware)  # outermost: every answer counted, the middlewares' own too
 
@@ -171,6 +168,7 @@ def _install_openapi(app: FastAPI) -> None:
         schema = get_openapi(title=app.title, version=app.version, description=app.description,
                              routes=app.routes, tags=app.openapi_tags)
         _problem_responses_only(schema)
+        _read_key_security(schema)
         schema.setdefault("components", {}).setdefault("schemas", {}).update(BODY_SCHEMAS)
         examples = query_examples(example)
         for path in ("/v1/query", "/query"):
@@ -188,6 +186,22 @@ def _install_openapi(app: FastAPI) -> None:
         return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+READ_PATHS = ("/v1/query", "/query", "/v1/sites", "/metrics")
+"""Paths (and those below them) that take a read key when ``LAMP_READ_KEYS`` is set."""
+
+
+def _read_key_security(schema: dict[str, Any]) -> None:
+    """Document the optional read key: ``security: [{}, {ReadKey: []}]`` (none, or a Bearer read key)."""
+    schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
+    schemes["ReadKey"] = {"type": "http", "scheme": "bearer",
+                          "description": "A read key from LAMP_READ_KEYS (or an admin key); needed only when "
+                                         "the service sets LAMP_READ_KEYS (off by default)."}
+    for path, ops in schema.get("paths", {}).items():
+        if any(path == p or path.startswith(p + "/") for p in READ_PATHS):
+            for op in ops.values():
+                op["security"] = [{}, {"ReadKey": []}]
 
 
 def _operation_id(route: APIRoute) -> str:

@@ -49,6 +49,29 @@ class Settings(BaseSettings):
     (polling every ``LAMP_SYNC_INTERVAL_S`` continues as the fallback)."""
     admin_keys: str = ""
     """Comma-separated Bearer keys for ``/v1/admin`` (empty: admin writes are refused)."""
+    read_keys: str = ""
+    """Comma-separated Bearer keys for the reads: queries, heatmaps, site listings, ``/metrics``
+    and the viewer (``app.security``). Empty (the default): reads are open. Admin keys read too."""
+    query_rate_limit: str = ""
+    """Per-client limit on ``POST /v1/query`` in the ``limits`` notation, e.g. ``20/second`` or
+    ``10/second;300/minute`` (every item applies); a client is its read key, else its
+    ``client_id``, else its address. Empty (the default): no limit. Per process."""
+    cors_origins: str = ""
+    """Comma-separated origins that browsers may call the API from (``*``: any); empty: no CORS."""
+    drain_s: float = Field(3.0, ge=0.0, le=600.0, allow_inf_nan=False)
+    """On SIGTERM: seconds the service keeps its port open, answering new requests ``503
+    SHUTTING_DOWN`` (``/readyz`` too, so load balancers move away) while in-flight ones finish,
+    before it stops accepting connections (``app.drain``). SIGINT (Ctrl-C) skips it."""
+    graceful_timeout_s: float = Field(10.0, ge=1.0, le=3600.0, allow_inf_nan=False)
+    """After the drain, longest wait for in-flight requests before they are cancelled
+    (uvicorn's ``timeout_graceful_shutdown``); drain + this must fit the orchestrator's grace period."""
+    limit_concurrency: int = Field(1000, ge=10, le=1_000_000)
+    """Most connections plus in-flight requests one process holds; beyond it uvicorn answers 503
+    at once (uvicorn's ``limit_concurrency``). Counts slow clients too: keep it well above them."""
+    backlog: int = Field(2048, ge=16, le=65535)
+    """Listen backlog: connections the kernel queues before the service accepts them."""
+    timeout_keep_alive_s: float = Field(5.0, ge=0.5, le=600.0, allow_inf_nan=False)
+    """Idle keep-alive connections are closed after this (uvicorn's ``timeout_keep_alive``)."""
     host: str = "127.0.0.1"
     """Interface the HTTP server binds to."""
     port: int = Field(8000, ge=1, le=65535)
@@ -146,16 +169,33 @@ class Settings(BaseSettings):
             raise ValueError("must be text or json")
         return v
 
-    @field_validator("admin_keys")
+    @field_validator("admin_keys", "read_keys")
     @classmethod
     def _keys(cls, v: str) -> str:
         keys = [k.strip() for k in v.split(",") if k.strip()]
         for k in keys:
             if len(k) < 16:
-                raise ValueError("every admin key must be at least 16 characters long")
+                raise ValueError("every key must be at least 16 characters long")
             if any(c.isspace() for c in k) or not k.isprintable():
-                raise ValueError("admin keys must be printable and contain no whitespace")
+                raise ValueError("keys must be printable and contain no whitespace")
         return ",".join(keys)
+
+    @field_validator("query_rate_limit")
+    @classmethod
+    def _rate(cls, v: str) -> str:
+        v = v.strip()
+        if v:
+            parse_rate_limit(v)  # ValueError naming the item
+        return v
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _origins(cls, v: str) -> str:
+        origins = [o.strip().rstrip("/") for o in v.split(",") if o.strip()]
+        for o in origins:
+            if o != "*" and not re.match(r"^https?://[^/\s]+$", o):
+                raise ValueError(f"{o!r} is not an origin: '*' or scheme://host[:port]")
+        return ",".join(origins)
 
     @field_validator("database_url")
     @classmethod
@@ -199,6 +239,15 @@ class Settings(BaseSettings):
         return [k for k in self.admin_keys.split(",") if k]
 
     @property
+    def read_key_list(self) -> list[str]:
+        """The read keys, split (empty: reads are open)."""
+        return [k for k in self.read_keys.split(",") if k]
+
+    @property
+    def cors_origin_list(self) -> list[str]:
+        return [o for o in self.cors_origins.split(",") if o]
+
+    @property
     def resolved_data_dir(self) -> Path:
         """Absolute data directory (symlinks resolved)."""
         return self.data_dir.expanduser().resolve()
@@ -221,6 +270,19 @@ class Settings(BaseSettings):
         return self.resolved_data_dir / "demo"
 
 
+def parse_rate_limit(spec: str):
+    """``limits`` items of a ``LAMP_QUERY_RATE_LIMIT`` value; ValueError naming what is wrong."""
+    from limits import parse_many
+
+    try:
+        items = parse_many(spec)
+    except ValueError as e:
+        raise ValueError(f"not a rate limit ({e}); write e.g. '20/second' or '10/second;300/minute'") from None
+    if not items:
+        raise ValueError("no rate limit given; write e.g. '20/second'")
+    return items
+
+
 def load_settings(**overrides: Any) -> Settings:
     """Read the environment (plus keyword overrides); raise :class:`SettingsError` naming
     every bad ``LAMP_*`` variable and its value."""
@@ -230,7 +292,7 @@ def load_settings(**overrides: Any) -> Settings:
         raise SettingsError(format_validation_error(e)) from None
 
 
-_SECRET_FIELDS = {"admin_keys", "database_url"}
+_SECRET_FIELDS = {"admin_keys", "read_keys", "database_url"}
 
 
 def format_validation_error(e: ValidationError) -> str:

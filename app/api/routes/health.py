@@ -1,11 +1,13 @@
-"""Health and metrics, outside ``/v1`` and unauthenticated."""
+"""Health and metrics, outside ``/v1``; health checks are unauthenticated, ``/metrics`` takes a read
+key when ``LAMP_READ_KEYS`` is set (``app.security``)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 
 from ...errors import PROBLEM_JSON, problem_body
+from ...security import require_read
 from ...sharing import replica_report
 from ..deps import ServicesDep
 from .common import problems
@@ -48,8 +50,8 @@ def readyz(request: Request, services: ServicesDep) -> dict | JSONResponse:
             **replica_report(services.db, services.registry, services.sync)}
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
-            responses={200: {"content": {"text/plain": {}}}})
+@router.get("/metrics", summary="Prometheus metrics (a read key when LAMP_READ_KEYS is set)", response_class=Response,
+            responses={200: {"content": {"text/plain": {}}}}, dependencies=[Depends(require_read)])
 def metrics(services: ServicesDep) -> Response:
     body, ctype = services.metrics.render()
     return Response(body, media_type=ctype)

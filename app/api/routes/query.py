@@ -14,6 +14,7 @@ from lamp_core.ros import base_pose
 
 from ...errors import ApiError
 from ...logs import annotate
+from ...security import limit_query
 from ...schemas import QueryRequest, QueryResponse
 from ..deps import ServicesDep
 from .common import PROBLEM_RESPONSES
@@ -94,7 +95,7 @@ real images.
 """
 
 
-def _answer(request_model: QueryRequest, services) -> Response:
+def _answer(request_model: QueryRequest, services, request: Request) -> Response:
     """The answer, serialised once with orjson. ``response_model`` documents it but does not
     re-validate it at run time: FastAPI's validation of the plain dict into ``QueryResponse``
     objects cost ~8 of ~17 CPU-ms per query on the small demo (benchmarks/results/
@@ -102,6 +103,7 @@ def _answer(request_model: QueryRequest, services) -> Response:
     ``QueryResponse`` (tests/app/test_query_contract.py, the schemathesis fuzz run)."""
     annotate(site=request_model.site_id, level_name=request_model.start.level_name,
              client_id=request_model.client_id)  # on this request's log lines and access line
+    limit_query(request, request_model.client_id)  # LAMP_QUERY_RATE_LIMIT: 429 RATE_LIMITED + Retry-After
     body = orjson.dumps(services.engine.query(request_model, publish=True), option=orjson.OPT_SERIALIZE_NUMPY)
     return Response(body, media_type="application/json")
 
@@ -109,12 +111,12 @@ def _answer(request_model: QueryRequest, services) -> Response:
 @router.post("/v1/query", response_model=QueryResponse, summary="Answer a language goal",
              description=_DESCRIPTION, responses=PROBLEM_RESPONSES, operation_id="query")
 def post_query(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
-               services: ServicesDep) -> Response:
-    return _answer(body, services)
+               services: ServicesDep, request: Request) -> Response:
+    return _answer(body, services, request)
 
 
 @router.post("/query", response_model=QueryResponse, summary="Alias of POST /v1/query",
              responses=PROBLEM_RESPONSES, operation_id="query_alias", include_in_schema=True)
 def post_query_alias(body: Annotated[QueryRequest, Body(openapi_examples=query_examples(None))],
-                     services: ServicesDep) -> Response:
-    return _answer(body, services)
+                     services: ServicesDep, request: Request) -> Response:
+    return _answer(body, services, request)
