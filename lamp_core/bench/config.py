@@ -146,10 +146,12 @@ PAPER_PLANNER: dict[str, Any] = {"keyframes": False, "edge_support_m": 0.0, "coa
                                  "refine_steps": 15, "approach_m": 0.0}
 """The paper's LAMP row's planner: the field at the stored node poses, its fine stage (the sampled
 search, then 15 Adam steps at the default lr 0.03 and λ 5 /m), the refined viewing pose as the goal."""
-PAPER_SWEEP: tuple[tuple[int, float], ...] = ((15, 0.03), (15, 0.1), (60, 0.03), (60, 0.1), (60, 0.3))
-"""(Adam steps, learning rate) of the paper's fine-stage sweep (the ``paper`` table)."""
-PAPER_LAMBDAS: tuple[float, ...] = (0.0, 0.1, 5.0)
-"""λ (per metre of offset) of the paper's fine-stage sweep; 5 is the paper's."""
+PAPER_SWEEP: tuple[tuple[int, float], ...] = ((15, 0.03), (15, 0.1), (60, 0.1), (60, 0.3))
+"""(Adam steps, learning rate) of the paper's fine-stage sweep (the ``paper`` table): at most
+about steps x lr metres of travel (Adam's steps are near lr), 0.45 m to 18 m."""
+PAPER_LAMBDAS: tuple[float, ...] = (0.0, 5.0)
+"""λ (per metre of offset) of the paper's fine-stage sweep: free (0) and the paper's 5; one more row
+at 0.02 /m (60 steps, lr 0.1) sits between them."""
 
 
 def default_variants(preset: BenchPreset) -> list[Variant]:
@@ -213,6 +215,8 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
               without=("keyframes", "atoms"),
               planner={**PAPER_PLANNER, "refine_steps": n, "refine_lr": lr, "lambda_dist": lam})
             for n, lr in PAPER_SWEEP for lam in PAPER_LAMBDAS]
+    out += [V("paper's LAMP, Adam 60 steps, lr 0.1, λ 0.02 /m", "paper", "implicit", without=("keyframes", "atoms"),
+              planner={**PAPER_PLANNER, "refine_steps": 60, "refine_lr": 0.1, "lambda_dist": 0.02})]
     out += [V("rare-view weighting 1.0", "prior", "implicit", build={"rare_view_weight": 1.0})]
     out += [
         V("prior on κ/d (default)", "prior", "implicit", build={"prior_scaling": "kappa_over_d"}),

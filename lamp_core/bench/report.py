@@ -103,6 +103,41 @@ def main_table(doc: dict, agg: dict) -> list[str]:
     return lines
 
 
+def memory_table(doc: dict, agg: dict) -> list[str]:
+    """Bytes at rest and in RAM of every main row, beside the headline row's."""
+    from .config import HEADLINE
+
+    ref = next((agg.get(v["key"]) for v in doc["variants"] if v["name"] == HEADLINE), None)
+
+    def mean(a, f):
+        st = a.get(f) if a else None
+        return None if not st or st.get("mean") is None else st["mean"]
+
+    r0, m0 = mean(ref, "bytes_at_rest"), mean(ref, "ram_bytes")
+    lines = ["At rest: the bytes of what answers a query (the bundle's parts: field, graph, traversal, keyframe "
+             "memory, site atoms, bundle.json; the baselines' stored vectors at their precision, poses, routing "
+             "graph). In RAM: everything the loaded map holds to answer, counted array by array "
+             "(`lamp_core.baselines.ram_nbytes`): the implicit map's field weights and the planner's float32 "
+             "caches of the field at every node heading and edge support point, its keyframe memory, graph and "
+             "KD-trees; the baselines' float32 working copy of their vectors, poses, graph and KD-trees. "
+             "Caches: the part of the RAM added at query time. × headline: the row's bytes over the headline "
+             "row's (at rest / in RAM).", "",
+             "| Method | At rest (MB) | In RAM at query (MB) | of which caches (MB) | RAM / at rest | "
+             "× headline at rest | × headline in RAM |", "|---|---|---|---|---|---|---|"]
+    for v, k in _rows(doc, "main"):
+        a = agg.get(k)
+        if a is None:
+            continue
+        r, m = mean(a, "bytes_at_rest"), mean(a, "ram_bytes")
+
+        def ratio(x, y):
+            return "—" if x is None or not y else f"{x / y:.2g}"
+
+        lines.append(f"| {v['name']} | {_mb(a.get('bytes_at_rest'))} | {_mb(a.get('ram_bytes'))} | "
+                     f"{_mb(a.get('resident_bytes'))} | {ratio(m, r)} | {ratio(r, r0)} | {ratio(m, m0)} |")
+    return lines
+
+
 def per_seed_table(doc: dict) -> list[str]:
     """SR (all queries) of each main row on each seed."""
     seeds = [str(x) for x in doc["seeds"]]
@@ -307,6 +342,7 @@ def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
     md += main_table(doc, agg)
     if len(doc["seeds"]) > 1:
         md += ["", "Success rate (all queries) per seed:", ""] + per_seed_table(doc)
+    md += ["", "## Memory at rest and in RAM", ""] + memory_table(doc, agg)
     md += ["", "How this setting differs from the paper's: the sites are simulated (roads on a grid, "
            "buildings as boxes, objects within 6 m of a road) and much smaller than its 1.6 km × 1.8 km city; "
            f"success needs {doc['success_radius_m']:g} m, not 20 m; the sensor mixes MiniLM text embeddings of "

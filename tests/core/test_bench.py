@@ -107,7 +107,7 @@ def test_report_writer_produces_every_table(tmp_path):
     doc = _fixture_doc()
     written = write_report(doc, tmp_path)
     md = (tmp_path / "report.md").read_text()
-    for title in ["## Main comparison", "per seed:", "## Node selection", "## Absent targets", "## Stages",
+    for title in ["## Main comparison", "per seed:", "## Memory at rest and in RAM", "## Node selection", "## Absent targets", "## Stages",
                   *(f"## {GROUP_TITLES[g]}" for g in GROUPS if g not in ("main", "samplers"))]:
         assert title in md, title
     for v in doc["variants"]:

@@ -173,3 +173,14 @@ def test_fine_moves_share_closer():
     fm = fine_moves(rows)
     assert fm["easy"]["closer"] == 0.5 and fm["easy"]["unmoved"] == 0.5 and fm["easy"]["closer_of_moved"] == 1.0
     assert fm["hard"]["closer"] == 0.5 and fm["hard"]["farther"] == 0.5 and fm["all"]["max_travel_m"] == 2.0
+
+
+def test_memory_section_sets_rest_beside_ram():
+    doc = _fixture_doc()
+    md = render_markdown(doc, aggregate(doc), [])
+    block = md.split("## Memory at rest and in RAM")[1].split("\n## ")[0]
+    head = next(ln for ln in block.splitlines() if ln.startswith(f"| {HEADLINE} |"))
+    assert head.endswith("| 3 | 1 | 1 |")  # fixture: RAM = 3 x at rest; the headline against itself
+    first = next(ln for ln in block.splitlines() if ln.startswith("| Grid sparse (memory-matched) |"))
+    cells = [c.strip() for c in first.strip("|").split("|")]
+    assert cells[1:3] == ["1", "3"] and cells[4] == "3"  # 1 MB at rest, 3 MB in RAM
