@@ -136,6 +136,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.include_router(query.router, dependencies=read, responses=problems(401, 403, 429))
     app.include_router(sites.router, dependencies=read, responses=problems(401, 403))
+    from .api.routes import viewer_link
+
+    app.include_router(viewer_link.router)  # /v1/viewer-link takes a read key: READ_PATHS
     app.include_router(admin.router)
     app.include_router(site_files.router)
     app.include_router(health.router)
@@ -188,7 +191,7 @@ def _install_openapi(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-READ_PATHS = ("/v1/query", "/query", "/v1/sites", "/metrics")
+READ_PATHS = ("/v1/query", "/query", "/v1/sites", "/metrics", "/v1/viewer-link")
 """Paths (and those below them) that take a read key when ``LAMP_READ_KEYS`` is set."""
 
 

@@ -147,3 +147,54 @@ def install_access(app, settings: Settings) -> None:
                                                                                          "DELETE", "OPTIONS"],
                            allow_headers=list(CORS_ALLOW_HEADERS), expose_headers=list(CORS_EXPOSE_HEADERS),
                            allow_credentials=False, max_age=600)
+
+
+# ---------------------------------------------------------------------- the viewer
+VIEWER_COOKIE = "lamp_viewer"
+VIEWER_LINK_TTL_S = 8 * 3600
+"""How long a viewer link (and the cookie it sets) is good for."""
+
+
+def _viewer_secret(settings: Settings) -> bytes:
+    """The signing secret of viewer links: derived from the read keys (changing the keys voids
+    every link given out)."""
+    return hashlib.sha256(b"lamp-viewer-link\n" + "\n".join(sorted(settings.read_key_list)).encode()).digest()
+
+
+def viewer_token(settings: Settings, ttl_s: float = VIEWER_LINK_TTL_S, now: float | None = None) -> tuple[str, int]:
+    """A signed token good until ``now + ttl_s``: ``<expiry>.<hmac-sha256>``; returns it and the expiry."""
+    expires = int((time.time() if now is None else now) + ttl_s)
+    sig = hmac.new(_viewer_secret(settings), f"v1:{expires}".encode(), hashlib.sha256).hexdigest()
+    return f"{expires}.{sig}", expires
+
+
+def viewer_token_ok(settings: Settings, token: str | None, now: float | None = None) -> bool:
+    """True for a token of :func:`viewer_token` that has not expired (constant-time check)."""
+    expires, _, sig = (token or "").partition(".")
+    if not expires.isdigit() or not sig:
+        return False
+    want = hmac.new(_viewer_secret(settings), f"v1:{expires}".encode(), hashlib.sha256).hexdigest()
+    return hmac.compare_digest(sig, want) and int(expires) > (time.time() if now is None else now)
+
+
+def viewer_access(settings: Settings):
+    """The viewer's ``ViewerConfig.access`` when read keys are set (None: the viewer is open): a
+    websocket handshake is let in when it carries a valid ``lamp_viewer`` cookie (set by ``GET
+    /viewer?token=``) or ``lamp_token`` in its query string."""
+    if not settings.read_key_list:
+        return None
+    from http.cookies import SimpleCookie
+    from urllib.parse import parse_qs, urlsplit
+
+    def access(path: str, headers) -> bool:
+        cookie_header = next((v for k, v in headers.items() if k.lower() == "cookie"), "")
+        jar = SimpleCookie()
+        try:
+            jar.load(cookie_header)
+        except Exception:  # noqa: BLE001 - a malformed cookie header admits nobody
+            jar = SimpleCookie()
+        tokens = [jar[VIEWER_COOKIE].value] if VIEWER_COOKIE in jar else []
+        tokens += parse_qs(urlsplit(path).query).get("lamp_token", [])
+        return any(viewer_token_ok(settings, t) for t in tokens)
+
+    return access

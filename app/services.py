@@ -206,8 +206,11 @@ class Services:
         try:
             from web.config import ViewerConfig
 
+            from .security import viewer_access
+
             self.viewer = start_viewer(self.backend, self.settings.host, self.settings.viewer_port,
-                                       config=ViewerConfig(live_keep=self.settings.viewer_live_keep))
+                                       config=ViewerConfig(live_keep=self.settings.viewer_live_keep,
+                                                          access=viewer_access(self.settings)))
         except Exception as e:  # noqa: BLE001
             self.viewer_error = f"viewer failed to start: {type(e).__name__}: {e}"
             log.warning("%s; serving the API only", self.viewer_error)

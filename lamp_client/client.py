@@ -64,7 +64,9 @@ class _Base:
     or the shorthands ``retries`` (retries after the first try), ``backoff`` (first wait, s),
     ``max_retry_wait`` (cap of a ``Retry-After``) and ``retry_total_s`` (all tries and waits of one
     call). ``on_retry`` gets a :class:`RetryEvent` before each wait. ``api_key`` is sent as
-    ``Authorization: Bearer``; ``headers``/``transport`` go to httpx.
+    ``Authorization: Bearer`` on every request: a read key where the service sets
+    ``LAMP_READ_KEYS`` (queries, sites, heatmaps; without one they answer 401 ``UNAUTHORIZED``),
+    or an admin key; ``headers``/``transport`` go to httpx.
     """
 
     def __init__(self, base_url: str, *, timeout: float = 10.0, retries: int = 3, backoff: float = 0.5,

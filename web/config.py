@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from lamp_core.config import require, require_positive
@@ -17,6 +18,10 @@ class ViewerConfig:
 
     top_k: int = 5
     """Candidate goals asked for with each query (``options.top_k``)."""
+    access: Callable[[str, Mapping[str, str]], bool] | None = None
+    """Who may open the viewer: called with the path and headers of each browser's websocket
+    handshake (its cookies); False: the browser gets a notice and nothing of the maps. None:
+    everyone (the service passes its read-key check when ``LAMP_READ_KEYS`` is set)."""
     live_keep: int = 50
     """Live fleet queries kept, listed and drawn (newest first); shared by every browser."""
     live_routes: int = 5

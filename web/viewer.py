@@ -138,6 +138,8 @@ class LampViewer:
     def _on_connect(self, client: Any) -> None:
         if self._stopped.is_set():
             return
+        if self.config.access is not None and not self._admitted(client):
+            return
         try:
             s = ClientSession(self, client)
             with self._lock:
@@ -150,6 +152,27 @@ class LampViewer:
             s.ready.set()
         except Exception:  # noqa: BLE001 - one browser failing must not stop the viewer
             log.exception("could not set up the viewer for client %s", getattr(client, "client_id", "?"))
+
+    def _admitted(self, client: Any) -> bool:
+        """``config.access`` on the client's websocket handshake; refused: a notice, no session (so
+        nothing of the maps is sent to it). A handshake that cannot be read refuses (fails closed)."""
+        path, headers = "", {}
+        try:  # viser keeps each client's websockets connection; its handshake request has the cookies
+            conn = self.server._websock_server._live_connections[client.client_id]
+            path, headers = conn.request.path, dict(conn.request.headers.raw_items())
+            ok = bool(self.config.access(path, headers))
+        except Exception:  # noqa: BLE001 - unreadable handshake (another viser): refuse
+            log.exception("viewer access: cannot read the handshake of client %s", client.client_id)
+            ok = False
+        if not ok:
+            log.info("viewer access refused to client %s (no valid viewer link)", client.client_id)
+            try:
+                client.gui.add_markdown("**This viewer needs a link.** Ask the API for one with a read key: "
+                                        "`GET /v1/viewer-link` (`Authorization: Bearer <read key>`), then open "
+                                        "the `url` it answers.")
+            except Exception:  # noqa: BLE001 - the browser may be gone already
+                pass
+        return ok
 
     def _on_disconnect(self, client: Any) -> None:
         with self._lock:

@@ -158,3 +158,22 @@ def test_draining_answers_503_shutting_down_but_keeps_liveness(empty_client, pro
         assert 'route="/v1/sites",status="503"' in empty_client.get("/metrics").text
     finally:
         empty_client.app.state.drain.draining.clear()
+
+
+def test_viewer_link_sets_the_cookie_and_redirects(make_settings, problem):
+    from app.security import VIEWER_COOKIE, viewer_access
+
+    app, c = _client(make_settings, read_keys=READ_KEY)
+    with c:
+        assert app.state.services.readiness.wait(30)
+        app.state.services.viewer = type("V", (), {"port": 8731})()  # a viewer "running" on 8731
+        problem(c.get("/v1/viewer-link"), 401, "UNAUTHORIZED")
+        link = c.get("/v1/viewer-link", headers={"Authorization": f"Bearer {READ_KEY}"}).json()
+        assert link["viewer_url"].endswith(":8731/") and "/viewer?token=" in link["url"]
+        r = c.get(link["url"].replace("http://testserver", ""), follow_redirects=False)
+        assert r.status_code == 303 and r.headers["location"].endswith(":8731/")
+        token = r.cookies[VIEWER_COOKIE]
+        assert "httponly" in r.headers["set-cookie"].lower()
+        assert viewer_access(app.state.settings)("/", {"Cookie": f"{VIEWER_COOKIE}={token}"})
+        problem(c.get("/viewer?token=123.abc", follow_redirects=False), 403, "FORBIDDEN")
+        app.state.services.viewer = None

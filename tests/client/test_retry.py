@@ -158,3 +158,17 @@ def test_retry_after_forms():
     assert retry_after_seconds("5") == 5.0
     assert retry_after_seconds("Wed, 21 Oct 2015 07:28:00 GMT", now=1445412470.0) == 10.0
     assert retry_after_seconds(None) is None and retry_after_seconds("soon") is None
+
+
+def test_api_key_is_sent_on_every_try_and_a_401_is_not_retried(server):
+    server.plan = [429, "ok", 401]
+    key = "read-key-0123456789abcdef"
+    with LampClient(server.url, api_key=key, retry=RetryPolicy(attempts=3, **FAST)) as c:
+        assert c.sites()[0].site_id == "s"  # after one 429
+        with pytest.raises(LampApiError) as e:
+            c.sites()
+    assert e.value.status == 401
+    assert [h.get("Authorization") for h in server.seen] == [f"Bearer {key}"] * 3  # the 401 was tried once
+    with LampClient(server.url, retry=RetryPolicy(attempts=1, **FAST)) as c:
+        c.sites()
+    assert "Authorization" not in server.seen[-1]  # no key: no header (a service without read keys)
