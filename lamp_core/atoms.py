@@ -28,10 +28,11 @@ exploration on campus / small seed 0 that is not a committed script: 0.71 / 0.76
 
 
 def fit_atoms(embeddings: np.ndarray, count: int = SITE_ATOMS, *, sample: int = 8000, alpha: float = 0.1,
-              iterations: int = 20, seed: int = 0) -> np.ndarray:
+              iterations: int = 20, seed: int = 0, init: np.ndarray | None = None) -> np.ndarray:
     """``count`` unit atoms ``[A, d]`` (float32) of the centred, normalised ``embeddings [N, d]``:
     a sparse dictionary (L1 weight ``alpha``) fitted on at most ``sample`` of them (drawn with
-    ``seed``), ``iterations`` passes. Deterministic for a given input and seed."""
+    ``seed``), ``iterations`` passes, starting from ``init [count, d]`` when given (a map update
+    refits its atoms from the old ones). Deterministic for a given input and seed."""
     from sklearn.decomposition import MiniBatchDictionaryLearning
 
     x = np.asarray(embeddings, dtype=np.float32)
@@ -42,8 +43,9 @@ def fit_atoms(embeddings: np.ndarray, count: int = SITE_ATOMS, *, sample: int = 
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(len(unit), min(sample, len(unit)), replace=False))
     sub = normalize_rows(unit[pick] - unit.mean(0))  # centred on the mean of every view, then sampled
+    kw = {} if init is None or len(init) != count else {"dict_init": np.asarray(init, dtype=np.float32)}
     dl = MiniBatchDictionaryLearning(n_components=count, alpha=alpha, batch_size=256, max_iter=iterations,
-                                     random_state=seed)
+                                     random_state=seed, **kw)
     return normalize_rows(dl.fit(sub).components_.astype(np.float32))
 
 

@@ -16,6 +16,7 @@ from .config import require, require_int
 from .errors import CaptureError
 from .graph import GraphConfig, build_graph
 from .presets import fields as preset_fields
+from .replay import REPLAY_STEP_M, replay_poses
 from .sampling import SamplingConfig, sample_graph
 from .train import TRAIN_PRESETS, TrainConfig
 
@@ -50,6 +51,9 @@ class BuildConfig:
     site_atoms: int = SITE_ATOMS
     """Atoms of the site dictionary fitted to the capture's embeddings, for the "not on this map"
     confidence (fp16; ``lamp_core.atoms``). 0: none (the confidence uses the coarse scores alone)."""
+    replay_step_m: float = REPLAY_STEP_M
+    """Spacing (m driven) of the camera poses kept as ``replay.npy`` for ``lamp update``
+    (``lamp_core.replay``; not served). 0: every pose; None: none kept."""
 
     def __post_init__(self) -> None:
         from .field import FIELD_PRESETS
@@ -60,6 +64,9 @@ class BuildConfig:
         require(isinstance(self.keyframe_fraction, (int, float)) and 0.0 <= self.keyframe_fraction <= 1.0,
                 "BuildConfig", "keyframe_fraction", self.keyframe_fraction, "must be a number in [0, 1]")
         require_int(self, "site_atoms", lo=0)
+        require(self.replay_step_m is None or (isinstance(self.replay_step_m, (int, float))
+                                               and self.replay_step_m >= 0), "BuildConfig", "replay_step_m",
+                self.replay_step_m, "must be None or a number >= 0")
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> "BuildConfig":
@@ -264,7 +271,9 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     say("saving", 0.97)
     with stages("saving", str(out_dir)):
         out = save_bundle(out_dir, meta=meta, field=field_model, graph=sampled, explicit=explicit,
-                          traversal=traversal, floorplan=floorplan, keyframes=keyframes, atoms=atoms)
+                          traversal=traversal, floorplan=floorplan, keyframes=keyframes, atoms=atoms,
+                          replay=None if cfg.replay_step_m is None else
+                          replay_poses(capture.poses, capture.steps, cfg.replay_step_m))
     say("saved", 1.0)
     t4 = time.perf_counter()
     timing = {"train_s": t1 - t0, "graph_s": t2 - t1, "save_s": t4 - t3, "total_s": t4 - t0,

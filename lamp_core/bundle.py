@@ -45,7 +45,7 @@ READABLE_FORMATS = ("lamp-bundle/1", "lamp-bundle/2", FORMAT)
 without atoms: its "not on this map" confidence uses the coarse scores alone)."""
 REQUIRED_FILES = ("field.safetensors", "graph.npz")
 OPTIONAL_FILES = ("explicit.npy", "traversal.npy", "keyframes.safetensors", "atoms.safetensors", "floorplan.yaml", "floorplan.png",
-                  "floorplan.pgm")
+                  "floorplan.pgm", "replay.npy")
 FLOORPLAN_FILES = ("floorplan.yaml", "floorplan.png")
 """What a bundle's floor plan is written as (``floorplan.pgm``: bundles of the first version)."""
 """``explicit.npy`` here only in bundles written before it became an evaluation part."""
@@ -54,7 +54,10 @@ EVALUATION_FILES = ("explicit.npy",)
 PART_ROLES = {"field.safetensors": "field", "graph.npz": "graph", "traversal.npy": "traversal",
               "keyframes.safetensors": "keyframes", "atoms.safetensors": "atoms",
               "explicit.npy": "evaluation", "floorplan.yaml": "floorplan", "floorplan.png": "floorplan",
-              "floorplan.pgm": "floorplan"}
+              "floorplan.pgm": "floorplan", "replay.npy": "update"}
+NOT_SERVING_ROLES = ("evaluation", "update")
+"""Roles of parts that answer no query: evaluation data, and ``replay.npy`` (the old traversal's camera
+poses an update replays, :mod:`lamp_core.replay`; copied with the map, never loaded to answer)."""
 
 
 def sha256_file(path: Path) -> str:
@@ -68,12 +71,13 @@ def sha256_file(path: Path) -> str:
 def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, graph,
                 explicit: np.ndarray | None = None, traversal: np.ndarray | None = None,
                 floorplan=None, keyframes: tuple[np.ndarray, np.ndarray] | None = None,
-                atoms: np.ndarray | None = None) -> Path:
+                atoms: np.ndarray | None = None, replay: np.ndarray | None = None) -> Path:
     """Write a bundle atomically. ``meta`` holds site, level, elevation, encoder, embedding_dim and
     any summaries; format, field description, file hashes, map id and creation time are added.
     ``floorplan`` (a :class:`lamp_core.floorplan.FloorPlan`) is stored as a Nav2 map;
     ``keyframes`` ``(poses, embeddings)`` as the keyframe memory (:mod:`lamp_core.keyframes`),
-    ``atoms [A, d]`` as the site atoms (:mod:`lamp_core.atoms`)."""
+    ``atoms [A, d]`` as the site atoms (:mod:`lamp_core.atoms`), ``replay [R, 7]`` as the poses an
+    update replays (:mod:`lamp_core.replay`)."""
     from .field import save_field
 
     for key in ("site", "level", "encoder", "embedding_dim"):
@@ -96,6 +100,10 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
             from .atoms import ATOMS_FILE, save_atoms
 
             save_atoms(tmp / ATOMS_FILE, atoms)
+        if replay is not None and len(replay):
+            from .replay import REPLAY_FILE, save_replay
+
+            save_replay(tmp / REPLAY_FILE, replay)
         if floorplan is not None:
             _write_floorplan(floorplan, tmp)
             meta = {**meta, "floorplan": floorplan.to_meta()}
@@ -117,10 +125,10 @@ def save_bundle(out_dir: str | os.PathLike, *, meta: dict[str, Any], field, grap
 
 def part_sizes(root: Path, names: list[str]) -> dict[str, Any]:
     """``sizes`` (bytes per file), ``parts`` (bytes and role per file) and ``served_bytes``
-    (the parts that answer a query: everything but evaluation parts)."""
+    (the parts that answer a query: everything but evaluation parts and the update's replay poses)."""
     sizes = {f: (root / f).stat().st_size for f in names}
     parts = {f: {"bytes": n, "role": PART_ROLES.get(f, "other")} for f, n in sizes.items()}
-    served = sum(p["bytes"] for p in parts.values() if p["role"] != "evaluation")
+    served = sum(p["bytes"] for p in parts.values() if p["role"] not in NOT_SERVING_ROLES)
     return {"sizes": sizes, "parts": parts, "served_bytes": served}
 
 

@@ -88,6 +88,22 @@ def cmd_build(args) -> int:
     return 0
 
 
+def cmd_update(args) -> int:
+    from dataclasses import replace
+
+    from .capture import read_capture
+    from .update import UpdateConfig, update_map
+
+    cfg = UpdateConfig()
+    if args.epochs is not None:
+        cfg = replace(cfg, epochs=args.epochs)
+    out, report = update_map(args.bundle, read_capture(args.capture), args.out, cfg, device=args.device)
+    print(json.dumps({"bundle": str(out), "lineage": report["lineage"], "merge": report["merge"],
+                      "replay": report["replay"], "train": report["train"], "timing": report["timing"]},
+                     default=float))
+    return 0
+
+
 def cmd_query(args) -> int:
     from .bundle import load_bundle
     from .query import default_start, run_query
@@ -219,6 +235,16 @@ def build_parser() -> argparse.ArgumentParser:
     _threads_arg(b, "the cores available")
     b.set_defaults(func=cmd_build)
 
+    u = sub.add_parser("update", help="update a map bundle with a new drive (no old capture needed); "
+                                      "writes the next bundle")
+    u.add_argument("bundle", help="the current map bundle")
+    u.add_argument("capture", help="the new drive (lamp-capture/1, same site, level, frame and encoder)")
+    u.add_argument("--out", required=True, help="where the updated bundle is written (atomically)")
+    u.add_argument("--epochs", type=int, default=None, help="passes over the new drive (default 20)")
+    u.add_argument("--device", default="cpu")
+    _threads_arg(u, "the cores available")
+    u.set_defaults(func=cmd_update)
+
     q = sub.add_parser("query", help="answer a language goal on a bundle; prints the JSON POST /v1/query answers")
     q.add_argument("bundle")
     q.add_argument("--text")
@@ -273,10 +299,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        if args.command in ("build", "query", "eval"):
+        if args.command in ("build", "query", "eval", "update"):
             from .threads import set_threads
 
-            args.thread_choice = set_threads(args.command, getattr(args, "threads", None))
+            role = "build" if args.command == "update" else args.command
+            args.thread_choice = set_threads(role, getattr(args, "threads", None))
         return int(args.func(args) or 0)
     except LampError as e:
         print(f"lamp {args.command}: error [{e.code}]: {e}", file=sys.stderr)
