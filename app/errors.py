@@ -66,6 +66,9 @@ _TYPES = [
     ProblemType("METHOD_NOT_ALLOWED", 405, "Method not allowed", "The resource does not support this method."),
     ProblemType("MAP_EXISTS", 409, "Map exists",
                 "A map for this site and level is already imported; replace it with PUT."),
+    ProblemType("MAP_CHANGED", 409, "Map changed",
+                "The level got a new version while an update of it ran (another replica imported or updated "
+                "it); the update was not applied: send it again."),
     ProblemType("PAYLOAD_TOO_LARGE", 413, "Payload too large",
                 "The request body exceeds `LAMP_MAX_BODY_BYTES` (or `LAMP_MAX_UPLOAD_BYTES` for uploads)."),
     ProblemType("UNSUPPORTED_MEDIA_TYPE", 415, "Unsupported media type",
@@ -99,6 +102,19 @@ _TYPES = [
                 "the file, the entry and the field (unknown level, lift door off the map, duplicate id)."),
     ProblemType("ENCODER_MISMATCH", 422, "Encoder mismatch",
                 "The levels of a site must share one encoder (and dimension) for one query to search them all."),
+    ProblemType("UPDATE_ENCODER_MISMATCH", 422, "Update from another encoder",
+                "The new capture was embedded by another encoder (or dimension) than the map; the current "
+                "version keeps serving."),
+    ProblemType("UPDATE_FRAME_MISMATCH", 422, "Update in another frame",
+                "The new capture's poses are in another frame than the map's; align the drive to the map's "
+                "frame first. The current version keeps serving."),
+    ProblemType("UPDATE_LEVEL_MISMATCH", 422, "Update of another level",
+                "The new capture is of another site or level than the map it was sent to; the current "
+                "version keeps serving."),
+    ProblemType("UPDATE_DRIVE_DISJOINT", 422, "Drive never meets the map",
+                "No pose of the new drive comes within the join radius of the map's graph (or every meeting "
+                "crosses an occupied cell of its floor plan): the drive cannot be joined to the map. The "
+                "current version keeps serving."),
     ProblemType("BAD_FLOORPLAN", 422, "Bad floor plan",
                 "The Nav2 map (map.yaml + PGM/PNG image) cannot be read: a key is missing or invalid, "
                 "or the image is unreadable or too large."),

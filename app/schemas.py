@@ -519,6 +519,11 @@ class MapPublic(BaseModel):
     loaded: bool
     created_at: UtcDateTime
     updated_at: UtcDateTime
+    lineage: dict[str, Any] | None = Field(
+        None, description="What this version was updated from (`lamp update` or the admin update upload): "
+                          "`parent` (map_id, bundle_sha256, version, created), `capture_sha256`, `capture_poses`, "
+                          "`updated` (UTC), `updates` (how many in a row) and `history` (the earlier updates); "
+                          "null for a map built from one capture.")
 
 
 class MapsPublic(BaseModel):

@@ -8,12 +8,14 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from .engine import QueryEngine
+from .errors import ApiError
 from .live import LiveFeed
 from .metrics import Metrics
 from .db import exclusive
@@ -220,6 +222,35 @@ class Services:
         if callable(refresh):
             self.registry.on_change(lambda *_: _safe(refresh))
 
+    def apply_update(self, site_id: str, level_name: str, capture_dir: Path, work: Path, cfg=None):
+        """Update the served map of ``site_id``/``level_name`` with the drive at ``capture_dir``
+        (:func:`lamp_core.update.update_map`, written under ``work``) and import the result as the
+        level's next version: verified, versioned and hot-swapped as an import is. A refused update
+        (``UPDATE_*``, ``BAD_CAPTURE``) leaves the current version serving. Updates of one level run
+        one at a time; one that finds the level changed under it (another replica) is refused."""
+        from lamp_core.capture import read_capture
+        from lamp_core.update import update_map
+
+        try:
+            entry = self.registry.get(site_id, level_name)
+        except Exception:  # noqa: BLE001 - unknown, or imported but not loadable
+            raise ApiError("UNKNOWN_MAP", f"no loaded map for {site_id}/{level_name}: import its bundle first, "
+                                          f"then update it") from None
+        with self._update_lock(site_id, level_name):
+            entry = self.registry.get(site_id, level_name)
+            capture = read_capture(capture_dir)
+            out, _ = update_map(entry.bundle_path, capture, work / "bundle", cfg, parent_version=entry.version,
+                                device=self.settings.device)
+            now = self.registry.get(site_id, level_name)
+            if now.version != entry.version:
+                raise ApiError("MAP_CHANGED", f"{site_id}/{level_name} changed from version {entry.version} to "
+                                              f"{now.version} while the update ran; send the update again")
+            return self.store.import_bundle(out, mode="replace", site_id=site_id, level_name=level_name)
+
+    def _update_lock(self, site_id: str, level_name: str) -> threading.Lock:
+        with _UPDATE_LOCKS_GUARD:
+            return _UPDATE_LOCKS.setdefault((id(self), site_id, level_name), threading.Lock())
+
     def viewer_url(self, request_host: str | None = None) -> str | None:
         if self.viewer is None:
             return None
@@ -243,6 +274,10 @@ class Services:
             import torch
 
             torch.set_num_threads(self._torch_threads_before)
+
+
+_UPDATE_LOCKS: dict[tuple[int, str, str], threading.Lock] = {}
+_UPDATE_LOCKS_GUARD = threading.Lock()
 
 
 def _meta(bundle) -> dict:

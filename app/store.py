@@ -150,8 +150,9 @@ class MapStore:
                            errors=[{"pointer": "/path", "detail": "not a directory"}])
         return real
 
-    def extract_archive(self, fileobj: BinaryIO, dest: Path) -> Path:
-        """Safely extract a tar/tar.gz/zip upload into ``dest``; returns the bundle directory in it."""
+    def extract_archive(self, fileobj: BinaryIO, dest: Path, marker: str = "bundle.json") -> Path:
+        """Safely extract a tar/tar.gz/zip upload into ``dest``; returns the bundle directory in it
+        (``marker``: the file that names the directory, ``capture.json`` for a capture)."""
         head = fileobj.read(512)
         fileobj.seek(0)
         limit = self.settings.max_upload_bytes
@@ -162,10 +163,11 @@ class MapStore:
             _extract_tar(fileobj, dest, limit)
         else:
             raise ApiError("BAD_ARCHIVE", "upload is neither a tar (optionally gzip/bz2/xz) nor a zip archive")
-        roots = sorted({p.parent for p in dest.rglob("bundle.json")})
+        roots = sorted({p.parent for p in dest.rglob(marker)})
         if len(roots) != 1:
-            raise ApiError("BAD_ARCHIVE", f"the archive must hold exactly one bundle (a directory with "
-                                          f"bundle.json); found {len(roots)}")
+            what = "bundle" if marker == "bundle.json" else "capture"
+            raise ApiError("BAD_ARCHIVE", f"the archive must hold exactly one {what} (a directory with "
+                                          f"{marker}); found {len(roots)}")
         return roots[0]
 
     def upload_dir(self):

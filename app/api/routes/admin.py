@@ -12,8 +12,9 @@ from __future__ import annotations
 import json
 import tempfile
 from pathlib import Path
+from typing import Annotated
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from sqlalchemy import select
@@ -61,7 +62,21 @@ def map_public(level: Level, site_id: str, services) -> MapPublic:
                      map_id=level.map_id, bundle_path=path, encoder=level.encoder_id,
                      embedding_dim=level.dimension, elevation_m=level.elevation, node_count=level.node_count,
                      edge_count=level.edge_count, simulated=level.simulated, loaded=loaded,
-                     created_at=level.created_at, updated_at=level.updated_at)
+                     created_at=level.created_at, updated_at=level.updated_at,
+                     lineage=_lineage(entry.map.meta if loaded else None, path))
+
+
+def _lineage(meta: dict | None, path: str) -> dict | None:
+    """The bundle's ``lineage`` (None for a map built from one capture, or a copy this replica cannot read)."""
+    if meta is None:
+        from lamp_core.bundle import read_meta
+        from lamp_core.errors import LampError
+
+        try:
+            meta = read_meta(path)
+        except (LampError, OSError):
+            return None
+    return meta.get("lineage")
 
 
 async def _read_import_path(request: Request, services) -> Path:
@@ -84,8 +99,9 @@ async def _read_import_path(request: Request, services) -> Path:
     return services.store.resolve_server_path(body.path)
 
 
-async def _receive_archive(request: Request, services, ctype: str, tmp: Path) -> Path:
-    """Spool a multipart or raw archive upload into ``tmp`` and extract it; returns the bundle dir."""
+async def _receive_archive(request: Request, services, ctype: str, tmp: Path, marker: str = "bundle.json") -> Path:
+    """Spool a multipart or raw archive upload into ``tmp`` and extract it; returns the directory in it
+    holding ``marker`` (the bundle's, or a capture's ``capture.json``)."""
     with tempfile.SpooledTemporaryFile(max_size=8 << 20, dir=tmp) as spool:
         if ctype == "multipart/form-data":
             form = await request.form(max_files=1, max_fields=10)
@@ -100,7 +116,7 @@ async def _receive_archive(request: Request, services, ctype: str, tmp: Path) ->
             async for chunk in request.stream():
                 spool.write(chunk)
         spool.seek(0)
-        return await run_in_threadpool(services.store.extract_archive, spool, tmp / "x")
+        return await run_in_threadpool(services.store.extract_archive, spool, tmp / "x", marker)
 
 
 async def _import(request: Request, services, mode: str, site_id: str | None = None,
@@ -142,6 +158,58 @@ async def replace_map(site_id: SiteId, level_name: LevelName, request: Request, 
     result = await _import(request, services, "replace", site_id, level_name)
     if result.created:
         response.status_code = 201
+    return map_public(result.level, site_id, services)
+
+
+_UPDATE_DOC = {
+    "requestBody": {
+        "required": UPLOAD_BODY_REQUIRED,
+        "description": "The new drive: a `lamp-capture/1` directory (capture.json, poses.csv, embeddings.npy; "
+                       "or images) as a `.tar.gz`, `.tar` or `.zip` archive, the `file` part of "
+                       "`multipart/form-data` or the raw body (as for imports; docs/updates.md).",
+        "content": {
+            "multipart/form-data": {"schema": file_upload("CaptureUpload", "capture .tar.gz, .tar or .zip")},
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary",
+                                                    "description": "capture .tar.gz, .tar or .zip"}},
+        },
+    }
+}
+
+
+@router.post("/maps/{site_id}/{level_name}/updates", response_model=MapPublic,
+             summary="Update a level map with a new drive",
+             description="The served map is updated with the uploaded capture (`lamp update`: the field trains "
+                         "on the new views and replays its own outputs on the old traversal; the drive's graph is "
+                         "joined where it meets the map) and the result becomes the level's next version, "
+                         "swapped in as imports are. Only the current map and the new capture are used. "
+                         "Refused updates (`UPDATE_*`, `BAD_CAPTURE`) leave the current version serving. The "
+                         "answer's `lineage` names the parent version and the capture's sha256. Synchronous: a "
+                         "campus update takes about a minute on 2 cores.",
+             openapi_extra=_UPDATE_DOC, responses=problems(400, 404, 409, 413, 415, 422))
+async def update_level(site_id: SiteId, level_name: LevelName, request: Request, services: ServicesDep,
+                       _key: AdminDep,
+                       epochs: Annotated[int | None, Query(ge=1, le=1000, description="passes over the new drive "
+                                                                                  "(default 20)")] = None,
+                       min_steps: Annotated[int | None, Query(ge=1, le=100000, description="least Adam steps "
+                                                                                       "(default 300)")] = None
+                       ) -> MapPublic:
+    from dataclasses import replace
+
+    from lamp_core.update import UpdateConfig
+
+    cfg = UpdateConfig()
+    cfg = replace(cfg, **{k: v for k, v in (("epochs", epochs), ("min_steps", min_steps)) if v is not None})
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype != "multipart/form-data" and ctype not in ARCHIVE_TYPES:
+        raise ApiError("UNSUPPORTED_MEDIA_TYPE", f"Content-Type {ctype or '(none)'!r} is not accepted; send the "
+                                                 f"capture archive as multipart/form-data ('file') or as the raw "
+                                                 f"body (application/gzip, application/zip)")
+    if services.registry.peek(site_id, level_name) is None:  # before reading the upload
+        raise ApiError("UNKNOWN_MAP", f"no loaded map for {site_id}/{level_name}: import its bundle first, then "
+                                      f"update it")
+    with services.store.upload_dir() as tmp:
+        capture_dir = await _receive_archive(request, services, ctype, tmp, marker="capture.json")
+        result = await run_in_threadpool(services.apply_update, site_id, level_name, capture_dir, tmp, cfg)
     return map_public(result.level, site_id, services)
 
 
