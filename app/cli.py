@@ -32,8 +32,9 @@ def add_serve_subparser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--log-level", help="debug | info | warning | error (LAMP_LOG_LEVEL)")
     p.add_argument("--threads", type=int, help="torch intra-op threads (LAMP_TORCH_THREADS; default "
                                               "min(cores, 2); 0: torch's own)")
-    p.add_argument("--workers", type=int, help="worker processes on the one port (LAMP_WORKERS, default 1; "
-                                              "each holds its own copy of the maps; see app/workers.py)")
+    p.add_argument("--workers", type=int, help="worker processes on the one port (LAMP_WORKERS; default: one "
+                                              "per core up to 4, fewer when memory is short, 1 on a GPU; "
+                                              "see app/workers.py)")
     p.set_defaults(func=run_serve)
     return p
 
@@ -54,6 +55,11 @@ def run_serve(args: argparse.Namespace) -> int:
     except SettingsError as e:
         print(f"lamp serve: {e}", file=sys.stderr)
         return 2
+    from .workers import resolve_workers
+
+    configure_logging(settings)
+    settings = resolve_workers(settings, given="workers" in settings.model_fields_set)
+    overrides["workers"] = settings.workers
     import uvicorn
 
     # uvicorn's loggers propagate to the root handler (configure_logging: LAMP_LOG_FORMAT); its own
@@ -62,14 +68,14 @@ def run_serve(args: argparse.Namespace) -> int:
                   log_config=None, **uvicorn_limits(settings))
     if settings.workers > 1:  # uvicorn's supervisor: one socket, N spawned workers (app.workers)
         from .metrics import prepare_multiprocess_dir
-        from .workers import export_overrides
+        from .workers import export_overrides, serve_workers
 
         export_overrides(overrides)
         prepare_multiprocess_dir()  # before the workers are spawned: one /metrics scrape covers them all
         configure_logging(settings)
         logging.getLogger("lamp.app").info("starting %d worker processes on %s:%d", settings.workers,
                                            settings.host, settings.port)
-        uvicorn.run("app.workers:create_worker_app", factory=True, workers=settings.workers, **common)
+        serve_workers(settings, common)  # forked after pre-loading (app.workers)
         return 0
     from .main import create_app
 

@@ -130,6 +130,9 @@ _TYPES = [
                 "The map's encoder cannot be loaded on this server (weights missing)."),
     ProblemType("MAP_UNAVAILABLE", 503, "Map unavailable",
                 "The level is imported but its bundle failed to load; an admin must re-import it."),
+    ProblemType("MAP_LOADING", 503, "Map loading",
+                "The level was evicted from memory under `LAMP_MAP_MEMORY_MB` and its load takes longer than "
+                "`LAMP_MAP_LOAD_WAIT_S`; it goes on: retry after `Retry-After` seconds."),
     ProblemType("NOT_READY", 503, "Not ready", "Maps are still loading; retry after `Retry-After` seconds."),
     ProblemType("HEATMAP_BUSY", 503, "Heatmaps busy",
                 "As many heatmaps as `LAMP_HEATMAP_CONCURRENCY` allows are being computed; retry after "
@@ -249,7 +252,7 @@ def api_error_from_lamp(e: LampError) -> ApiError:
     if pointer:
         errors.append({"pointer": pointer if pointer.startswith("/") else "/" + pointer.replace(".", "/"),
                        "detail": str(e)})
-    headers = {"Retry-After": "30"} if status == 503 else None
+    headers = {"Retry-After": str(getattr(e, "retry_after", 30))} if status == 503 else None
     return ApiError(code, str(e), status=status, errors=errors, headers=headers)
 
 

@@ -46,7 +46,8 @@ _BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5
 HTTP_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
 UNMATCHED_ROUTE = "<unmatched>"
-GAUGE_MODES = {"lamp_ready": "livemin", "lamp_maps_loaded": "livemin", "lamp_build_info": "livemax"}
+GAUGE_MODES = {"lamp_ready": "livemin", "lamp_maps_loaded": "livemin", "lamp_build_info": "livemax",
+               "lamp_map_resident_bytes": "livesum", "lamp_map_memory_budget_bytes": "livemax"}
 """How several workers' gauges combine in one scrape (prometheus-client ``multiprocess_mode``):
 ``livemin`` of ``lamp_ready`` is 1 only when every live worker is ready, of ``lamp_maps_loaded``
 the fewest maps any live worker holds. A gauge that each worker holds a share of (bytes
@@ -178,6 +179,17 @@ class Metrics:
             ["outcome"], registry=r)
         self.maps_loaded = Gauge("lamp_maps_loaded", "Level maps loaded in memory.", registry=r,
                                  multiprocess_mode=GAUGE_MODES["lamp_maps_loaded"])
+        self.map_resident_bytes = Gauge(
+            "lamp_map_resident_bytes", "Bytes a level's map holds in memory (0: evicted under LAMP_MAP_MEMORY_MB, "
+            "or not loaded); several workers: summed over the live ones.", ["site_id", "level_name"], registry=r,
+            multiprocess_mode=GAUGE_MODES["lamp_map_resident_bytes"])
+        self.map_memory_budget = Gauge(
+            "lamp_map_memory_budget_bytes", "LAMP_MAP_MEMORY_MB in bytes, per process (0: unbounded).", registry=r,
+            multiprocess_mode=GAUGE_MODES["lamp_map_memory_budget_bytes"])
+        self.map_evictions = Counter("lamp_map_evictions_total", "Levels evicted from memory (LAMP_MAP_MEMORY_MB).",
+                                     registry=r)
+        self.map_loads_on_use = Counter("lamp_map_loads_on_use_total", "Evicted levels loaded again by a request.",
+                                        registry=r)
         self.heatmaps_total = Counter("lamp_heatmaps_total", "Heatmaps computed (cache misses).", registry=r)
         self.imports_total = Counter("lamp_map_imports_total", "Admin map imports by outcome.", ["outcome"],
                                      registry=r)

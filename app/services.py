@@ -96,9 +96,14 @@ class Services:
     @classmethod
     def create(cls, settings: Settings, db: Engine, sessions: sessionmaker[Session]) -> "Services":
         metrics = Metrics()
-        registry = MapRegistry()
+        budget = settings.map_memory_mb << 20 if settings.map_memory_mb else None
+        registry = MapRegistry(budget_bytes=budget, load_wait_s=settings.map_load_wait_s)
         readiness = Readiness()
         store = MapStore(settings, sessions, registry, metrics)
+        registry.loader = store.load_level  # evicted levels load on use (LAMP_MAP_MEMORY_MB)
+        from .viewer_backend import level_summary
+
+        registry.summarize = level_summary
         engine = QueryEngine(settings, registry, metrics, LiveFeed(), is_ready=lambda: readiness.ready)
         from .site_plans import SitePlans
 
@@ -177,6 +182,12 @@ class Services:
                 m.query(z, m.graph.poses[0], top_k=1)
             except Exception as e:  # noqa: BLE001 - e.g. NO_VALID_ROUTE is irrelevant here
                 log.debug("warm-up query on %s/%s: %s", entry.site_id, entry.level_name, e)
+        # levels not loaded yet (LAMP_MAP_MEMORY_MB): their encoders, so a cold query pays the map only
+        for enc in sorted({(ev.summary or {}).get("encoder") for ev in self.registry.evicted().values()} - {None}):
+            try:
+                self.engine.embed_text(str(enc), "warm-up")
+            except Exception as e:  # noqa: BLE001 - reported by the queries on those levels
+                log.warning("encoder %s unavailable: %s", enc, e)
 
     def _import_demo(self, preset: str) -> None:
         from .demo import build_demo
@@ -265,6 +276,7 @@ class Services:
             except Exception:  # noqa: BLE001
                 log.exception("viewer did not stop cleanly")
         self.engine.feed.stop()
+        self.registry.close()
         if self.engine.batcher is not None:
             self.engine.batcher.stop()
         if self.sync is not None:

@@ -93,7 +93,15 @@ class Settings(BaseSettings):
     """Worker processes answering on the one port (``lamp serve --workers``; see
     ``app.workers``): each is a full service on the same data dir and database, only the
     first runs the viewer. One process uses about one core at most; more workers use more
-    cores and memory (each holds its own copy of the maps)."""
+    cores and memory. Not given, ``lamp serve`` picks it from the cores and the memory
+    (``app.workers.default_workers``); 1 for a service built in-process."""
+    map_memory_mb: int | None = Field(None, ge=1, le=1 << 22)
+    """Memory budget of the resident level maps, per process (MiB; ``app.registry``). Unset: every
+    served level stays in memory. Set: levels load on first use and the least recently used are
+    evicted when the resident ones exceed it."""
+    map_load_wait_s: float = Field(10.0, ge=0.0, le=600.0, allow_inf_nan=False)
+    """How long a request for an evicted level waits for its load; a longer load answers ``503
+    MAP_LOADING`` with ``Retry-After`` while it goes on."""
     worker_slot: int | None = Field(None, ge=0, le=63)
     """Set by ``lamp serve --workers`` in each worker process (its slot, 0 runs the viewer);
     None in a single-process service. Not a setting to give."""

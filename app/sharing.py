@@ -186,14 +186,16 @@ def materialize(session: Session, site_id: str, level_name: str, maps_dir: Path)
 
 
 # ---------------------------------------------------------------------- health
-REPLICA_ID = f"{socket.gethostname()}:{os.getpid()}"
-"""This process, as health reports name it."""
+def replica_id() -> str:
+    """This process, as health reports name it (``host:pid``, read at each call: workers forked from
+    one supervisor each have their own pid)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 def replica_report(db, registry, sync: "MapSync | None") -> dict[str, Any]:
     """What ``/healthz`` and ``/readyz`` say about this replica: its database connection, the
     map versions it serves, and how it follows the other replicas."""
-    return {"replica": REPLICA_ID, "database": ping(db), "maps": registry.versions(),
+    return {"replica": replica_id(), "database": ping(db), "maps": registry.versions(),
             "sync": sync.status() if sync is not None else None}
 
 
@@ -256,12 +258,18 @@ class MapSync:
             changed = []
             for site_id, level_name, version, digest in heads:
                 key = (site_id, level_name)
-                cur = self.registry.peek(site_id, level_name)
+                known = self.registry.known_version(site_id, level_name)  # resident or evicted
                 if digest is None:
-                    if self.registry.remove(site_id, level_name, version=version) is not None:
+                    if known is not None and known <= version:
                         changed.append(f"{site_id}/{level_name}@deleted")
+                    self.registry.remove(site_id, level_name, version=version)
                     continue
-                if (cur is not None and cur.version >= version) or self._failed.get(key) == version:
+                if (known is not None and known >= version) or self._failed.get(key) == version:
+                    continue
+                if known is not None and self.registry.peek(site_id, level_name) is None:
+                    # evicted under the memory budget: the new version loads on first use
+                    self.registry.register_evicted(site_id, level_name, version, digest, Path())
+                    changed.append(f"{site_id}/{level_name}@v{version} (not loaded)")
                     continue
                 entry = self.store.load_level(site_id, level_name)
                 if entry is None:

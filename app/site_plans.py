@@ -27,7 +27,7 @@ from lamp_core.site import Site, SiteError, SiteSpec, parse_site, read_site_text
 from .db import session_scope
 from .errors import ApiError, api_error_from_lamp, database_unavailable, is_database_outage
 from .models import SitePlan
-from .registry import MapRegistry
+from .registry import MapLoading, MapRegistry
 
 log = logging.getLogger("lamp.site_plans")
 
@@ -181,6 +181,8 @@ class SitePlans:
         for lv in spec.levels:
             try:
                 entries[lv] = self.registry.get(site_id, lv)
+            except MapLoading:  # evicted under the memory budget, loading: 503 MAP_LOADING as is
+                raise
             except LampError as e:  # a declared level was deleted or failed to load
                 raise ApiError("MAP_UNAVAILABLE", f"the site file v{version} of {site_id!r} declares level {lv!r}, "
                                                   f"which has no served map ({e}); re-import that level's map or a "

@@ -78,6 +78,8 @@ class MapStore:
         self.data_dir = settings.resolved_data_dir
         self.maps_dir = settings.maps_dir
         self.tmp_dir = self.data_dir / "tmp"
+        self._counted: dict[str, int] = {}
+        """Registry counters already added to the metrics (``_update_gauge``)."""
 
     # ------------------------------------------------------------------ start-up
     def has_any_level(self) -> bool:
@@ -85,15 +87,24 @@ class MapStore:
             return (s.scalar(select(func.count()).select_from(Level)) or 0) > 0
 
     def load_all(self) -> tuple[int, list[str]]:
-        """Load every level of the database into the registry; returns (loaded, failures)."""
+        """Load every level of the database into the registry; returns (loaded, failures). Under a
+        memory budget (``LAMP_MAP_MEMORY_MB``) levels are loaded until the budget is full and the
+        rest are registered unloaded: each loads on its first use (``app.registry``)."""
         with self.sessions() as s:
-            rows = s.execute(select(Site.site_id, Level.level_name).join(Level.site)).all()
+            rows = s.scalars(select(Level).join(Level.site).order_by(Site.site_id, Level.level_name)).all()
+            rows = [(lv.site.site_id, lv) for lv in rows]
+            s.expunge_all()
         ok, failed = 0, []
-        for site_id, level_name in rows:
+        budget = self.registry.budget_bytes
+        for site_id, level in rows:
+            if budget is not None and self.registry.resident_total() >= budget:
+                self.registry.register_evicted(site_id, level.level_name, level.version, level.sha256,
+                                               Path(level.bundle_path), summary=level_row_summary(level))
+                continue
             try:
-                ok += self.load_level(site_id, level_name) is not None
+                ok += self.load_level(site_id, level.level_name) is not None
             except Exception as e:  # noqa: BLE001 - one broken bundle must not stop the others
-                failed.append(f"{site_id}/{level_name}: {e}")
+                failed.append(f"{site_id}/{level.level_name}: {e}")
         self._update_gauge()
         return ok, failed
 
@@ -110,7 +121,7 @@ class MapStore:
             if got is None:
                 return None
             rec, path = got
-            lamp_map = load_map(path, self.settings.device)
+            lamp_map = load_map(path, self.settings.device, heatmap_grid=self.registry.budget_bytes is None)
         except Exception as e:
             log.error("cannot load %s/%s: %s", site_id, level_name, e)
             self.registry.mark_failed(site_id, level_name, f"{type(e).__name__}: {e}")
@@ -124,7 +135,19 @@ class MapStore:
 
     def _update_gauge(self) -> None:
         if self.metrics is not None:
-            self.metrics.maps_loaded.set(len(self.registry))
+            m = self.metrics
+            m.maps_loaded.set(len(self.registry))
+            mem = self.registry.memory()
+            m.map_memory_budget.set(mem["budget_bytes"] or 0)
+            for r in mem["resident"]:
+                m.map_resident_bytes.labels(site_id=r["site_id"], level_name=r["level_name"]).set(r["bytes"])
+            for r in mem["evicted"]:
+                m.map_resident_bytes.labels(site_id=r["site_id"], level_name=r["level_name"]).set(0)
+            for counter, key in ((m.map_evictions, "evictions"), (m.map_loads_on_use, "loads")):
+                done = self._counted.get(key, 0)
+                if mem[key] > done:
+                    counter.inc(mem[key] - done)
+                    self._counted[key] = mem[key]
 
     # ------------------------------------------------------------------ sources
     def resolve_server_path(self, raw: str) -> Path:
@@ -241,7 +264,7 @@ class MapStore:
                     meta = verify_bundle(dest)
                     digests = write_blobs(s, dest, meta)
                     try:
-                        lamp_map = load_map(dest, self.settings.device)
+                        lamp_map = load_map(dest, self.settings.device, heatmap_grid=self.registry.budget_bytes is None)
                     except BundleError:
                         raise
                     except Exception as e:  # noqa: BLE001 - a bundle that does not load is a bad bundle
@@ -347,6 +370,8 @@ class MapStore:
                 set_head(s, site_id, level_name, max(version, level.version), None)
                 drop_unused_blobs(s)
             self.registry.remove(site_id, level_name, version=max(version, level.version))
+            if self.metrics is not None:
+                self.metrics.map_resident_bytes.labels(site_id=site_id, level_name=level_name).set(0)
             self._update_gauge()
             remove_dir(self.maps_dir / site_id / level_name)
         log.info("deleted %s/%s", site_id, level_name)
@@ -364,6 +389,17 @@ class MapStore:
 
 
 # ---------------------------------------------------------------------- helpers
+def level_row_summary(level: Level) -> dict:
+    """``app.viewer_backend.level_summary`` of a level from its database row (no map loaded)."""
+    b = level.bounds or {}
+    lo, hi = (list(b.get(k) or [0.0, 0.0, 0.0]) for k in ("min", "max"))
+    return {"level_name": level.level_name, "elevation_m": float(level.elevation or 0.0),
+            "bounds": {"min": dict(zip("xyz", map(float, lo))), "max": dict(zip("xyz", map(float, hi)))},
+            "node_count": int(level.node_count or 0), "edge_count": int(level.edge_count or 0),
+            "encoder": level.encoder_id, "embedding_dim": int(level.dimension or 0),
+            "bundle_version": int(level.version), "simulated": bool(level.simulated)}
+
+
 def _bundle_sha256(meta: dict) -> str:
     from lamp_core.bundle import bundle_digest
 

@@ -50,14 +50,21 @@ class ServiceViewerBackend:
 
     # ------------------------------------------------------------------ required
     def list_sites(self) -> list[dict]:
+        """Served sites and levels; a level evicted under ``LAMP_MAP_MEMORY_MB`` is listed with
+        ``resident: false`` (choosing it in the viewer loads it)."""
         sites: dict[str, list[dict]] = {}
         for entry in self.registry.entries():
-            sites.setdefault(entry.site_id, []).append(level_summary(entry))
-        return [{"site_id": s, "levels": lv, "simulated": any(x["simulated"] for x in lv)}
-                for s, lv in sorted(sites.items())]
+            sites.setdefault(entry.site_id, []).append({**level_summary(entry), "resident": True})
+        for (site_id, level_name), ev in self.registry.evicted().items():
+            summary = dict(ev.summary or {"level_name": level_name, "elevation_m": 0.0, "simulated": False})
+            sites.setdefault(site_id, []).append({**summary, "level_name": level_name,
+                                                  "bundle_version": ev.version, "resident": False})
+        return [{"site_id": s, "levels": sorted(lv, key=lambda x: (x.get("elevation_m", 0.0), x["level_name"])),
+                 "simulated": any(x.get("simulated") for x in lv)} for s, lv in sorted(sites.items())]
 
     def get_map(self, site_id: str, level_name: str):
-        return self.registry.get(site_id, level_name).map
+        """The level's map; an evicted one is loaded first (the viewer waits for it)."""
+        return self.registry.get(site_id, level_name, wait=None).map
 
     def query(self, request: dict) -> dict:
         try:

@@ -22,13 +22,23 @@ queries that worker answered. ``/metrics`` covers every worker in one scrape
 (prometheus-client's multiprocess mode, ``app.metrics``); ``/healthz`` names the worker's slot
 and pid.
 
-Memory: every worker holds its own copy of torch, the text encoder and the maps (about
-0.9–1.3 GB RSS each with the small demo); the default stays one worker.
+**Forked after pre-loading** (:func:`serve_workers`): the supervisor imports torch, the
+service and the text tower once, then forks the workers (uvicorn's supervisor with the
+``fork`` start method instead of ``spawn``), so the pages those imports wrote are shared
+copy-on-write instead of copied per worker; the maps' coarse caches are memory-mapped files
+(one page-cache copy for all). Nothing runs a thread or touches a device before the fork: the
+database, the maps, the viewer and torch's thread pools start in each worker.
+
+**How many** (:func:`default_workers`, when ``--workers``/``LAMP_WORKERS`` is not given): one
+per core up to :data:`MAX_DEFAULT_WORKERS`, fewer when half the available memory does not hold
+that many workers of :data:`WORKER_MB` plus their map budget (``LAMP_MAP_MEMORY_MB``, else
+:data:`DEFAULT_MAPS_MB`), and 1 on a GPU device or a single core.
 """
 
 from __future__ import annotations
 
 import fcntl
+import importlib
 import logging
 import os
 from pathlib import Path
@@ -107,3 +117,103 @@ def create_worker_app():
     log.info("worker %d of %d (pid %d)%s", slot, settings.workers, os.getpid(),
              "; runs the viewer" if settings.viewer else "")
     return create_app(settings)
+
+
+# ---------------------------------------------------------------------- how many workers
+MAX_DEFAULT_WORKERS = 4
+"""Most workers :func:`default_workers` picks (more need ``--workers``)."""
+WORKER_MB = 450
+"""Memory a worker adds beyond the first, without its maps (MiB): the small demo measured at
+about 380 MB of private memory per forked worker (benchmarks/results/memory_small_after.md),
+rounded up."""
+DEFAULT_MAPS_MB = 256
+"""Map memory assumed per worker when ``LAMP_MAP_MEMORY_MB`` is not set (MiB)."""
+MEMORY_SHARE = 0.5
+"""Share of the available memory the default workers may plan to use."""
+
+
+def available_memory_mb() -> float | None:
+    """``MemAvailable`` of ``/proc/meminfo``, or the cgroup's headroom when that is smaller (MiB);
+    None where neither can be read."""
+    out = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                out = int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        pass
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit != "max":
+            used = int(Path("/sys/fs/cgroup/memory.current").read_text().strip())
+            head = (int(limit) - used) / (1 << 20)
+            out = head if out is None else min(out, head)
+    except (OSError, ValueError):
+        pass
+    return out
+
+
+def default_workers(cores: int, memory_mb: float | None, map_memory_mb: int | None = None,
+                    device: str = "cpu") -> tuple[int, str]:
+    """The worker count ``lamp serve`` uses when none is given, and why (module doc)."""
+    if not device.startswith("cpu"):
+        return 1, f"device {device}: one process per accelerator"
+    if cores < 2:
+        return 1, "one core"
+    n = min(cores, MAX_DEFAULT_WORKERS)
+    why = f"{cores} cores" + (f" (at most {MAX_DEFAULT_WORKERS} by default)" if cores > MAX_DEFAULT_WORKERS else "")
+    if memory_mb is not None:
+        per = WORKER_MB + (map_memory_mb or DEFAULT_MAPS_MB)
+        fit = max(1, int(memory_mb * MEMORY_SHARE // per))
+        if fit < n:
+            n, why = fit, f"{memory_mb:.0f} MiB available: {fit} worker(s) of {per} MiB in half of it"
+    return n, why
+
+
+def resolve_workers(settings: Settings, given: bool) -> Settings:
+    """``settings`` with the worker count of :func:`default_workers` unless one was given."""
+    if given:
+        return settings
+    from lamp_core.threads import available_cores
+
+    n, why = default_workers(available_cores(), available_memory_mb(), settings.map_memory_mb, settings.device)
+    log.info("%d worker process(es) (%s; --workers or LAMP_WORKERS to choose)", n, why)
+    return settings.model_copy(update={"workers": n})
+
+
+# ---------------------------------------------------------------------- forked workers
+PRELOAD = ("torch", "app.main", "app.services", "app.workers", "lamp_core.bundle", "lamp_core.lampmap",
+           "lamp_core.query", "lamp_core.site", "lamp_core.encoders", "lamp_core.minilm", "tokenizers",
+           "safetensors.torch", "uvloop", "httptools")
+"""Modules the supervisor imports before it forks the workers (their pages are then shared)."""
+
+
+def preload(viewer: bool = False) -> list[str]:
+    """Import :data:`PRELOAD` (and the viewer's modules); returns those that could not be."""
+    missing = []
+    for name in PRELOAD + (("web.viewer",) if viewer else ()):
+        try:
+            importlib.import_module(name)
+        except Exception:  # noqa: BLE001 - optional (uvloop) or absent (web/): the worker imports what it needs
+            missing.append(name)
+    return missing
+
+
+def serve_workers(settings: Settings, common: dict[str, Any]) -> None:
+    """Run ``settings.workers`` workers on one socket: uvicorn's supervisor (restarts, signals),
+    its workers forked after :func:`preload` where the platform forks (else spawned)."""
+    import multiprocessing
+
+    import uvicorn
+    import uvicorn._subprocess as subprocess_mod
+
+    if "fork" in multiprocessing.get_all_start_methods() and hasattr(subprocess_mod, "spawn"):
+        from prometheus_client import values
+
+        # prometheus-client picks its value class when imported; the supervisor may have imported it
+        # before PROMETHEUS_MULTIPROC_DIR was set (app.metrics.prepare_multiprocess_dir), and forked
+        # workers inherit that choice: pick again now that the variable is set.
+        values.ValueClass = values.get_value_class()
+        preload(settings.viewer)
+        subprocess_mod.spawn = multiprocessing.get_context("fork")  # type: ignore[attr-defined]
+    uvicorn.run("app.workers:create_worker_app", factory=True, workers=settings.workers, **common)

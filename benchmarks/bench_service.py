@@ -93,7 +93,14 @@ def rss_mb(pid: int) -> dict[str, float]:
                         largest = max(largest, mb)
         except OSError:
             pass
-    out = {"rss_mb": round(tot["VmRSS"], 1), "peak_rss_mb": round(tot["VmHWM"], 1)}
+    pss = 0.0  # shared pages divided among the processes that map them (forked workers share)
+    for p in pids:
+        try:
+            pss += next(int(x.split()[1]) for x in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines()
+                        if x.startswith("Pss:")) / 1024
+        except (OSError, StopIteration):
+            pass
+    out = {"rss_mb": round(tot["VmRSS"], 1), "peak_rss_mb": round(tot["VmHWM"], 1), "pss_mb": round(pss, 1)}
     if len(pids) > 1:
         out.update(processes=len(pids), largest_rss_mb=round(largest, 1))
     return out
@@ -123,6 +130,16 @@ def wait_ready(base: str, proc: subprocess.Popen, timeout: float) -> float:
             pass
         time.sleep(0.5)
     raise TimeoutError(f"server not ready after {timeout:.0f} s")
+
+
+def stop_server(proc: subprocess.Popen, grace: float = 30.0) -> None:
+    """SIGTERM the server, SIGKILL it after ``grace`` seconds."""
+    proc.terminate()
+    try:
+        proc.wait(grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
 
 
 def wait_all_workers(base: str, site_id: str, level: str, workers: int, timeout: float) -> None:
@@ -274,7 +291,7 @@ def markdown(res: dict) -> str:
         f"# Service benchmark — `{res['name']}`",
         "",
         f"`POST /v1/query` through real HTTP to `{' '.join(res['command'])}` on 127.0.0.1 ({res.get('server_workers') or 1} "
-        f"worker process(es), server torch threads: {res['server_threads'] or 'service default'}), site `{res['site_id']}` "
+        f"worker process(es){'' if res.get('server_workers_given') else ', the count lamp serve picked'}, server torch threads: {res['server_threads'] or 'service default'}), site `{res['site_id']}` "
         f"(simulated sensor, {res['nodes']} graph nodes), {res['distinct_texts']} distinct goal texts (embeddings "
         f"cached after the warm-up pass), options `{json.dumps(res['options'])}`. Load generator: one asyncio "
         f"process, one shared `aiohttp.ClientSession` with a keep-alive connection per client, answers parsed with orjson; each level measured "
@@ -298,8 +315,9 @@ def markdown(res: dict) -> str:
     cold, mem, hm = res["cold_text_embed_ms"], res["memory"], res["heatmap"]
     lines += ["", f"Cold text embedding (first use of a text, server side): median {cold['p50']} ms over "
                   f"{cold['n']} texts.",
-              f"Server memory: RSS {mem['ready']['rss_mb']} MB when ready, {mem['after']['rss_mb']} MB after the "
-              f"load (peak {mem['after']['peak_rss_mb']} MB).",
+              f"Server memory (summed over its processes): RSS {mem['ready']['rss_mb']} MB when ready "
+              f"(PSS {mem['ready'].get('pss_mb', '—')} MB), {mem['after']['rss_mb']} MB after the load "
+              f"(PSS {mem['after'].get('pss_mb', '—')} MB; peak RSS {mem['after']['peak_rss_mb']} MB).",
               f"Heatmap ({hm['cells']} cells): first {hm['first_ms']} ms, then p50 {hm['repeat_ms_p50']} ms "
               f"(status {hm['status']}).", "",
               "Latency is client-side wall time per request; *server* is the service's own `timing_ms` "
@@ -367,9 +385,11 @@ def main(argv: list[str] | None = None) -> int:
             truth = json.loads(args.truth.read_text()) if args.truth else None
         else:
             site_id, level, truth = demo_target(base, data_dir, args.preset, args.seed)
-        if (args.server_workers or 1) > 1:  # every worker serving the map, not only the one that imported it
+        # the count the server runs (lamp serve picks one when LAMP_WORKERS is not given)
+        workers = int((httpx.get(f"{base}/healthz", timeout=30).json().get("worker") or {}).get("workers") or 1)
+        if workers > 1:  # every worker serving the map, not only the one that imported it
             t = time.monotonic()
-            wait_all_workers(base, site_id, level, args.server_workers, args.ready_timeout)
+            wait_all_workers(base, site_id, level, workers, args.ready_timeout)
             ready_s += time.monotonic() - t
         print(f"bench: ready after {ready_s:.1f} s", flush=True)
         site = httpx.get(f"{base}/v1/sites/{site_id}", timeout=30).json()
@@ -398,18 +418,14 @@ def main(argv: list[str] | None = None) -> int:
         heat = heatmap_timing(base, site_id, level, list({b["goal"]["text"]: 0 for b in bodies})[:6])
         print(f"bench: heatmap {heat}; memory ready {mem_ready}, after {mem_after}", flush=True)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+        stop_server(proc, 20)
     load1 = os.getloadavg()
     cpus = os.cpu_count() or 1
     res = {
         "name": name, "preset": None if args.bundle else args.preset, "bundle": str(args.bundle) if args.bundle else None,
         "seed": args.seed, "site_id": site_id, "nodes": nodes, "command": cmd, "server_root": str(args.server_root),
-        "server_threads": args.server_threads, "server_workers": args.server_workers, "server_env": args.server_env,
+        "server_threads": args.server_threads, "server_workers": workers, "server_workers_given": args.server_workers,
+        "server_env": args.server_env,
         "distinct_texts": len({b["goal"]["text"] for b in bodies}), "options": bodies[0]["options"],
         "seconds_per_level": args.seconds, "warmup_seconds": args.warmup_seconds, "ready_s": round(ready_s, 1),
         "cold_text_embed_ms": {"n": len(cold), "p50": round(percentile(cold, 0.5), 2)},

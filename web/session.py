@@ -163,6 +163,16 @@ class ClientSession:
                 return [str(lv["level_name"]) for lv in s.get("levels", [])]
         return []
 
+    def resident(self, site_id: str | None, level: str | None) -> bool:
+        """False for a level the backend lists as not in memory (``resident: false``: the service
+        evicted it under ``LAMP_MAP_MEMORY_MB``; choosing it loads it)."""
+        for s in self.sites:
+            if str(s["site_id"]) == site_id:
+                for lv in s.get("levels", []):
+                    if str(lv["level_name"]) == level:
+                        return lv.get("resident", True) is not False
+        return True
+
     def sync(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` (which sets control values) with the controls' callbacks muted."""
         self.syncing = True
@@ -228,7 +238,13 @@ class ClientSession:
             levels = self.levels(site_id)
             if level not in levels:
                 raise ViewerError(f"site {site_id!r} has no level {level!r}; levels: {levels}", code="UNKNOWN_LEVEL")
-            lamp_map = self.backend.get_map(site_id, level)
+            if not self.resident(site_id, level):  # evicted under the service's memory budget: loads now
+                self.status.set(f"Loading **{site_id} / {level}** into memory (not resident: the service's "
+                                f"memory budget evicted it)…")
+                lamp_map = self.backend.get_map(site_id, level)
+                self.sites = list(self.backend.list_sites())
+            else:
+                lamp_map = self.backend.get_map(site_id, level)
             self.site_id, self.level, self.lamp_map = site_id, level, lamp_map
             self.query.reset()
             self.similarity.reset()

@@ -23,7 +23,10 @@ def free_port() -> int:
 def serve(port: int, cwd: Path, *, log_level: str = "warning", stdout=subprocess.DEVNULL,
           **lamp_env: str) -> subprocess.Popen:
     """Start the service on ``127.0.0.1:port`` with ``LAMP_<KEY>=value`` for each keyword (and
-    none of the caller's LAMP_* variables)."""
+    none of the caller's LAMP_* variables). One worker process unless ``workers`` is given (the
+    default count of ``lamp serve`` is tested in test_workers_default.py)."""
+    if not any(k.lower() == "workers" for k in lamp_env):
+        lamp_env["workers"] = "1"
     env = {k: v for k, v in os.environ.items() if not k.startswith("LAMP_")}
     env.update({f"LAMP_{k.upper()}": str(v) for k, v in lamp_env.items()})
     env.update(OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT) + os.pathsep + env.get("PYTHONPATH", ""))

@@ -620,3 +620,28 @@ def test_stop_frees_port(backend):
     v.stop()  # idempotent
     with pytest.raises(OSError):
         urllib.request.urlopen(url, timeout=2)
+
+
+def test_evicted_level_listed_and_loaded_when_chosen(session, backend):
+    """A level the service evicted under its memory budget (``resident: false``) is listed and
+    loads when chosen (issue 24)."""
+    s = session
+    listed = backend.list_sites
+
+    def with_evicted():
+        sites = listed()
+        for site in sites:
+            for lv in site["levels"]:
+                lv["resident"] = not (site["site_id"] == "campus" and lv["level_name"] == "L2"
+                                      and ("campus", "L2") not in loaded)
+        return sites
+
+    loaded: set = set()
+    get_map = backend.get_map
+    backend.list_sites = with_evicted
+    backend.get_map = lambda site, level: loaded.add((site, level)) or get_map(site, level)
+    s.refresh_sites()
+    assert "L2" in s.map_panel.level.options and not s.resident("campus", "L2")
+    s.map_panel.level.value = "L2"
+    assert (s.site_id, s.level) == ("campus", "L2") and ("campus", "L2") in loaded
+    assert s.resident("campus", "L2")  # listed again after the load

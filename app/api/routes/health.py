@@ -28,7 +28,20 @@ def healthz(services: ServicesDep) -> dict:
             "batcher": services.engine.batcher.stats() if services.engine.batcher is not None else None,
             "torch_threads": services.torch_threads,
             "worker": {"slot": services.settings.worker_slot, "workers": services.settings.workers},
+            "memory": {**services.registry.memory(), "process_rss_bytes": _rss_bytes()},
             **replica_report(services.db, services.registry, services.sync)}
+
+
+def _rss_bytes() -> int | None:
+    """This process's resident set size (``VmRSS``), or None where /proc has none."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 @router.get("/readyz", summary="Readiness: maps loaded (503 with Retry-After, state, stage and progress until then)",

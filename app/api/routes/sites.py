@@ -42,11 +42,8 @@ def _bounds(b: dict | None) -> Bounds | None:
 
 
 def level_public(level: Level, site_id: str, services) -> LevelPublic:
-    try:
-        entry = services.registry.get(site_id, level.level_name)
-        loaded = entry.version == level.version
-    except Exception:  # noqa: BLE001 - not loaded
-        loaded = False
+    entry = services.registry.peek(site_id, level.level_name)  # in memory now: a listing never loads a level
+    loaded = entry is not None and entry.version == level.version
     return LevelPublic(level_name=level.level_name, elevation_m=level.elevation, bounds=_bounds(level.bounds),
                        node_count=level.node_count, edge_count=level.edge_count, encoder=level.encoder_id,
                        embedding_dim=level.dimension, bundle_version=level.version, simulated=level.simulated,
