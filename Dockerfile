@@ -43,6 +43,9 @@ COPY app ./app
 COPY web ./web
 COPY migrations ./migrations
 RUN pip install --no-deps --no-build-isolation . && pip check
+# lamp_build_info{git_sha} in /metrics: docker build --build-arg LAMP_GIT_SHA=$(git rev-parse --short=12 HEAD) .
+ARG LAMP_GIT_SHA=unknown
+ENV LAMP_GIT_SHA=${LAMP_GIT_SHA}
 
 RUN useradd --create-home --uid 10001 lamp \
     && mkdir -p /data /weights && chown lamp:lamp /data
