@@ -98,15 +98,70 @@ def cmd_bench_report(args) -> int:
     return 0
 
 
+def merge_results(docs: list[dict]) -> dict:
+    """One results document from runs of the same preset on different seeds (or different tables
+    of the same seeds): variants, per-seed results and seed facts joined; a seed run twice for the
+    same variant is refused. ``source`` lists each run's commit; ``wall_s`` is their sum."""
+    if not docs:
+        raise ConfigError("give at least one results document", pointer="results")
+    first = docs[0]
+    for d in docs[1:]:
+        for f in ("preset", "format"):
+            if d.get(f) != first.get(f):
+                raise ConfigError(f"cannot merge results of different {f}: {d.get(f)!r} and {first.get(f)!r}",
+                                  pointer=f)
+        for f in ("vocabulary", "queries_per_object", "starts", "absent_starts"):
+            if d["bench_preset"].get(f) != first["bench_preset"].get(f):
+                raise ConfigError(f"cannot merge results of different bench_preset.{f}", pointer=f)
+    out = {k: v for k, v in first.items() if k != "aggregate"}
+    out["variants"], out["results"], out["seed_info"] = [], {}, {}
+    seen = set()
+    for d in docs:
+        for v in d["variants"]:
+            if (v["name"], v["key"]) not in seen:
+                seen.add((v["name"], v["key"]))
+                out["variants"].append(v)
+        for k, r in d["results"].items():
+            per = out["results"].setdefault(k, {"per_seed": {}})["per_seed"]
+            dup = set(per) & set(r["per_seed"])
+            if dup:
+                raise ConfigError(f"seed(s) {sorted(dup)} of one variant in two results documents", pointer="results")
+            per.update(r["per_seed"])
+        out["seed_info"].update(d["seed_info"])
+        for k, f in d.get("figures", {}).items():
+            out.setdefault("figures", {}).setdefault(k, f)
+    out["seeds"] = sorted({int(s) for d in docs for s in d["seeds"]})
+    out["bench_preset"] = {**first["bench_preset"],
+                           "groups": list(dict.fromkeys(g for d in docs for g in d["bench_preset"]["groups"]))}
+    out["wall_s"] = sum(float(d.get("wall_s", 0.0)) for d in docs)
+    out["source"] = {"commit": first.get("source", {}).get("commit"),
+                     "dirty": any((d.get("source") or {}).get("dirty") for d in docs),
+                     "runs": [{"seeds": d["seeds"], "groups": d["bench_preset"]["groups"], **(d.get("source") or {}),
+                               "wall_s": d.get("wall_s"), "created": d.get("created")} for d in docs]}
+    return out
+
+
+def cmd_bench_merge(args) -> int:
+    """Join results.json files of one preset (seeds run apart) and write their report."""
+    from .report import write_report
+
+    docs = [_read_results(r)[1] for r in args.results]
+    doc = merge_results(docs)
+    doc["found_thresholds"] = _thresholds(args.found_thresholds, doc["preset"])
+    written = write_report(doc, Path(args.out), plots=not args.no_plots)
+    print(json.dumps({"report": str(written["report"]), "results": str(written["results"]), "seeds": doc["seeds"]}))
+    return 0
+
+
 def cmd_bench_calibrate_found(args) -> int:
     """Fit the baselines' 'found' thresholds on a results.json of the tuning seeds."""
     from .found import THRESHOLDS_FILE, calibrate, write_thresholds
     from .report import TUNING_SEEDS
 
-    p, doc = _read_results(args.results)
+    doc = merge_results([_read_results(r)[1] for r in args.results])
     bad = [s for s in doc["seeds"] if int(s) not in TUNING_SEEDS]
     if bad:
-        raise ConfigError(f"{p}: seeds {bad} are not tuning seeds {list(TUNING_SEEDS)}: calibrate on those only",
+        raise ConfigError(f"seeds {bad} are not tuning seeds {list(TUNING_SEEDS)}: calibrate on those only",
                           pointer="seeds")
     entry = calibrate(doc, commit=(doc.get("source") or {}).get("commit"))
     path = write_thresholds(entry, Path(args.into) if args.into else THRESHOLDS_FILE)
@@ -153,7 +208,15 @@ def add_bench_subparser(sub) -> None:
     r.add_argument("--found-thresholds", default=None, help="as for `lamp bench paper`")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.set_defaults(func=cmd_bench_report)
+    m = bs.add_parser("merge", help="join results.json files of one preset (seeds run apart) into one report")
+    m.add_argument("results", nargs="+", help="results.json files (or their directories)")
+    m.add_argument("--out", required=True, help="output directory")
+    m.add_argument("--found-thresholds", default=None, help="as for `lamp bench paper`")
+    m.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    m.set_defaults(func=cmd_bench_merge)
     c = bs.add_parser("calibrate-found", help="fit the baselines' 'found' thresholds on a tuning-seed results.json")
-    c.add_argument("results", help="results.json (or its directory) of `lamp bench paper --seeds 0,4 --groups main`")
+    c.add_argument("results", nargs="+",
+                   help="results.json files (or directories) of `lamp bench paper --seeds 0,4 --groups main` "
+                        "(seeds run apart are joined)")
     c.add_argument("--into", default=None, help="thresholds file to merge into (default: the committed one)")
     c.set_defaults(func=cmd_bench_calibrate_found)

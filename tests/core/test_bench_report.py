@@ -184,3 +184,22 @@ def test_memory_section_sets_rest_beside_ram():
     first = next(ln for ln in block.splitlines() if ln.startswith("| Grid sparse (memory-matched) |"))
     cells = [c.strip() for c in first.strip("|").split("|")]
     assert cells[1:3] == ["1", "3"] and cells[4] == "3"  # 1 MB at rest, 3 MB in RAM
+
+
+def test_results_of_seeds_run_apart_merge(tmp_path):
+    from lamp_core.bench.cli import merge_results
+    from lamp_core.errors import ConfigError
+
+    doc = _fixture_doc()
+    a, b = json.loads(json.dumps(doc)), json.loads(json.dumps(doc))
+    for d, keep in ((a, "1"), (b, "2")):
+        d["seeds"] = [int(keep)]
+        d["seed_info"] = {keep: d["seed_info"][keep]}
+        for r in d["results"].values():
+            r["per_seed"] = {keep: r["per_seed"][keep]}
+    m = merge_results([a, b])
+    assert m["seeds"] == [1, 2] and len(m["variants"]) == len(doc["variants"])
+    k = doc["variants"][0]["key"]
+    assert aggregate(m)[k]["all"]["success_rate"] == aggregate(doc)[k]["all"]["success_rate"]
+    with pytest.raises(ConfigError, match="two results documents"):
+        merge_results([a, a])
