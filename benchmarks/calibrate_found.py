@@ -38,7 +38,7 @@ def absent_queries(truth: dict) -> list[str]:
 
 def features(planner, z: np.ndarray, atoms: np.ndarray | None = None) -> tuple[float, ...]:
     """The inputs of ``Planner.confidence`` for goal ``z`` (with ``atoms``: the best atom match too)."""
-    f = planner.found_features(planner.heading_mu @ z, planner.sup_mu @ z)
+    f = planner.found_features(*planner._coarse_scores(z))
     return f if atoms is None else (*f, atom_match(atoms, z))
 
 

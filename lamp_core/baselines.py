@@ -127,8 +127,8 @@ def resident_nbytes(obj: Any, _seen: set[int] | None = None, *, skip: tuple[str,
     if issparse(obj):
         return sum(int(getattr(obj, a).nbytes) for a in ("data", "indices", "indptr", "row", "col")
                    if hasattr(obj, a))
-    if isinstance(obj, cKDTree):
-        return int(obj.data.nbytes + obj.indices.nbytes)
+    if isinstance(obj, cKDTree):  # its points are the array it was built on when that was float64 and contiguous
+        return resident_nbytes(obj.data, seen, skip=skip, modules=modules) + int(obj.indices.nbytes)
     if isinstance(obj, dict):
         return sum(resident_nbytes(v, seen, skip=skip, modules=modules) for v in obj.values())
     if isinstance(obj, (list, tuple)):

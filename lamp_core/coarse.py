@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
 
 from .fine import _np_qmul, _np_yaw_quat
@@ -25,11 +26,9 @@ def turned(poses: np.ndarray, dyaw: np.ndarray) -> np.ndarray:
     return out
 
 
-def support_points(graph: Any, spacing: float, offsets: np.ndarray, field: Any, dim: int) -> tuple[np.ndarray, ...]:
-    """Points every ``spacing`` m along each edge polyline (ends excluded) and the field there:
-    ``(pos [S, 3], edge [S], arc [S], mu [S, H, d], kappa [S, H], poses [S, H, 7])``; ``arc`` is the
-    distance from the edge's ``u`` along its polyline, ``H = len(offsets)``."""
-    h = len(offsets)
+def support_geometry(graph: Any, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points every ``spacing`` m along each edge polyline (ends excluded): ``(pos [S, 3], edge [S],
+    arc [S])``; ``arc`` is the distance from the edge's ``u`` along its polyline."""
     pos, edge, arc = [], [], []
     if spacing > 0:
         for e, pl in enumerate(graph.polylines):
@@ -43,9 +42,18 @@ def support_points(graph: Any, spacing: float, offsets: np.ndarray, field: Any, 
             edge.append(np.full(len(a), e))
             arc.append(a)
     if not pos:
-        return (np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, h, dim), np.float32),
-                np.zeros((0, h), np.float32), np.zeros((0, h, 7)))
-    sup_pos, sup_edge, sup_arc = np.concatenate(pos), np.concatenate(edge), np.concatenate(arc)
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros(0)
+    return np.concatenate(pos), np.concatenate(edge).astype(np.int64), np.concatenate(arc)
+
+
+def support_points(graph: Any, spacing: float, offsets: np.ndarray, field: Any, dim: int) -> tuple[np.ndarray, ...]:
+    """:func:`support_geometry` and the field there: ``(pos [S, 3], edge [S], arc [S], mu [S, H, d],
+    kappa [S, H], poses [S, H, 7])``, ``H = len(offsets)``."""
+    h = len(offsets)
+    sup_pos, sup_edge, sup_arc = support_geometry(graph, spacing)
+    if not len(sup_pos):
+        return (sup_pos, sup_edge, sup_arc, np.zeros((0, h, dim), np.float32), np.zeros((0, h), np.float32),
+                np.zeros((0, h, 7)))
     # Orientation: that of the edge's first node (a heading a camera really looked along).
     q_u = graph.poses[graph.edges[sup_edge, 0], 3:]
     base = np.concatenate([sup_pos, q_u], 1)
@@ -56,18 +64,29 @@ def support_points(graph: Any, spacing: float, offsets: np.ndarray, field: Any, 
 
 def keyframe_memory(keyframes: tuple[np.ndarray, np.ndarray] | None, dim: int, node_pos: np.ndarray,
                     sup_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(poses [M, 7], emb [M, d], anchor [M])``: the coarse pose each keyframe is reached through
-    (nearest in the floor plane; ``< K``: that node, else support point ``a - K``)."""
+    """``(poses [M, 7], emb [M, d] float16, anchor [M])``: the coarse pose each keyframe is reached
+    through (nearest in the floor plane; ``< K``: that node, else support point ``a - K``). The
+    embeddings are held at the bundle's precision (fp16; :func:`keyframe_scores` scores them)."""
     if keyframes is None or not len(keyframes[0]):
-        return np.zeros((0, 7)), np.zeros((0, dim), np.float32), np.zeros(0, dtype=np.int64)
+        return np.zeros((0, 7)), np.zeros((0, dim), np.float16), np.zeros(0, dtype=np.int64)
     poses, emb = (np.asarray(a) for a in keyframes)
     if emb.ndim != 2 or emb.shape[1] != dim or poses.shape != (len(emb), 7):
         raise ValueError(f"keyframes must be poses [M, 7] and embeddings [M, {dim}], "
                          f"got {poses.shape} and {emb.shape}")
     kf_poses = np.asarray(poses, dtype=np.float64)
     anchors = np.concatenate([node_pos[:, :2], sup_pos[:, :2]], 0)
-    return kf_poses, np.ascontiguousarray(emb, dtype=np.float32), \
+    return kf_poses, np.ascontiguousarray(emb, dtype=np.float16), \
         cKDTree(anchors).query(kf_poses[:, :2])[1].astype(np.int64)
+
+
+def keyframe_scores(emb: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """Cosines ``[M, B]`` (or ``[M]``) of fp16 keyframe embeddings ``emb [M, d]`` (unit up to fp16
+    rounding: each row is renormalised here) to unit goals ``Z [d, B]`` (or ``[d]``), in float32
+    (through torch: numpy converts fp16 ~20x slower)."""
+    e = torch.from_numpy(np.ascontiguousarray(emb)).float()
+    s = e @ torch.from_numpy(np.ascontiguousarray(Z, np.float32))
+    n = torch.linalg.vector_norm(e, dim=1).clamp_min(1e-12)
+    return (s / (n if s.ndim == 1 else n[:, None])).numpy()
 
 
 def splat_grid(cell_m: float, range_m: float, poses: np.ndarray, mu: np.ndarray, node_pos: np.ndarray,

@@ -24,6 +24,23 @@ LOCATOR_SPACING_M = 1.0
 half of it of the nearest polyline point, and the answer is then projected exactly."""
 
 
+def _flat_points(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``(points [P, 3] float64, first row of each polyline in it)``: the one array the polylines
+    are row slices of (a loaded graph's), else their concatenation."""
+    rows = [p for p in polylines if len(p)]
+    base = rows[0].base if rows else None
+    if isinstance(base, np.ndarray) and base.dtype == np.float64 and base.ndim == 2 and base.shape[1:] == (3,) \
+            and base.flags.c_contiguous and all(p.base is base and p.dtype == np.float64 and p.flags.c_contiguous
+                                                for p in rows):
+        b0 = base.__array_interface__["data"][0]
+        return base, np.array([(p.__array_interface__["data"][0] - b0) // 24 if len(p) else 0 for p in polylines],
+                              dtype=np.int64)
+    arrs = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in polylines]
+    sizes = np.array([len(a) for a in arrs], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if len(arrs) else np.zeros(0, dtype=np.int64)
+    return (np.concatenate(arrs) if arrs else np.zeros((0, 3))), starts
+
+
 @dataclass(frozen=True)
 class GraphPoint:
     """A point of the driven graph: on edge ``edge`` at ``arc`` metres from its ``u`` end along
@@ -50,7 +67,11 @@ class EdgeLocator:
         self.node_pos = np.asarray(node_pos, dtype=np.float64).reshape(-1, 3)
         self.edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
         self.lengths = np.zeros(len(polylines))
-        seg_a, seg_b, seg_edge, seg_arc = [], [], [], []
+        # Segments as indices into one array of all polyline points (the loaded graph's own, when its
+        # polylines are row slices of one array), not copies of their ends: on a city level the copies
+        # were 2.2 MB, as much as the polylines.
+        self._pts, starts = _flat_points(polylines)
+        seg_first, seg_edge, seg_arc = [], [], []
         for e, pl in enumerate(polylines):
             pl = np.asarray(pl, dtype=np.float64)
             if len(pl) < 2:
@@ -58,25 +79,34 @@ class EdgeLocator:
             d = np.linalg.norm(np.diff(pl, axis=0), axis=1)
             cum = np.concatenate([[0.0], np.cumsum(d)])
             self.lengths[e] = cum[-1]
-            seg_a.append(pl[:-1])
-            seg_b.append(pl[1:])
-            seg_edge.append(np.full(len(d), e))
+            seg_first.append(starts[e] + np.arange(len(d)))
+            seg_edge.append(np.full(len(d), e, dtype=np.int32))
             seg_arc.append(cum[:-1])
-        if seg_a:
-            self.seg_a, self.seg_b = np.concatenate(seg_a), np.concatenate(seg_b)  # [G, 3]
+        if seg_first:
+            self._seg = np.concatenate(seg_first).astype(np.int64)  # [G] first point of each segment
             self.seg_edge, self.seg_arc = np.concatenate(seg_edge), np.concatenate(seg_arc)  # [G]
         else:
-            self.seg_a = self.seg_b = np.zeros((0, 3))
-            self.seg_edge, self.seg_arc = np.zeros(0, dtype=np.int64), np.zeros(0)
+            self._seg = np.zeros(0, dtype=np.int64)
+            self.seg_edge, self.seg_arc = np.zeros(0, dtype=np.int32), np.zeros(0)
         seg_len = np.linalg.norm((self.seg_b - self.seg_a)[:, :2], axis=1)
         n = np.maximum(1, np.ceil(seg_len / spacing_m).astype(np.int64))  # index points per segment
         owner = np.repeat(np.arange(len(seg_len)), n)
         t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
         pts = self.seg_a[owner, :2] + (self.seg_b - self.seg_a)[owner, :2] * t[:, None]
-        self._owner = owner
+        self._owner = owner.astype(np.int32)
         self._tree = cKDTree(pts) if len(pts) else None
         self._node_tree = cKDTree(self.node_pos[:, :2]) if len(self.node_pos) else None
         self.spacing_m = float(spacing_m)
+
+    @property
+    def seg_a(self) -> np.ndarray:
+        """``[G, 3]`` the first point of every segment (computed)."""
+        return self._pts[self._seg] if len(self._seg) else np.zeros((0, 3))
+
+    @property
+    def seg_b(self) -> np.ndarray:
+        """``[G, 3]`` the last point of every segment (computed)."""
+        return self._pts[self._seg + 1] if len(self._seg) else np.zeros((0, 3))
 
     def locate(self, position) -> GraphPoint:
         """The point of the graph nearest ``position`` (``[>=2]``, floor plane)."""
@@ -91,7 +121,7 @@ class EdgeLocator:
         # holding the nearest point has an index point within (nearest index distance + spacing).
         d0, _ = self._tree.query(xy)
         segs = np.unique(self._owner[self._tree.query_ball_point(xy, float(d0) + self.spacing_m)])
-        a, b = self.seg_a[segs], self.seg_b[segs]
+        a, b = self._pts[self._seg[segs]], self._pts[self._seg[segs] + 1]
         ab = (b - a)[:, :2]
         L2 = (ab * ab).sum(1)
         t = np.where(L2 > 1e-18, ((xy - a[:, :2]) * ab).sum(1) / np.maximum(L2, 1e-18), 0.0).clip(0.0, 1.0)

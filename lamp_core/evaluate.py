@@ -108,7 +108,7 @@ def evaluate(lamp_map, truth: dict, cfg: EvalConfig | None = None) -> dict[str, 
 
         base = lamp_map.planner
         pcfg = base.config.replace(coarse_headings=1, edge_support_m=0.0)
-        paper = Planner(lamp_map.field, lamp_map.graph, base.node_mu, base.node_kappa, pcfg,
+        paper = Planner(lamp_map.field, lamp_map.graph, None, None, pcfg,
                         visited=lamp_map.traversal, rig_offsets=lamp_map.rig_offsets)
         rows["implicit_paper_coarse"] = []
         times["implicit_paper_coarse"] = []

@@ -39,8 +39,10 @@ class LampMap:
         """Capture embeddings at the sampled nodes ``[K, d]`` (explicit baseline; evaluation only)."""
         self.traversal = traversal
         """Downsampled positions of the full traversal ``[T, 3]`` (display only)."""
+        if keyframes is not None:  # held at the bundle's precision, shared with the planner (no float32 copy)
+            keyframes = (keyframes[0], np.ascontiguousarray(keyframes[1], dtype=np.float16))
         self.keyframes = keyframes
-        """The keyframe memory ``(poses [M, 7], unit embeddings [M, d])`` or None (lamp_core.keyframes)."""
+        """The keyframe memory ``(poses [M, 7], unit embeddings [M, d] float16)`` or None (lamp_core.keyframes)."""
         self.atoms = atoms
         """The site atoms ``[A, d]`` (unit rows) or None (lamp_core.atoms)."""
         self.path = path
@@ -73,20 +75,54 @@ class LampMap:
         return pts.min(0), pts.max(0)
 
     def node_embeddings(self) -> tuple[np.ndarray, np.ndarray]:
-        """Field output at every sampled node: ``(mu [K, d], kappa [K])``, computed once."""
-        return self.planner.node_mu, self.planner.node_kappa
+        """Field output at every sampled node: ``(mu [K, d], kappa [K])``. The means are evaluated on
+        each call and not kept (``[K, d]`` float32: 49 MB on a city level; evaluation only); κ is the
+        planner's."""
+        mu, _ = self.field.predict(self.graph.poses)
+        return mu, self.planner.node_kappa
 
     @property
     def planner(self) -> Planner:
+        """The level's planner, built on first use. Its coarse index is a cache file in the bundle's
+        directory (``path``), shared by every process that loads the bundle (``lamp_core.coarse_cache``)."""
         if self._planner is None:
             with self._lock:
                 if self._planner is None:
-                    mu, kappa = self.field.predict(self.graph.poses)
-                    self._planner = Planner(self.field, self.graph, mu, kappa, self._planner_config,
+                    self._planner = Planner(self.field, self.graph, None, None, self._planner_config,
                                             visited=self.traversal, rig_offsets=self.rig_offsets,
                                             found_calibration=self.meta.get("found_calibration"),
-                                            keyframes=self.keyframes, atoms=self.atoms)
+                                            keyframes=self.keyframes, atoms=self.atoms,
+                                            coarse_cache_dir=self.path)
         return self._planner
+
+    def resident_breakdown(self) -> dict[str, int]:
+        """Bytes this level holds in RAM, by part: ``planner`` (everything it answers with: the field's
+        weights, the graph, the coarse index, trees, keyframes; 0 before the first query or
+        :attr:`planner`), ``coarse_index`` (its part of ``planner``), ``coarse_index_shared`` (the part
+        of ``coarse_index`` mapped from a cache file: one page-cache copy for every worker),
+        ``heatmap_grids`` (the grid cache), ``other`` (what else the map holds: floor plan,
+        traversal, keyframes as loaded, explicit baseline) and ``total``. Arrays held twice count once."""
+        from .baselines import resident_nbytes, RAM_SKIP_ATTRS
+
+        seen: set[int] = set()
+
+        def count(obj: Any) -> int:
+            return resident_nbytes(obj, seen, skip=RAM_SKIP_ATTRS, modules=True)
+
+        out = {"planner": 0, "coarse_index": 0, "coarse_index_shared": 0}
+        if self._planner is not None:
+            ix = self._planner.index
+            out["coarse_index"] = ix.nbytes()
+            out["coarse_index_shared"] = ix.nbytes() if ix.how in ("mapped", "built") else 0
+            out["planner"] = count(self._planner)
+        out["heatmap_grids"] = count(self._grids)
+        out["other"] = count(self)
+        out["total"] = out["planner"] + out["heatmap_grids"] + out["other"]
+        return out
+
+    def resident_nbytes(self) -> int:
+        """Bytes this level holds in RAM (``resident_breakdown()["total"]``), for memory budgets."""
+        return self.resident_breakdown()["total"]
 
     @property
     def planner_config(self) -> PlannerConfig:

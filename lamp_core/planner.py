@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -26,7 +26,8 @@ from scipy.spatial import cKDTree
 
 from .errors import QueryError
 from .confidence import FOUND_CALIBRATION, FOUND_CALIBRATION_ATOMS, calibration_for, confidence, found_features  # noqa: F401
-from .coarse import keyframe_memory, splat_grid, splat_region, support_points, turned
+from .coarse import keyframe_memory, keyframe_scores, splat_grid, splat_region, turned
+from .coarse_index import CoarseIndex, Scores, field_dim
 from .driven import EdgeLocator, GraphPoint, Route, nearer_end, route_between
 from .fine import FineStage
 from .mixture import SCORE_MIN_WEIGHT, best_component_scores, scoring_directions
@@ -87,45 +88,38 @@ def rank_key(scores: np.ndarray) -> np.ndarray:
 class Planner:
     """Coarse + fine goal search on one level's map (field + sampled graph)."""
 
-    def __init__(self, field_model, graph: "TopoGraph", node_mu: np.ndarray, node_kappa: np.ndarray,
+    def __init__(self, field_model, graph: "TopoGraph", node_mu: np.ndarray | None = None,
+                 node_kappa: np.ndarray | None = None,
                  config: PlannerConfig | None = None, visited: np.ndarray | None = None,
                  rig_offsets: np.ndarray | list[float] | None = None,
                  found_calibration: dict[str, float] | None = None,
-                 keyframes: tuple[np.ndarray, np.ndarray] | None = None, atoms: np.ndarray | None = None):
+                 keyframes: tuple[np.ndarray, np.ndarray] | None = None, atoms: np.ndarray | None = None,
+                 coarse_cache_dir: Any = None):
         self.field = field_model
         self.atoms = None if atoms is None or not len(atoms) else np.ascontiguousarray(atoms, dtype=np.float32)
         """The site atoms ``[A, d]`` (``lamp_core.atoms``) or None."""
         self.found_calibration = calibration_for(found_calibration, self.atoms)
         self.graph = graph
         self.config = config or PlannerConfig()
-        self.node_mu = np.ascontiguousarray(node_mu, dtype=np.float32)  # [K, d] at the stored poses
-        self.node_kappa = np.asarray(node_kappa, dtype=np.float32)  # [K]
-        self.dim = int(self.node_mu.shape[1])
-        # Node poses turned to H headings about world z: [K, H, 7]; heading 0 is the stored pose.
+        self.dim = field_dim(field_model, graph.poses)
+        # Node poses turned to H headings about world z; heading 0 is the stored pose.
         rig = np.asarray([0.0] if rig_offsets is None else rig_offsets, dtype=np.float64)
         self.rig_offsets = rig if rig.size and rig[0] == 0 else np.concatenate([[0.0], rig])  # [H], first 0
         self.heading_offsets = self._offsets(self.config.coarse_headings)
-        h = len(self.heading_offsets)
-        self.heading_poses = self._turned(graph.poses, self.heading_offsets)
-        if h > 1:
-            mu_h, k_h = field_model.predict(self.heading_poses.reshape(-1, 7))
-            self.heading_mu = mu_h.reshape(len(graph.poses), h, self.dim)  # [K, H, d]
-            self.heading_kappa = k_h.reshape(len(graph.poses), h)  # [K, H]
-            self.heading_mu[:, 0] = self.node_mu
-            self.heading_kappa[:, 0] = self.node_kappa
-        else:
-            self.heading_mu = self.node_mu[:, None, :]
-            self.heading_kappa = self.node_kappa[:, None]
         self.node_pos = np.asarray(graph.poses[:, :3], dtype=np.float64)
-        (self.sup_pos, self.sup_edge, self.sup_arc, self.sup_mu, self.sup_kappa,
-         self.sup_poses) = support_points(graph, self.config.edge_support_m, self.heading_offsets, field_model, self.dim)
-        self.set_mixture(SCORE_MIN_WEIGHT)
         cfg = self.config
-        self.splat = None if cfg.coarse_splat_cell_m <= 0 else splat_grid(
-            cfg.coarse_splat_cell_m, cfg.coarse_splat_range_m,
-            np.concatenate([self.heading_poses.reshape(-1, 7), self.sup_poses.reshape(-1, 7)]),
-            np.concatenate([self.heading_mu.reshape(-1, self.dim), self.sup_mu.reshape(-1, self.dim)]),
-            self.node_pos, self.sup_pos)
+        self.index = CoarseIndex.build(field_model, graph, self.heading_offsets, cfg.edge_support_m,
+                                       cfg.coarse_sketch_dims, cache_dir=coarse_cache_dir, node_mu=node_mu,
+                                       node_kappa=node_kappa)
+        """The field at every coarse pose (``lamp_core.coarse_index``; a cache file in ``coarse_cache_dir``)."""
+        self.sup_pos, self.sup_edge, self.sup_arc = self.index.sup_pos, self.index.sup_edge, self.index.sup_arc
+        self.set_mixture(SCORE_MIN_WEIGHT)
+        self.splat = None
+        if cfg.coarse_splat_cell_m > 0:
+            mu_all = self.index.exact(np.arange(self.index.R))[0]  # transient: the grid keeps cell means only
+            self.splat = splat_grid(cfg.coarse_splat_cell_m, cfg.coarse_splat_range_m,
+                                    np.concatenate([self.heading_poses.reshape(-1, 7), self.sup_poses.reshape(-1, 7)]),
+                                    mu_all, self.node_pos, self.sup_pos)
         self._node_tree = cKDTree(self.node_pos)
         self.locator = EdgeLocator(self.node_pos, graph.edges, graph.polylines)
         """Nearest points of the driven graph (nodes and edge polylines) for starts and goals."""
@@ -143,6 +137,30 @@ class Planner:
 
     # ---------------------------------------------------------------- coarse (lamp_core.coarse)
     _turned = staticmethod(turned)
+
+    @property
+    def node_kappa(self) -> np.ndarray:
+        """κ at every node's stored pose ``[K]``."""
+        return self.index.node_kappa
+
+    @property
+    def heading_poses(self) -> np.ndarray:
+        """``[K, H, 7]`` every node at every coarse heading (computed, not held)."""
+        return self.index.node_heading_poses()
+
+    @property
+    def sup_poses(self) -> np.ndarray:
+        """``[S, H, 7]`` every edge support point at every coarse heading (computed, not held)."""
+        return self.index.support_poses()
+
+    def exact_coarse_means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The field at every coarse pose, ``(mu [K, H, d], kappa [K, H], sup_mu [S, H, d], sup_kappa [S, H])``:
+        the exact form's own arrays, or all rows evaluated now (the sketch; evaluation and tests only)."""
+        ix = self.index
+        mu, kappa = ix.exact(np.arange(ix.R))
+        n = ix.K * ix.H
+        return (mu[:n].reshape(ix.K, ix.H, ix.dim), kappa[:n].reshape(ix.K, ix.H),
+                mu[n:].reshape(ix.S, ix.H, ix.dim), kappa[n:].reshape(ix.S, ix.H))
 
     def splat_region(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The coarse poses near the goal's best splat cell, or None without a splat grid."""
@@ -168,14 +186,44 @@ class Planner:
 
     def _coarse_scores(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Coarse scores of unit goals ``Z [d, B]`` (or ``[d]``): nodes ``[K, H, B]`` and support
-        points ``[S, H, B]`` (a mixture field: the best component's)."""
+        points ``[S, H, B]`` (a mixture field: the best component's; the sketch: exact at the best rows)."""
+        sc = self.coarse_scores(Z if Z.ndim == 2 else Z[:, None])
+        return (sc.HS, sc.SS) if Z.ndim == 2 else (sc.HS[:, :, 0], sc.SS[:, :, 0])
+
+    def coarse_scores(self, Z: np.ndarray, cfgs: "list[PlannerConfig] | None" = None) -> Scores:
+        """The coarse stage's :class:`~lamp_core.coarse_index.Scores` of unit goals ``Z [d, B]``. With
+        ``cfgs`` (one per goal) the sketch re-ranks until each goal's top-k candidates, goal pose and
+        splat region pick (:meth:`_coarse`) are all scored exactly."""
         if self.heading_mix is not None:
-            return best_component_scores(self.heading_mix, Z), best_component_scores(self.sup_mix, Z)
-        if Z.ndim == 1:
-            return self.heading_mu @ Z, self.sup_mu @ Z
-        K, H, d = self.heading_mu.shape
-        return ((self.heading_mu.reshape(K * H, d) @ Z).reshape(K, H, Z.shape[1]),
-                (self.sup_mu.reshape(-1, d) @ Z).reshape(len(self.sup_mu), H, Z.shape[1]))
+            HS, SS = best_component_scores(self.heading_mix, Z), best_component_scores(self.sup_mix, Z)
+            B = Z.shape[1]
+            return Scores(HS, SS, [{} for _ in range(B)], [0] * B, [True] * B, self.index)
+
+        H = self.index.H
+
+        def check(b: int, hs: np.ndarray, ss: np.ndarray, exact: np.ndarray) -> float | None:
+            """The least score :meth:`_coarse` picks for goal ``b``, None when a pick was not re-ranked."""
+            best_h = hs.argmax(1)
+            sims = hs[np.arange(len(hs)), best_h]
+            cfg = cfgs[b] if cfgs is not None else self.config
+            chosen = self.top_candidates(sims, cfg.top_k)
+            picks = [int(i) * H + int(best_h[i]) for i in chosen]
+            region = self.splat_region(Z[:, b])
+            if region is not None:
+                pick_n = np.where(region[0], sims, -np.inf)
+                if np.isfinite(pick_n).any():
+                    g = int(np.argmax(rank_key(pick_n)))
+                    picks.append(g * H + int(best_h[g]))
+                ss = np.where(region[1][:, None], ss, -np.inf)
+            if ss.size and np.isfinite(ss).any():
+                j = int(np.argmax(ss))
+                if ss.flat[j] >= sims[chosen[0]] or region is not None:
+                    picks.append(hs.size + j)
+            if not all(exact[p] for p in picks):
+                return None
+            return float(min(np.concatenate([hs.ravel(), ss.ravel()])[picks]))
+
+        return self.index.scores(Z, None if cfgs is None else check)
 
     def heading_similarities(self, z: np.ndarray) -> np.ndarray:
         """Cosine of every node at every heading to unit ``z``: ``[K, H]``."""
@@ -295,7 +343,7 @@ class Planner:
         if len(self.sup_pos):
             best = max(best, float(self._coarse_scores(z)[1].max()))
         if self.config.keyframes and len(self.kf_emb):
-            best = max(best, float((self.kf_emb @ z).max()) - self.config.keyframe_margin)
+            best = max(best, float(keyframe_scores(self.kf_emb, z).max()) - self.config.keyframe_margin)
         return best
 
     found_features = staticmethod(found_features)
@@ -352,13 +400,15 @@ class Planner:
         if not ok:
             return out
         Z = np.stack([z for _, z, _, _ in ok], 1)  # [d, B]
-        HS, SS = self._coarse_scores(Z)  # [K, H, B], [S, H, B]
-        KS = self.kf_emb @ Z if len(self.kf_emb) else None  # [M, B]
+        sc = self.coarse_scores(Z, [cfg for _, _, _, cfg in ok])
+        HS, SS = sc.HS, sc.SS  # [K, H, B], [S, H, B]
+        KS = keyframe_scores(self.kf_emb, Z) if len(self.kf_emb) else None  # [M, B]
         coarse = []
         for b, (i, z, start, cfg) in enumerate(ok):
             try:
                 coarse.append((i, z, start, cfg, self._coarse(start, cfg, HS[:, :, b], SS[:, :, b], z,
-                                                              None if KS is None else KS[:, b])))
+                                                              None if KS is None else KS[:, b],
+                                                              lambda row, b=b: sc.kappa(b, row))))
             except Exception as e:  # noqa: BLE001
                 out[i] = e
         t1 = time.perf_counter()
@@ -392,38 +442,42 @@ class Planner:
         return out
 
     def _coarse(self, start: np.ndarray, cfg: PlannerConfig, hs: np.ndarray, ss: np.ndarray,
-                z: np.ndarray, ks: np.ndarray | None = None) -> dict:
+                z: np.ndarray, ks: np.ndarray | None = None, kappa: Any = None) -> dict:
         """The coarse stage of one query from its scores ``hs [K, H]`` (nodes), ``ss [S, H]`` (edge
         support points) and ``ks [M]`` (keyframes): goal node, base pose, route, top-k candidates,
         confidence. With a splat grid (and the goal ``z``), the goal pose is the best within the
-        goal's splat region."""
+        goal's splat region. ``kappa(row)``: κ of an index row (default: the index's)."""
+        ix = self.index
+        H, K = ix.H, len(self.node_pos)
+        kappa = kappa or ix.row_kappa
         best_h = hs.argmax(1)
         sims = hs[np.arange(len(hs)), best_h]
         region = self.splat_region(z)
         pick_n, pick_s = (sims, ss) if region is None else \
             (np.where(region[0], sims, -np.inf), np.where(region[1][:, None], ss, -np.inf))
         goal_node = int(np.argmax(rank_key(pick_n)))
-        base_pose = self.heading_poses[goal_node, best_h[goal_node]]
+        row = goal_node * H + int(best_h[goal_node])
+        base_pose = ix.row_poses(np.array([row]))[0]
         base_score = float(sims[goal_node])
-        base_kappa = float(self.heading_kappa[goal_node, best_h[goal_node]])
+        base_kappa = kappa(row)
         off_node = False  # the goal pose is not a node's (a support point's or a keyframe's)
         if len(self.sup_pos):
             j, jh = np.unravel_index(int(np.argmax(pick_s)), ss.shape)
             if pick_s[j, jh] > (base_score if np.isfinite(pick_n[goal_node]) else -np.inf):
                 goal_node, off_node = self._support_end(int(j)), True
-                base_pose = self.sup_poses[j, jh]
-                base_score, base_kappa = float(ss[j, jh]), float(self.sup_kappa[j, jh])
+                row = (K + int(j)) * H + int(jh)
+                base_pose = ix.row_poses(np.array([row]))[0]
+                base_score, base_kappa = float(ss[j, jh]), kappa(row)
         if cfg.keyframes and ks is not None and len(ks):
             j = int(np.argmax(ks))
             if ks[j] > base_score + cfg.keyframe_margin:  # a pose the field smoothed away matches better
-                a, K = int(self.kf_anchor[j]), len(self.node_pos)
-                if a < K:
-                    goal_node, base_kappa = a, float(self.heading_kappa[a, 0])
-                else:
-                    goal_node, base_kappa = self._support_end(a - K), float(self.sup_kappa[a - K, 0])
+                a = int(self.kf_anchor[j])
+                goal_node = a if a < K else self._support_end(a - K)
+                base_kappa = kappa(a * H)  # the anchor at heading 0 (a support point's rows follow the nodes')
                 base_pose, base_score, off_node = self.kf_poses[j], float(ks[j]), True
-        cands = [Candidate(i, self.heading_poses[i, best_h[i]].copy(), float(sims[i]),
-                           float(self.heading_kappa[i, best_h[i]])) for i in self.top_candidates(sims, cfg.top_k)]
+        top = self.top_candidates(sims, cfg.top_k)
+        rows = np.array([i * H + int(best_h[i]) for i in top], dtype=np.int64)
+        cands = [Candidate(i, p, float(sims[i]), kappa(int(r_))) for i, p, r_ in zip(top, ix.row_poses(rows), rows)]
         if off_node or cands[0].node != goal_node:
             cands = [Candidate(goal_node, base_pose.copy(), base_score, base_kappa)] + cands[: cfg.top_k - 1]
         return {"sims": sims, "goal_node": goal_node, "base_pose": base_pose,

@@ -76,6 +76,13 @@ class PlannerConfig:
     apart, half of them never seen) dropped coarse success from 15% to 5%. An integer forces
     that many evenly spaced headings; 1 uses the node poses as stored. Fixed at load (cached)."""
 
+    coarse_sketch_dims: int = 32
+    """How the coarse stage holds the field's outputs at its poses (``lamp_core.coarse_index``):
+    0 keeps them exact (float32, ``d × 4`` bytes a pose: 197 MB on a 32,000-node city); ``r > 0`` keeps
+    an int8 sketch on an ``r``-dimensional basis (``r + 8`` bytes a pose), scanned in full, whose best
+    rows are re-ranked with the exact field so that the goal pose and the top-k are the exact form's.
+    Fixed at load (cached beside the bundle)."""
+
     coarse_splat_cell_m: float = 0.0
     """Cell (m) of a grid onto which the field's outputs at every coarse pose (nodes × headings, edge
     support points) are splatted at load time, each over the cells in its view up to
@@ -102,6 +109,8 @@ class PlannerConfig:
         for f in ("n_candidates", "refine_top", "top_k", "fine_path_points", "fine_places"):
             v = getattr(self, f)
             require(isinstance(v, int) and v >= 1, "PlannerConfig", f, v, "must be an integer >= 1")
+        require(isinstance(self.coarse_sketch_dims, int) and self.coarse_sketch_dims >= 0, "PlannerConfig",
+                "coarse_sketch_dims", self.coarse_sketch_dims, "must be an integer >= 0")
         for f in ("candidate_yaws", "coarse_headings"):
             v = getattr(self, f)
             require(v is None or (isinstance(v, int) and v >= 1), "PlannerConfig", f, v,

@@ -366,7 +366,7 @@ def _level_answer(res, lamp_map, lv: str, *, detail: str, tolerance_m: float, sp
 
 def _scores(res, lamp_map, start_xyz: np.ndarray, start_node: int, start_map) -> dict[str, float]:
     node_scores = np.asarray(res.node_scores, dtype=np.float64)  # [K]
-    kappa_nodes = lamp_map.node_embeddings()[1]  # [K]
+    kappa_nodes = lamp_map.planner.node_kappa  # [K]
     sorted_scores = np.sort(node_scores)[::-1]
     best_node = float(node_scores[res.goal_node]) if len(node_scores) else 0.0
     scores = {

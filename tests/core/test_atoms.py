@@ -80,7 +80,7 @@ def test_confidence_rises_with_the_atom_match(toy_field, toy_graph):
     others = _unit(others - (others @ z)[:, None] * z)  # orthogonal to the goal
     with_goal = Planner(toy_field, toy_graph, mu, kappa, atoms=np.concatenate([others, z[None]]))
     without = Planner(toy_field, toy_graph, mu, kappa, atoms=others)
-    hs, ss = with_goal.heading_mu @ z, with_goal.sup_mu @ z
+    hs, ss = with_goal._coarse_scores(z)
     assert FOUND_CALIBRATION_ATOMS["w_atom"] > 0
     assert with_goal.confidence(hs, ss, z) > without.confidence(hs, ss, z)
     assert atom_match(with_goal.atoms, z) == pytest.approx(1.0, abs=1e-5)

@@ -208,7 +208,7 @@ def test_seed_run_prepares_every_kind_and_asks_every_query(seed_run):
 
     pl = lm.planner
     w = sum(t.numel() * t.element_size() for t in (*pl.field.parameters(), *pl.field.buffers()))
-    assert ram_nbytes(pl) >= (pl.heading_mu.nbytes + pl.sup_mu.nbytes + pl.kf_emb.nbytes + pl.graph.poses.nbytes + w)
+    assert ram_nbytes(pl) >= (pl.index.nbytes() + pl.kf_emb.nbytes + pl.graph.poses.nbytes + w)
     assert ram_nbytes(pl) > resident_nbytes(pl) > 0 and isinstance(pl.field, torch.nn.Module)
     assert nm.ram_nbytes() >= nm.emb.nbytes + nm.row_node.nbytes and gm.ram_nbytes() >= gm.emb.nbytes + gm.cells.nbytes
     # The paper's LAMP: no keyframe memory, no site atoms (neither loaded nor charged), nodes only.
@@ -220,7 +220,7 @@ def test_seed_run_prepares_every_kind_and_asks_every_query(seed_run):
     pm, pinfo = run.prepare(pv, {}, {}, normalise(pv, run.base_cfg)[2])
     assert pinfo["bytes_at_rest"] == target - kept and pm.keyframes is None and pm.atoms is None
     pp = pm.planner
-    assert len(pp.kf_emb) == 0 and len(pp.sup_pos) == 0 and pp.heading_mu.shape[1] == 1 and pp.atoms is None
+    assert len(pp.kf_emb) == 0 and len(pp.sup_pos) == 0 and pp.index.H == 1 and pp.atoms is None
     assert pp.config.fine and pp.config.refine_steps == 15 and pp.config.approach_m == 0.0
     assert variant_key(pv, run.base_cfg) != variant_key(Variant("x", "main", "implicit", planner=pv.planner),
                                                         run.base_cfg)

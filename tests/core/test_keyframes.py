@@ -46,7 +46,7 @@ def test_keyframes_round_trip_in_fp16_and_old_bundles_load(tmp_path, toy_field, 
     assert meta["served_bytes"] == sum((out / f).stat().st_size for f in meta["files"])
     kp, ke = load_bundle(out).keyframes
     np.testing.assert_allclose(kp, poses, atol=1e-5)  # poses in float32
-    assert (ke * emb).sum(1).min() > 0.9999  # embeddings in float16, renormalised
+    assert ke.dtype == np.float16 and (ke * emb).sum(1).min() > 0.9998  # held in float16, as stored
     # A bundle of format /1 (no keyframes) loads; an unknown format is refused, naming what to do.
     plain = save_bundle(tmp_path / "p", meta=META, field=toy_field, graph=toy_graph)
     m = json.loads((plain / "bundle.json").read_text())

@@ -152,7 +152,7 @@ def test_edge_support_points_between_nodes(toy_field, toy_graph):
         z = rng.normal(size=32).astype(np.float32)
         z /= np.linalg.norm(z)
         res = p.query(z, start_pose(0, 0), PlannerConfig(edge_support_m=0.5, fine=False, approach_m=0.0))
-        best_support = float((p.sup_mu @ z).max())
+        best_support = float((p.exact_coarse_means()[2] @ z).max())
         best_node = float(res.node_scores.max())
         # The coarse goal is the best of nodes and support points (brute force over both caches).
         assert res.goal_score == pytest.approx(max(best_support, best_node), abs=1e-6)
@@ -170,7 +170,7 @@ def test_edge_support_points_between_nodes(toy_field, toy_graph):
 
 def test_rig_offsets_and_forced_headings(toy_field, toy_graph):
     p = make_planner(toy_field, toy_graph, rig=[0.0])
-    assert p.heading_mu.shape[1] == 1
+    assert p.index.H == 1 and p.exact_coarse_means()[0].shape[1] == 1
     p = make_planner(toy_field, toy_graph, coarse_headings=6)
     np.testing.assert_allclose(p.heading_offsets, np.arange(6) * np.pi / 3)
 
