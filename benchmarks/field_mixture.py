@@ -53,6 +53,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="scoring min weights of the field-only row (C > 1); the first for the other rows")
     ap.add_argument("--headings", type=int, default=8)
     ap.add_argument("--build-extra", default="{}", help="JSON of further build overrides for every build")
+    ap.add_argument("--no-dense", action="store_true", help="skip the dense node map row")
+    ap.add_argument("--minor-penalties", default="",
+                    help="field-only rows (C > 1) scoring a pose by max(dominant cos, best minor cos - penalty) "
+                         "for each of these penalties (comma-separated; the planner's coarse scores patched here)")
+    ap.add_argument("--rows", default="field,headings,default", help="which of field,headings,default to ask")
     ap.add_argument("--name", required=True)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
@@ -61,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    from lamp_core.baselines import ram_nbytes
     from lamp_core.bench import run as bench_run
     from lamp_core.bench.config import BENCH_PRESETS, Variant
     from lamp_core.bench.report import _absent_stats
@@ -111,24 +117,42 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
         field_info = {"build_s": built.get("build_s"), "bundle": built["bundle"],
                       "val_mean_cos": tr.get("val_mean_cos"), "val_nll": tr.get("val_nll")}
-        if c == comps[0]:
+        if c == comps[0] and not args.no_dense:
             nm, info = sr.prepare(dense, {}, {}, {})
             record(dense.name, None, nm, info)
         variants = [("field only", {"keyframes": False}, ("keyframes",)),
                     (f"field only, {args.headings} coarse headings", {"keyframes": False,
                                                                      "coarse_headings": args.headings}, ("keyframes",)),
                     ("default map (field + keyframes)", {}, ())]
+        keep = dict(zip(("field", "headings", "default"), variants))
+        variants = [keep[r] for r in args.rows.split(",")]
         for name, planner, wo in variants:
             v = Variant(name, "coarse", "implicit", planner=planner, without=wo)
             lm, info = sr.prepare(v, build, {}, planner)
             pl = lm.planner
-            cache_b = int(pl.heading_mu.nbytes + pl.sup_mu.nbytes)
-            if pl.heading_mix is not None:
-                cache_b += int(pl.heading_mix.nbytes + pl.sup_mix.nbytes)
+            cache_b = int(ram_nbytes(pl))  # everything the planner holds to answer (caches, field, graph)
             for mw in (mws if c > 1 and name == "field only" else [mws[0]] if c > 1 else [None]):
                 if mw is not None:
                     pl.set_mixture(mw)
                 record(name, c, lm, info, min_weight=mw, coarse_cache_bytes=cache_b, **field_info)
+            if c > 1 and name == "field only" and args.minor_penalties:
+                mix = []
+                for poses in (pl.heading_poses, pl.sup_poses):
+                    mu, _, w = pl.field.predict_mixture(poses.reshape(-1, 7))
+                    dom = w == w.max(1, keepdims=True)
+                    mix.append((mu.reshape(*poses.shape[:2], *mu.shape[1:]), dom.reshape(*poses.shape[:2], -1)))
+                for pen in (float(x) for x in args.minor_penalties.split(",")):
+                    def scores(Z, pen=pen):
+                        out = []
+                        for mu, dom in mix:
+                            sc = (mu.reshape(-1, mu.shape[-1]) @ Z).reshape(*mu.shape[:-1], *Z.shape[1:])
+                            off = np.where(dom, 0.0, -pen).astype(np.float32)
+                            out.append((sc + (off[..., None] if Z.ndim == 2 else off)).max(axis=2))
+                        return out[0], out[1]
+                    pl._coarse_scores = scores
+                    record(f"field only, minor component penalty {pen:g}", c, lm, info, min_weight=0.0,
+                           coarse_cache_bytes=cache_b, minor_penalty=pen, **field_info)
+                del pl._coarse_scores
     doc["seconds"] = time.perf_counter() - t0
     args.out_dir.mkdir(parents=True, exist_ok=True)
     base = args.out_dir / f"field_mixture_{args.name}"
@@ -137,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{doc['present_queries']} present queries, {doc['absent_queries']} absent; success within "
              f"{doc['success_radius_m']:g} m. Command: `python benchmarks/field_mixture.py "
              f"{' '.join(argv if argv is not None else sys.argv[1:])}`. Build extras: `{json.dumps(extra)}`.", "",
-             "| row | C | min weight | bytes at rest | coarse cache (RAM) | val cos | SR easy | SR hard | "
+             "| row | C | min weight | bytes at rest | planner RAM | val cos | SR easy | SR hard | "
              "AUC (score) | found present | rejected absent |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
 
