@@ -1,0 +1,260 @@
+"""Map updates against full rebuilds (issue 27): ``lamp update`` on the simulator's update scenarios.
+
+For each scenario (``lamp sim --scenario extend|change``, one preset and seed) it builds the map of
+the first drive (``before``), updates it with the second drive (``update``) and builds the union of
+both captures from scratch (``rebuild``, what a fleet does today), then asks every object's query
+phrasings from the truth's starts:
+
+* **extend**: SR on objects only the second drive saw (``area`` new) for the update and the rebuild;
+  SR on objects only the first drive saw (``area`` old) for the update and the map before; the
+  update's time against the rebuild's (CPU seconds of this process, one torch thread, and wall).
+* **change**: moved objects: SR at their new place (update, rebuild) and the share of answers within
+  the success radius of their old place; removed objects: the share answered "not on this map"
+  (``found`` false) against the rate for absent categories; untouched objects: SR of the update
+  against the map before.
+
+Success: the goal within the truth's ``success_radius_m`` of the object's centre (floor plane). The
+sensor is simulated (the simulator's semantic camera). Work files are cached under ``--work``
+(delete them to redo a step). Tune on seed 0; report on a held-out seed.
+
+    python benchmarks/bench_update.py --preset campus --seed 1 --work /tmp/upd --out benchmarks/results/update_campus_seed1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from lamp_core.build import BuildConfig, build_map  # noqa: E402
+from lamp_core.bundle import load_bundle  # noqa: E402
+from lamp_core.capture import Capture, read_capture, write_capture  # noqa: E402
+from lamp_core.encoders import get_encoder  # noqa: E402
+from lamp_core.evaluate import truth_starts  # noqa: E402
+from lamp_core.sim.scenario import write_scenario  # noqa: E402
+from lamp_core.threads import set_threads  # noqa: E402
+from lamp_core.update import UpdateConfig, update_map  # noqa: E402
+
+
+def union_capture(a: Path, b: Path, out: Path) -> Path:
+    """Both drives as one capture (the second's steps after the first's), with the first's Nav2 map."""
+    ca, cb = read_capture(a), read_capture(b)
+    off = int(ca.steps.max()) + 1
+    stamp = np.concatenate([ca.stamp, cb.stamp]) if ca.stamp is not None and cb.stamp is not None else None
+    cap = Capture(site=ca.site, level=ca.level, encoder=ca.encoder, poses=np.concatenate([ca.poses, cb.poses]),
+                  ids=[f"a{i}" for i in ca.ids] + [f"b{i}" for i in cb.ids],
+                  embeddings=np.concatenate([ca.embeddings, cb.embeddings]),
+                  trajectory_step=np.concatenate([ca.steps, cb.steps + off]), stamp=stamp, frame_id=ca.frame_id,
+                  embedding_dim=ca.embedding_dim, elevation=ca.elevation, meta=dict(ca.meta))
+    d = write_capture(cap, out)
+    for f in ("map.yaml", "map.pgm"):
+        if (a / f).is_file():
+            shutil.copyfile(a / f, d / f)
+    return d
+
+
+def timed(fn):
+    w, c = time.perf_counter(), time.process_time()
+    res = fn()
+    return res, {"wall_s": time.perf_counter() - w, "cpu_s": time.process_time() - c}
+
+
+def build(capture: Path, out: Path, preset: str, log: Path) -> dict:
+    if (out / "bundle.json").is_file() and log.is_file():
+        return json.loads(log.read_text())
+    (_, rep), t = timed(lambda: build_map(read_capture(capture), BuildConfig.preset(preset), out, progress=False))
+    info = {"timing": t, "stages_s": rep["timing"]["stages_s"], "nodes": rep["graph"]["nodes"],
+            "poses": rep["capture"]["poses"]}
+    log.write_text(json.dumps(info, indent=1))
+    return info
+
+
+def update(bundle: Path, capture: Path, out: Path, cfg: UpdateConfig, log: Path) -> dict:
+    if (out / "bundle.json").is_file() and log.is_file():
+        return json.loads(log.read_text())
+    (_, rep), t = timed(lambda: update_map(bundle, read_capture(capture), out, cfg))
+    info = {"timing": t, "stages_s": rep["timing"], "merge": rep["merge"], "replay": rep["replay"],
+            "train": rep["train"], "nodes": rep["nodes"]}
+    log.write_text(json.dumps(info, indent=1, default=float))
+    return info
+
+
+def ask(lamp_map, objects: list[dict], starts: list[np.ndarray], enc, R: float, per_object: int) -> list[dict]:
+    """One row per (object, phrasing, start): success at ``center``, within R of ``from`` (if any), found."""
+    rows = []
+    for o in objects:
+        for text in o["queries"][:per_object]:
+            z = enc.embed_text([text])[0]
+            for si, sp in enumerate(starts):
+                r = lamp_map.query(z, sp)
+                g = np.asarray(r.goal_pose[:2], dtype=np.float64)
+                row = {"object": o["id"], "start": si, "found": bool(r.found)}
+                if "center" in o:
+                    row["success"] = bool(np.linalg.norm(g - np.asarray(o["center"][:2])) <= R)
+                if "from" in o:
+                    row["at_old_place"] = bool(np.linalg.norm(g - np.asarray(o["from"][:2])) <= R)
+                rows.append(row)
+    return rows
+
+
+def rate(rows: list[dict], key: str, value=True) -> float | None:
+    return float(np.mean([r[key] == value for r in rows])) if rows else None
+
+
+def paired_ci(a: list[dict], b: list[dict], key: str, n_boot: int = 2000, seed: int = 0) -> list[float] | None:
+    """95% bootstrap interval of mean(a) - mean(b) over the same queries (resampled by object)."""
+    if not a or len(a) != len(b):
+        return None
+    objs = sorted({r["object"] for r in a})
+    by = {o: [i for i, r in enumerate(a) if r["object"] == o] for o in objs}
+    da = np.array([float(r[key]) for r in a]) - np.array([float(r[key]) for r in b])
+    rng = np.random.default_rng(seed)
+    stats = []
+    for _ in range(n_boot):
+        pick = rng.choice(len(objs), len(objs))
+        idx = np.concatenate([by[objs[i]] for i in pick])
+        stats.append(da[idx].mean())
+    return [float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))]
+
+
+def run_scenario(kind: str, args, cfg: UpdateConfig) -> dict:
+    work = Path(args.work) / f"{args.preset}-{kind}-seed{args.seed}"
+    if not (work / "scenario.json").is_file():
+        write_scenario(work, args.preset, args.seed, kind)
+    if not (work / "union" / "capture.json").is_file():
+        union_capture(work / "original", work / "update", work / "union")
+    t_before = build(work / "original", work / "before", args.preset, work / "before.json")
+    t_rebuild = build(work / "union", work / "rebuild", args.preset, work / "rebuild.json")
+    tag = args.tag or "updated"
+    t_update = update(work / "before", work / "update", work / tag, cfg, work / f"{tag}.json")
+    sc = json.loads((work / "scenario.json").read_text())
+    before_t = json.loads((work / "original" / "truth.json").read_text())
+    after_t = json.loads((work / "update" / "truth.json").read_text())
+    R = float(after_t["success_radius_m"])
+    _, starts = truth_starts(before_t, args.starts)
+    enc = get_encoder(after_t["encoder"])
+    maps = {name: load_bundle(work / d, evaluation=False)
+            for name, d in (("before", "before"), ("update", tag), ("rebuild", "rebuild"))}
+    out: dict = {"scenario": kind, "preset": args.preset, "seed": args.seed, "success_radius_m": R,
+                 "starts": len(starts), "queries_per_object": args.per_object,
+                 "timing": {"before": t_before, "rebuild": t_rebuild, "update": t_update},
+                 "update_config": {k: v for k, v in cfg.__dict__.items() if k != "merge"} | {
+                     "merge": cfg.merge.__dict__}}
+    q = lambda m, objs: ask(maps[m], objs, starts, enc, R, args.per_object)  # noqa: E731
+    if kind == "extend":
+        groups = {a: [o for o in after_t["objects"] if o["area"] == a] for a in ("new", "old", "both")}
+        res = {a: {m: q(m, objs) for m in maps} for a, objs in groups.items()}
+        out["groups"] = {a: {"objects": len(groups[a]), **{m: rate(res[a][m], "success") for m in maps}}
+                         for a in groups}
+        out["checks"] = {
+            "new_area_sr_update_minus_rebuild": _diff(res["new"], "update", "rebuild"),
+            "new_area_ci95": paired_ci(res["new"]["update"], res["new"]["rebuild"], "success"),
+            "old_area_sr_update_minus_before": _diff(res["old"], "update", "before"),
+            "old_area_ci95": paired_ci(res["old"]["update"], res["old"]["before"], "success"),
+            "update_over_rebuild_cpu": t_update["timing"]["cpu_s"] / t_rebuild["timing"]["cpu_s"],
+            "update_over_rebuild_wall": t_update["timing"]["wall_s"] / t_rebuild["timing"]["wall_s"]}
+    else:
+        ch = sc["changes"]
+        moved = [{**o, "center": o["to"]} for o in ch["moved"]]
+        untouched = [o for o in after_t["objects"] if o["change"] == "none"]
+        removed_names = {o["name"] for o in ch["removed"]}
+        absent = [a for a in after_t["absent_queries"] if a["name"] not in removed_names]
+        res = {"moved": {m: q(m, moved) for m in maps}, "removed": {m: q(m, ch["removed"]) for m in maps},
+               "added": {m: q(m, ch["added"]) for m in maps}, "untouched": {m: q(m, untouched) for m in maps},
+               "absent": {m: q(m, absent) for m in maps}}
+        out["groups"] = {
+            "moved": {"objects": len(moved), **{f"{m}_sr_new_place": rate(res["moved"][m], "success") for m in maps},
+                      **{f"{m}_at_old_place": rate(res["moved"][m], "at_old_place") for m in maps}},
+            "removed": {"objects": len(ch["removed"]),
+                        **{f"{m}_not_on_map": rate(res["removed"][m], "found", False) for m in maps}},
+            "absent": {"categories": len(absent), **{f"{m}_not_on_map": rate(res["absent"][m], "found", False)
+                                                     for m in maps}},
+            "added": {"objects": len(ch["added"]), **{f"{m}_sr": rate(res["added"][m], "success") for m in maps}},
+            "untouched": {"objects": len(untouched), **{f"{m}_sr": rate(res["untouched"][m], "success") for m in maps}}}
+        g = out["groups"]
+        out["checks"] = {
+            "moved_sr_update_minus_rebuild": _diff(res["moved"], "update", "rebuild"),
+            "moved_at_old_place_update": g["moved"]["update_at_old_place"],
+            "removed_not_on_map_minus_absent_update": _sub(g["removed"]["update_not_on_map"],
+                                                           g["absent"]["update_not_on_map"]),
+            "untouched_sr_update_minus_before": _diff(res["untouched"], "update", "before"),
+            "untouched_ci95": paired_ci(res["untouched"]["update"], res["untouched"]["before"], "success"),
+            "update_over_rebuild_cpu": t_update["timing"]["cpu_s"] / t_rebuild["timing"]["cpu_s"],
+            "update_over_rebuild_wall": t_update["timing"]["wall_s"] / t_rebuild["timing"]["wall_s"]}
+    out["rows"] = res
+    return out
+
+
+def _sub(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else a - b
+
+
+def _diff(res: dict, a: str, b: str) -> float | None:
+    return _sub(rate(res[a], "success"), rate(res[b], "success"))
+
+
+def _f(v, pct=False) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, list):
+        return "[" + ", ".join(_f(x, pct) for x in v) + "]"
+    return f"{100 * v:+.1f} pp" if pct else f"{v:.3f}"
+
+
+def report_md(results: list[dict], cmd: str) -> str:
+    lines = ["# Map updates against full rebuilds (issue 27)", "",
+             f"`{cmd}`", "",
+             "Simulated sites (the simulator's semantic camera, not real images). One torch thread; CPU seconds "
+             "are this process's (the machine is shared, so wall seconds move with its load).", ""]
+    for r in results:
+        t = r["timing"]
+        lines += [f"## {r['scenario']} — {r['preset']} seed {r['seed']}", "",
+                  f"success radius {r['success_radius_m']} m, {r['starts']} starts x {r['queries_per_object']} "
+                  f"phrasings per object", "",
+                  "| map | CPU s | wall s | nodes |", "|---|---|---|---|"]
+        for m in ("before", "rebuild", "update"):
+            lines.append(f"| {m} | {t[m]['timing']['cpu_s']:.1f} | {t[m]['timing']['wall_s']:.1f} | {t[m]['nodes']} |")
+        for g, vals in r["groups"].items():
+            lines += ["", "| group | " + " | ".join(vals) + " |", "|---" * (len(vals) + 1) + "|"]
+            cols = [f"{v:.3f}" if isinstance(v, float) else ("—" if v is None else str(v)) for v in vals.values()]
+            lines.append(f"| {g} | " + " | ".join(cols) + " |")
+        lines += ["", "| check | value |", "|---|---|"]
+        for k, v in r["checks"].items():
+            lines.append(f"| {k} | {_f(v)} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="campus")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--scenarios", nargs="+", default=["extend", "change"])
+    p.add_argument("--work", required=True)
+    p.add_argument("--out", required=True, help="results path without extension (.md and .json are written)")
+    p.add_argument("--starts", type=int, default=3)
+    p.add_argument("--per-object", type=int, default=2)
+    p.add_argument("--tag", default=None, help="name of the updated bundle in the work dir (tuning variants)")
+    p.add_argument("--update", default="{}", help="UpdateConfig fields as JSON (tuning on seed 0 only)")
+    args = p.parse_args()
+    set_threads("bench", 1)
+    cfg = UpdateConfig(**json.loads(args.update))
+    results = [run_scenario(k, args, cfg) for k in args.scenarios]
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmd = "python benchmarks/bench_update.py " + " ".join(sys.argv[1:])
+    out.with_suffix(".json").write_text(json.dumps({"command": cmd, "results": results}, indent=1, default=float))
+    out.with_suffix(".md").write_text(report_md(results, cmd))
+    print(report_md(results, cmd))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
