@@ -29,12 +29,13 @@ def _flat_points(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     are row slices of (a loaded graph's), else their concatenation."""
     rows = [p for p in polylines if len(p)]
     base = rows[0].base if rows else None
-    if isinstance(base, np.ndarray) and base.dtype == np.float64 and base.ndim == 2 and base.shape[1:] == (3,) \
-            and base.flags.c_contiguous and all(p.base is base and p.dtype == np.float64 and p.flags.c_contiguous
-                                                for p in rows):
+    if isinstance(base, np.ndarray) and base.dtype == np.float64 and base.size % 3 == 0 and base.flags.c_contiguous \
+            and all(p.base is base and p.dtype == np.float64 and p.flags.c_contiguous for p in rows):
         b0 = base.__array_interface__["data"][0]
-        return base, np.array([(p.__array_interface__["data"][0] - b0) // 24 if len(p) else 0 for p in polylines],
-                              dtype=np.int64)
+        offs = [p.__array_interface__["data"][0] - b0 for p in rows]
+        if all(o % 24 == 0 for o in offs):  # whole rows of the base seen as [P, 3] (a view, no copy)
+            return base.reshape(-1, 3), np.array(
+                [(p.__array_interface__["data"][0] - b0) // 24 if len(p) else 0 for p in polylines], dtype=np.int64)
     arrs = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in polylines]
     sizes = np.array([len(a) for a in arrs], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if len(arrs) else np.zeros(0, dtype=np.int64)
