@@ -51,6 +51,11 @@ class BuildConfig:
     site_atoms: int = SITE_ATOMS
     """Atoms of the site dictionary fitted to the capture's embeddings, for the "not on this map"
     confidence (fp16; ``lamp_core.atoms``). 0: none (the confidence uses the coarse scores alone)."""
+    found_vocabulary: bool = False
+    """Calibrate "not on this map" for this site at build time (``lamp_core.found_calibration``): the
+    shipped generic vocabulary, encoded with the capture's encoder and scored against the map,
+    standardises the confidence features; the weights go into ``bundle.json`` (``found_calibration``).
+    False: the fixed calibration of ``lamp_core.confidence``."""
     replay_step_m: float = REPLAY_STEP_M
     """Spacing (m driven) of the camera poses kept as ``replay.npy`` for ``lamp update``
     (``lamp_core.replay``; not served). 0: every pose; None: none kept."""
@@ -263,6 +268,16 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
         meta["keyframes"] = kf_meta
     if atoms is not None:
         meta["atoms"] = {"count": int(len(atoms))}
+    if cfg.found_vocabulary:
+        from .encoders import get_encoder
+        from .found_calibration import calibrate_map
+        from .lampmap import LampMap
+
+        with stages("found calibration", "generic vocabulary against the map"):
+            lm = LampMap(meta, field_model, sampled, traversal=traversal, keyframes=keyframes, atoms=atoms)
+            cal = calibrate_map(lm.planner, get_encoder(capture.encoder))
+        meta["found_calibration"] = cal["calibration"]
+        meta["found_vocabulary"] = {"size": cal["vocabulary_size"], "stats": cal["stats"]}
     t3 = time.perf_counter()
     floorplan = None
     plan_yaml = find_nav2_map(capture.root) if capture.root is not None else None
