@@ -16,7 +16,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from .geometry import camera_quat_from_yaw, canonicalize_quat, step_along_view
-from .mixture import best_component_torch
+from .mixture import SCORE_MIN_WEIGHT, best_component_torch
 
 if TYPE_CHECKING:  # pragma: no cover
     from .planner_config import PlannerConfig
@@ -58,8 +58,9 @@ class FineStage:
         self._visited_tree = cKDTree(visited)
         self.offsets = offsets
         self.device = next(field_model.parameters()).device
-        self.mixture = getattr(getattr(field_model, "cfg", None), "components", 1) > 1
-        """A mixture field (``lamp_core.mixture``): poses score by their best component."""
+        self.mixture = getattr(getattr(field_model, "cfg", None), "components", 1) > 1 and SCORE_MIN_WEIGHT < 1.0
+        """A mixture field scored by every component (``lamp_core.mixture.SCORE_MIN_WEIGHT`` < 1): poses
+        score by their best component; else by the dominant one (the field's ``forward``)."""
 
     def candidates(self, node: int, base: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
         """Candidate poses ``[C, 7]`` around ``base`` (the best-heading pose of coarse goal ``node``)."""

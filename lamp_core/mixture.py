@@ -22,8 +22,14 @@ import torch.nn.functional as F
 
 from . import vmf
 
-SCORE_MIN_WEIGHT = 0.0
-"""Components below this weight do not score a pose (see :func:`scoring_directions`)."""
+SCORE_MIN_WEIGHT = 1.0
+"""Components below this weight do not score a pose (see :func:`scoring_directions`); 1.0 (default):
+the dominant component alone, and the planner keeps no per-component caches. Measured on campus seed 0
+(tuning; benchmarks/results/field_mixture_campus_seed0.md), two components, field only: every
+component scoring (0.0) SR easy / hard 45.0% / 40.0%, a 0.06 handicap on the minor one 77.5% / 45.0%,
+the dominant alone 77.5% / 47.5% (one-component field: 67.5% / 32.5%): the minor components (weight
+~0.003) win large objects' queries in the wrong places, while the mixture likelihood keeps the
+dominant direction from being dragged by the views it cannot fit."""
 
 
 def component_nll(mu: torch.Tensor, kappa: torch.Tensor, z: torch.Tensor) -> torch.Tensor:

@@ -175,9 +175,10 @@ class Planner:
         """The coarse caches of a mixture field (``components > 1``, ``lamp_core.mixture``): every
         component's direction at the node headings and support points, ``heading_mix [K, H, C, d]``
         and ``sup_mix [S, H, C, d]``, those below ``min_weight`` replaced by the pose's dominant one
-        (None for a one-component field). The coarse stage scores a pose by its best component."""
+        (None for a one-component field, or ``min_weight >= 1``: the dominant one alone, which the
+        coarse index holds). The coarse stage scores a pose by its best component."""
         self.heading_mix = self.sup_mix = None
-        if getattr(getattr(self.field, "cfg", None), "components", 1) <= 1:
+        if getattr(getattr(self.field, "cfg", None), "components", 1) <= 1 or min_weight >= 1.0:
             return
         for name, poses in (("heading_mix", self.heading_poses), ("sup_mix", self.sup_poses)):
             mu, _, w = self.field.predict_mixture(poses.reshape(-1, 7))

@@ -129,6 +129,7 @@ def test_planted_small_component_is_recovered_by_a_query():
     for c, f in fields.items():
         pl = Planner(f, g, *f.predict(g.poses), PlannerConfig(fine=False, approach_m=0.0))
         pl.set_mixture(0.0)  # every component scores (a minor one's weight is small)
+        pl.fine_stage.mixture = c > 1
         res = pl.query(b, g.poses[0])
         scores[c] = res.goal_score
         if c == 2:
@@ -163,3 +164,13 @@ def test_field_format_one_component_unchanged_and_mixture_round_trip(tmp_path):
     assert np.allclose(ws.sum(1), 1.0, atol=1e-6)
     with pytest.raises(BundleError, match="unknown keys"):  # a /2 field has no components
         LanguageField.from_description({**desc, "components": 3})
+
+
+def test_default_scoring_is_the_dominant_component_without_extra_caches():
+    torch.manual_seed(0)
+    f = LanguageField(field_preset("tiny", 32, components=2), [10, 10, 1.2], [12, 12, 1]).eval()
+    g = grid_graph(4, 4.0)
+    pl = Planner(f, g, config=PlannerConfig(fine=False, approach_m=0.0))
+    assert mixture.SCORE_MIN_WEIGHT >= 1.0 and pl.heading_mix is None and not pl.fine_stage.mixture
+    pl.set_mixture(0.0)
+    assert pl.heading_mix.shape[2:] == (2, 32)
