@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--build-extra", default="{}", help="JSON of further build overrides for every build")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense node map row")
     ap.add_argument("--minor-penalties", default="",
-                    help="field-only rows (C > 1) scoring a pose by max(dominant cos, best minor cos - penalty) "
+                    help="field-only and default rows (C > 1) scoring a pose by max(dominant cos, best minor cos - penalty) "
                          "for each of these penalties (comma-separated; the planner's coarse scores patched here)")
     ap.add_argument("--rows", default="field,headings,default", help="which of field,headings,default to ask")
     ap.add_argument("--name", required=True)
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
                 if mw is not None:
                     pl.set_mixture(mw)
                 record(name, c, lm, info, min_weight=mw, coarse_cache_bytes=cache_b, **field_info)
-            if c > 1 and name == "field only" and args.minor_penalties:
+            if c > 1 and args.minor_penalties and "headings" not in name:
                 mix = []
                 for poses in (pl.heading_poses, pl.sup_poses):
                     mu, _, w = pl.field.predict_mixture(poses.reshape(-1, 7))
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
                             out.append((sc + (off[..., None] if Z.ndim == 2 else off)).max(axis=2))
                         return out[0], out[1]
                     pl._coarse_scores = scores
-                    record(f"field only, minor component penalty {pen:g}", c, lm, info, min_weight=0.0,
+                    record(f"{name}, minor component penalty {pen:g}", c, lm, info, min_weight=0.0,
                            coarse_cache_bytes=cache_b, minor_penalty=pen, **field_info)
                 del pl._coarse_scores
     doc["seconds"] = time.perf_counter() - t0
