@@ -215,5 +215,9 @@ def serve_workers(settings: Settings, common: dict[str, Any]) -> None:
         # workers inherit that choice: pick again now that the variable is set.
         values.ValueClass = values.get_value_class()
         preload(settings.viewer)
+        import gc
+
+        gc.collect()
+        gc.freeze()  # the pre-loaded objects are never scanned by a worker's GC: their pages stay shared
         subprocess_mod.spawn = multiprocessing.get_context("fork")  # type: ignore[attr-defined]
     uvicorn.run("app.workers:create_worker_app", factory=True, workers=settings.workers, **common)

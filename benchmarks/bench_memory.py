@@ -88,7 +88,9 @@ def seed_demo(data_dir: Path, bundle: Path, truth: Path, preset: str, seed: int)
                                                  "simulated": True}))
 
 
-def measure(args, workers: int, viewer: bool) -> dict:
+def measure(args, given: int, viewer: bool) -> dict:
+    """One server start with ``given`` workers (0: the server's default count)."""
+    workers = given
     work = Path(tempfile.mkdtemp(prefix="lamp-mem-", dir=args.tmp))
     data_dir = work / "data"
     seed_demo(data_dir, args.bundle.resolve(), args.truth.resolve(), args.preset, 0)
@@ -98,8 +100,8 @@ def measure(args, workers: int, viewer: bool) -> dict:
     env.update(LAMP_DATA_DIR=str(data_dir), LAMP_DEMO_PRESET=args.preset, LAMP_DEMO_SEED="0",
                LAMP_VIEWER="1" if viewer else "0", LAMP_LOG_LEVEL="warning", LAMP_ADMIN_KEYS=ADMIN_KEY,
                LAMP_VIEWER_PORT=str(args.viewer_port), PYTHONPATH=str(args.server_root))
-    if workers:
-        env["LAMP_WORKERS"] = str(workers)
+    if given:
+        env["LAMP_WORKERS"] = str(given)
     for kv in args.server_env:
         k, _, v = kv.partition("=")
         env[k] = v
@@ -113,6 +115,7 @@ def measure(args, workers: int, viewer: bool) -> dict:
                             cwd=args.server_root, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
         wait_ready(base, proc, args.ready_timeout)
+        workers = int((httpx.get(f"{base}/healthz", timeout=30).json().get("worker") or {}).get("workers") or 1)
         if workers > 1:
             wait_all_workers(base, meta["site"], meta["level"], workers, args.ready_timeout)
         ready_s = time.monotonic() - t0
@@ -135,7 +138,7 @@ def measure(args, workers: int, viewer: bool) -> dict:
         log.close()
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
-    return {"workers": workers or 1, "workers_setting": workers, "viewer": viewer, "ready_s": round(ready_s, 1),
+    return {"workers": workers, "workers_setting": given or "default", "viewer": viewer, "ready_s": round(ready_s, 1),
             "queries_ok": ok, "queries": args.queries, "memory": mem,
             "healthz_memory": health.get("memory"), "healthz_worker": health.get("worker")}
 
@@ -146,12 +149,12 @@ def markdown(res: dict) -> str:
              f"as the `{res['preset']}` demo site; {res['runs'][0]['queries']} goal queries answered before the "
              f"reading. Memory from `/proc/<pid>/smaps_rollup` of the server's process tree (RSS counts shared pages "
              f"in each process, PSS divides them, USS is private). Machine: {res['machine']}.", "",
-             "| workers | viewer | processes | RSS total MB | PSS total MB | USS total MB | largest process RSS MB "
+             "| workers (given) | viewer | processes | RSS total MB | PSS total MB | USS total MB | largest process RSS MB "
              "| ready s |", "|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in res["runs"]:
         procs = r["memory"]["processes"]
         tot = r["memory"]["total"]
-        lines.append(f"| {r['workers']} | {'on' if r['viewer'] else 'off'} | {len(procs)} | {tot['rss_mb']} | "
+        lines.append(f"| {r['workers']} ({r['workers_setting']}) | {'on' if r['viewer'] else 'off'} | {len(procs)} | {tot['rss_mb']} | "
                      f"{tot['pss_mb']} | {tot['uss_mb']} | {max(p['rss_mb'] for p in procs)} | {r['ready_s']} |")
     lines += ["", "Per process (RSS / PSS / USS MB):", ""]
     for r in res["runs"]:
@@ -177,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready-timeout", type=float, default=900.0)
     ap.add_argument("--tmp", default=None, help="where the throw-away data dirs go")
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--commit", default=None, help="the commit --server-root holds (when it is no git checkout)")
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
     runs = []
@@ -187,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"({len(r['memory']['processes'])} processes), ready {r['ready_s']} s", flush=True)
             runs.append(r)
     git = subprocess.run(["git", "-C", str(args.server_root), "describe", "--always", "--dirty"], capture_output=True,
-                         text=True).stdout.strip() or "?"
+                         text=True).stdout.strip() or args.commit or "?"
     res = {"name": args.name, "bundle": str(args.bundle), "preset": args.preset, "server_root": str(args.server_root),
            "git": git, "runs": runs,
            "machine": f"{os.cpu_count()} CPUs, {platform.platform()}, load average {os.getloadavg()[0]:.2f} at the end"}
