@@ -93,6 +93,8 @@ def cmd_bench_report(args) -> int:
     p, doc = _read_results(args.results)
     doc.pop("aggregate", None)
     doc["found_thresholds"] = _thresholds(args.found_thresholds, doc["preset"])
+    if args.note:
+        doc["note"] = args.note
     written = write_report(doc, Path(args.out) if args.out else p.parent, plots=not args.no_plots)
     print(json.dumps({"report": str(written["report"]), "results": str(written["results"])}))
     return 0
@@ -148,6 +150,8 @@ def cmd_bench_merge(args) -> int:
     docs = [_read_results(r)[1] for r in args.results]
     doc = merge_results(docs)
     doc["found_thresholds"] = _thresholds(args.found_thresholds, doc["preset"])
+    if args.note:
+        doc["note"] = args.note
     written = write_report(doc, Path(args.out), plots=not args.no_plots)
     print(json.dumps({"report": str(written["report"]), "results": str(written["results"]), "seeds": doc["seeds"]}))
     return 0
@@ -207,12 +211,14 @@ def add_bench_subparser(sub) -> None:
     r.add_argument("--out", default=None, help="output directory (default: the results' directory)")
     r.add_argument("--found-thresholds", default=None, help="as for `lamp bench paper`")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.add_argument("--note", default=None, help="a paragraph printed under the report's header")
     r.set_defaults(func=cmd_bench_report)
     m = bs.add_parser("merge", help="join results.json files of one preset (seeds run apart) into one report")
     m.add_argument("results", nargs="+", help="results.json files (or their directories)")
     m.add_argument("--out", required=True, help="output directory")
     m.add_argument("--found-thresholds", default=None, help="as for `lamp bench paper`")
     m.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    m.add_argument("--note", default=None, help="a paragraph printed under the report's header")
     m.set_defaults(func=cmd_bench_merge)
     c = bs.add_parser("calibrate-found", help="fit the baselines' 'found' thresholds on a tuning-seed results.json")
     c.add_argument("results", nargs="+",

@@ -320,7 +320,7 @@ def render_markdown(doc: dict, agg: dict, plots: list[str]) -> str:
     md = [f"# Paper benchmark — preset `{doc['preset']}`, seeds {seeds}", "",
           f"Machine: {mi['cpu']}, {mi['cores']} core(s) available, torch {mi['torch']} with "
           f"{mi['torch_threads']} thread(s), no GPU. Wall time {doc['wall_s'] / 60:.1f} min. {doc['created']}. "
-          + source_sentence(doc), "",
+          + source_sentence(doc), "", *([f"**Note.** {doc['note']}", ""] if doc.get("note") else []),
           "**Simulated sites**: the sensor is the simulated semantic camera (MiniLM text embeddings of what is "
           "in view), not real images. " + seeds_sentence(doc["seeds"]), "",
           f"Per seed: {si.get('present_queries', '?')} present-target queries ({bp['queries_per_object']} phrasings "
