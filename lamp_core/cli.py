@@ -79,6 +79,10 @@ def cmd_build(args) -> int:
         cfg = replace(cfg, sampling=SamplingConfig(**{**s.__dict__,
                                                       **({"n_nodes": args.nodes} if args.nodes else {}),
                                                       **({"method": args.sampling} if args.sampling else {})}))
+    if getattr(args, "components", None) is not None:  # a vMF mixture field (lamp_core.mixture)
+        cfg = replace(cfg, field_overrides={**cfg.field_overrides, "components": args.components})
+    if getattr(args, "found_vocabulary", False):
+        cfg = replace(cfg, found_vocabulary=True)
     out, report = build_map(cap, cfg, args.out, progress=not args.quiet, device=args.device,
                             with_baseline=args.with_baseline)
     choice = getattr(args, "thread_choice", None)
@@ -227,6 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sampling", default=None,
                    help="lamp|random_node|random_degree|random_walk|forest_fire")
     b.add_argument("--device", default="cpu")
+    b.add_argument("--components", type=int, default=None,
+                   help="vMF mixture components of the field (default: the preset's, 1)")
+    b.add_argument("--found-vocabulary", action="store_true",
+                   help="calibrate 'not on this map' for this site from the shipped generic vocabulary")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
     b.add_argument("--with-baseline", action="store_true",
                    help="also store the explicit baseline's node embeddings (explicit.npy, an evaluation "
