@@ -51,12 +51,15 @@ SCAN_ROWS = 16384
 """Rows per block of the sketch scan (the int8 block converted to float32 stays in cache)."""
 RERANK_ROWS = 32
 """Rows of the sketch's best re-ranked with the field per goal, first (``CoarseIndex.scores``)."""
-RERANK_MOST = 1024
+RERANK_MOST = 256
 """At most this many rows a goal are re-ranked."""
-SIGMAS = 4.0
+SIGMAS = 2.0
 """Re-ranking goes on while a row left out could beat the caller's least pick by this many of the
 sketch's standard deviations (:meth:`CoarseIndex.spread`; the largest error seen on the small site's
-320,000 row-goal pairs at r = 32 was 3.3 of them)."""
+320,000 row-goal pairs at r = 32 was 3.3 of them). Tuned on campus seed 0 (280 queries, r = 32,
+benchmarks/results/coarse_memory_campus.md): 4σ / at most 1024 rows kept every goal and all but 3
+candidate lists of the exact form at 39.5 ms CPU a query (exact 12.8 ms); 2σ / 256 rows kept every
+goal (SR 0.575 = exact), 14 candidate lists differ, 23.2 ms; 1σ / 128 rows moved 3 goals (SR 0.5625)."""
 
 
 @dataclass
