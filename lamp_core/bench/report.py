@@ -201,7 +201,8 @@ def fine_moves_table(doc: dict, agg: dict) -> list[str]:
     lines = [f"All rows on seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)}. Closer / farther: the goal "
              f"ended more than {100 * MOVE_EPS_M:.0f} cm closer to / farther from the object than the coarse "
              "stage's viewing pose it started from (share of all queries; the rest did not move, or moved "
-             "sideways); closer of moved: among the queries whose goal moved at least "
+             "sideways); the fine stage is the field search and, in rows that have it, the approach step "
+             "(the paper's rows have none); closer of moved: among the queries whose goal moved at least "
              f"{100 * MOVE_EPS_M:.0f} cm.", "",
              "| Row | Adam steps | lr | λ (/m) | SR easy | SR hard | closer easy | closer hard | farther easy | "
              "farther hard | closer of moved, easy / hard | median travel (m) | max travel (m) |",
