@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--minor-penalties", default="",
                     help="field-only and default rows (C > 1) scoring a pose by max(dominant cos, best minor cos - penalty) "
                          "for each of these penalties (comma-separated; the planner's coarse scores patched here)")
-    ap.add_argument("--rows", default="field,headings,default", help="which of field,headings,default to ask")
+    ap.add_argument("--rows", default="field,headings,default", help="which of field,headings,default,fine to ask")
     ap.add_argument("--name", required=True)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
@@ -123,8 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         variants = [("field only", {"keyframes": False}, ("keyframes",)),
                     (f"field only, {args.headings} coarse headings", {"keyframes": False,
                                                                      "coarse_headings": args.headings}, ("keyframes",)),
-                    ("default map (field + keyframes)", {}, ())]
-        keep = dict(zip(("field", "headings", "default"), variants))
+                    ("default map (field + keyframes)", {}, ()),
+                    ("field only, paper's fine stage (sampled + 15 Adam steps, λ 5/m)",
+                     {"keyframes": False, "fine": True, "refine_steps": 15, "lambda_dist": 5.0}, ("keyframes",))]
+        keep = dict(zip(("field", "headings", "default", "fine"), variants))
         variants = [keep[r] for r in args.rows.split(",")]
         for name, planner, wo in variants:
             v = Variant(name, "coarse", "implicit", planner=planner, without=wo)
