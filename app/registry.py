@@ -23,6 +23,7 @@ load goes on. Without a budget every level stays resident, as before.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -183,6 +184,14 @@ class MapRegistry:
         log.info("serving %s/%s version %d", entry.site_id, entry.level_name, entry.version)
         for k, e in evicted:
             log.info("evicted %s/%s v%d (LAMP_MAP_MEMORY_MB)", k[0], k[1], e.version)
+        if evicted:
+            del e
+            evicted.clear()
+            # A map holds reference cycles (field modules, planner): without a full collection an
+            # evicted one waits for a rare generation-2 pass, and RSS grew by a level per eviction
+            # (measured: 8 loads in a 2-level budget, 587 -> 647 MB; with this, flat at 587 MB).
+            gc.collect()
+            release_free_heap()
         self._notify(entry.site_id, entry.level_name, entry)
         return old
 

@@ -60,6 +60,20 @@ def test_least_recently_used_levels_are_evicted_to_fit_the_budget():
     reg.close()
 
 
+def test_an_evicted_map_is_freed_at_once():
+    """Maps hold reference cycles: eviction collects them, so the memory goes with the level."""
+    import weakref
+
+    reg = MapRegistry(budget_bytes=150)
+    first = entry("a")
+    first.map.cycle = first.map  # as a field module and its planner refer to each other
+    ref = weakref.ref(first.map)
+    reg.install(first)
+    del first
+    reg.install(entry("b"))  # evicts a
+    assert set(reg.evicted()) == {("a", "L1")} and ref() is None
+
+
 def test_a_level_larger_than_the_budget_is_served_alone():
     reg, _ = registry_with_loader(budget=50)
     reg.install(entry("a"))
