@@ -127,7 +127,10 @@ def paired_ci(a: list[dict], b: list[dict], key: str, n_boot: int = 2000, seed: 
 def run_scenario(kind: str, args, cfg: UpdateConfig) -> dict:
     work = Path(args.work) / f"{args.preset}-{kind}-seed{args.seed}"
     if not (work / "scenario.json").is_file():
-        write_scenario(work, args.preset, args.seed, kind)
+        from lamp_core.sim.scenario import ScenarioConfig
+
+        write_scenario(work, args.preset, args.seed, kind,
+                       scenario=ScenarioConfig(kind=kind, **json.loads(args.scenario_config)))
     if not (work / "union" / "capture.json").is_file():
         union_capture(work / "original", work / "update", work / "union")
     t_before = build(work / "original", work / "before", args.preset, work / "before.json")
@@ -243,6 +246,8 @@ def main() -> int:
     p.add_argument("--per-object", type=int, default=2)
     p.add_argument("--tag", default=None, help="name of the updated bundle in the work dir (tuning variants)")
     p.add_argument("--update", default="{}", help="UpdateConfig fields as JSON (tuning on seed 0 only)")
+    p.add_argument("--scenario-config", default="{}",
+                   help="ScenarioConfig fields as JSON, e.g. '{\"revisit_fraction\": 1.0}' on tiny (2 x 2 blocks)")
     args = p.parse_args()
     set_threads("bench", 1)
     cfg = UpdateConfig(**json.loads(args.update))
