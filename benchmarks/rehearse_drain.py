@@ -133,7 +133,8 @@ def run(args) -> dict:
            "drain_503_retry_after": sorted({r[4] for r in drain_503}),
            "first_refusal_after_sigterm_s": min((round(r[0] - t_term, 2) for r in after if r[5]), default=None),
            "last_200_sent_after_sigterm_s": max((round(r[0] - t_term, 2) for r in after if r[2] == 200), default=None),
-           "other_5xx": len(fivexx), "grace_period_s": GRACE_PERIOD_S,
+           "other_5xx": len(fivexx), "other_5xx_labels": dict(Counter(label(r) for r in fivexx)),
+           "grace_period_s": GRACE_PERIOD_S,
            "machine": {"cpus": os.cpu_count(), "loadavg_at_end": [round(x, 2) for x in os.getloadavg()]}}
     res["passed"] = bool(inflight and all(r[2] == 200 for r in inflight) and not fivexx
                          and isinstance(rc, int) and exit_s <= GRACE_PERIOD_S)

@@ -25,7 +25,8 @@ def test_sigterm_during_a_burst_drains(tiny_cache):
                                       "--demo-cache", str(tiny_cache / "demo")])
     res = rehearse_drain.run(args)
     assert res["in_flight_at_sigterm"] and set(res["in_flight_at_sigterm"]) == {"200"}, res
-    assert res["other_5xx"] == 0 and res["passed"], res
+    assert res["other_5xx"] == 0, res["other_5xx_labels"]
+    assert res["passed"], res
     after = res["sent_after_sigterm"]
     assert after.get("503 SHUTTING_DOWN", 0) > 0 and res["drain_503_retry_after"] == ["1"], res
     assert set(after) <= {"200", "503 SHUTTING_DOWN", "ConnectionRefusedError", "ConnectionResetError",
