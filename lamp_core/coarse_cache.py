@@ -49,7 +49,7 @@ def content_key(*parts: object) -> str:
         if isinstance(p, np.ndarray):
             a = np.ascontiguousarray(p)
             h.update(f"{a.dtype.str}{a.shape}".encode())
-            h.update(a.data.cast("B"))
+            h.update(a.reshape(-1).view(np.uint8))  # also for empty arrays (a graph without edges)
         else:
             h.update(json.dumps(p, sort_keys=True, default=str).encode())
         h.update(b"\x00")

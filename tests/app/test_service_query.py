@@ -122,7 +122,11 @@ def test_query_agrees_with_core(tiny_client, tiny_query):
     assert d["goal"]["score"] == pytest.approx(res.goal_score, abs=1e-5)
     gp = d["goal"]["camera_pose"]["position"]
     assert [gp["x"], gp["y"], gp["z"]] == pytest.approx(res.goal_pose[:3].tolist(), abs=1e-3)  # written to 1 mm
-    assert np.allclose(d["node_scores"], sims, atol=1e-5)
+    # The answer's node scores are the core query's coarse scores (exact at the rows the query
+    # re-ranked with the field, the int8 sketch's elsewhere: lamp_core/coarse_index.py) ...
+    assert np.allclose(d["node_scores"], res.node_scores, atol=1e-5)
+    # ... and node_similarities (the sketch with no re-rank) agrees within the sketch's error.
+    assert np.abs(np.asarray(d["node_scores"]) - sims).max() <= 0.01
     assert len(d["node_scores"]) == len(m.graph.poses)
 
 
