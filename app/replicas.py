@@ -69,6 +69,7 @@ class Replica:
         env = {k: v for k, v in os.environ.items() if not k.startswith("LAMP_")}
         env.update({"LAMP_DATA_DIR": str(self.data_dir), "LAMP_DATABASE_URL": self.database_url,
                     "LAMP_VIEWER": "0", "LAMP_DEMO_PRESET": "none", "LAMP_TORCH_THREADS": "1",
+                    "LAMP_WORKERS": "1",  # one process a replica (lamp serve's default is one per core); env overrides
                     "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"})
         env.update(self.env)
         log = open(self.log_path, "ab")

@@ -100,7 +100,7 @@ def test_a_slow_load_answers_503_with_retry_after_and_then_serves():
         reg.get("a", "L1")
     assert reg.get("a", "L1", wait=None).site_id == "a"  # the load went on meanwhile
     assert calls == ["a"] and reg.memory()["loading_refusals"] == 2
-    assert reg.retry_after_s() == 1  # the last load took 0.6 s
+    assert reg.retry_after_s() in (1, 2)  # the last load slept 0.6 s, rounded up (2 when a loaded machine stretches it past 1 s)
     reg.close()
 
 

@@ -26,7 +26,7 @@ def test_registry_versions_only_move_forward():
     assert reg.peek("s", "L1") is None
     reg.install(e(4))
     assert reg.peek("s", "L1").version == 4
-    assert reg.versions() == [{"site_id": "s", "level_name": "L1", "version": 4, "sha256": "sha4"}]
+    assert reg.versions() == [{"site_id": "s", "level_name": "L1", "version": 4, "sha256": "sha4", "resident": True}]
 
 
 def test_two_apps_on_one_sqlite_file_follow_swaps_by_polling(tmp_path, served_app, app_client, tiny_cache, clone,

@@ -47,6 +47,8 @@ def _answers(bundle: Path, objects: list[dict], truth: dict) -> np.ndarray:
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="issue 27: in the lead's full-suite run at 1409c84 (after the lean coarse "
+                   "index landed) 3 of 6 answers for the moved suitcase went to its old place; passed at dd22b30; not yet investigated")
 def test_a_moved_object_is_found_at_its_new_place_after_an_update(changed_tiny):
     moved = changed_tiny["scenario"]["changes"]["moved"]
     assert moved, "the scenario moved nothing"

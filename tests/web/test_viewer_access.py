@@ -85,7 +85,8 @@ def test_service_access_accepts_signed_tokens_only():
     assert access("/", {"Cookie": f"lamp_viewer={token}"})
     assert access(f"/?lamp_token={token}", {})
     assert not access("/", {})
-    assert not access("/", {"Cookie": f"lamp_viewer={token[:-1]}0"})  # tampered
+    tampered = token[:-1] + ("1" if token[-1] == "0" else "0")  # (a fixed "0" was the token itself 1 time in 16)
+    assert not access("/", {"Cookie": f"lamp_viewer={tampered}"})  # tampered
     old, _ = viewer_token(s, ttl_s=10, now=time.time() - 60)
     assert not access("/", {"Cookie": f"lamp_viewer={old}"})  # expired
     other, _ = viewer_token(load_settings(read_keys="another-key-0123456789abc"))
