@@ -24,7 +24,8 @@ def test_sigterm_during_a_burst_drains(tiny_cache):
     args = rehearse_drain.parse_args(["--clients", "4", "--before", "2", "--port", str(free_port()),
                                       "--demo-cache", str(tiny_cache / "demo")])
     res = rehearse_drain.run(args)
-    assert res["in_flight_at_sigterm"] and set(res["in_flight_at_sigterm"]) == {"200"}, res
+    # in flight as the client sees it: a request still on its way when SIGTERM lands is new to the server
+    assert "200" in res["in_flight_at_sigterm"] and set(res["in_flight_at_sigterm"]) <= {"200", "503 SHUTTING_DOWN"}, res
     assert res["other_5xx"] == 0, res["other_5xx_labels"]
     assert res["passed"], res
     after = res["sent_after_sigterm"]
