@@ -45,7 +45,10 @@ fi
 echo "smoke: starting '${SERVE[*]}' on $BASE (demo preset $PRESET, data dir $WORK/data)"
 (
   cd "$ROOT"
+  # One worker: with lamp serve's default (one per core) /readyz and /openapi.json may come from
+  # different workers, one of which has not loaded the demo yet (a known race, issue 24).
   export LAMP_DATA_DIR="$WORK/data" LAMP_DEMO_PRESET="$PRESET" LAMP_VIEWER=0 LAMP_LOG_LEVEL=info
+  export LAMP_WORKERS="${LAMP_WORKERS:-1}"
   exec "${SERVE[@]}" --host 127.0.0.1 --port "$PORT"
 ) >"$LOG" 2>&1 &
 SERVER_PID=$!
