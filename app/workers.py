@@ -44,6 +44,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from lamp_core import threads
+
 from .logs import configure_logging
 from .settings import ENV_PREFIX, Settings, load_settings
 
@@ -174,9 +176,8 @@ def resolve_workers(settings: Settings, given: bool) -> Settings:
     """``settings`` with the worker count of :func:`default_workers` unless one was given."""
     if given:
         return settings
-    from lamp_core.threads import available_cores
 
-    n, why = default_workers(available_cores(), available_memory_mb(), settings.map_memory_mb, settings.device)
+    n, why = default_workers(threads.available_cores(), available_memory_mb(), settings.map_memory_mb, settings.device)
     log.info("%d worker process(es) (%s; --workers or LAMP_WORKERS to choose)", n, why)
     return settings.model_copy(update={"workers": n})
 

@@ -20,6 +20,9 @@ from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import selectinload
 
+from lamp_core.bundle import read_meta
+from lamp_core.errors import LampError
+
 from ...errors import ApiError, validation_errors
 from ...models import Level, Site
 from ...schemas import MapImportPath, MapPublic, MapsPublic
@@ -69,8 +72,6 @@ def map_public(level: Level, site_id: str, services) -> MapPublic:
 def _lineage(meta: dict | None, path: str) -> dict | None:
     """The bundle's ``lineage`` (None for a map built from one capture, or a copy this replica cannot read)."""
     if meta is None:
-        from lamp_core.bundle import read_meta
-        from lamp_core.errors import LampError
 
         try:
             meta = read_meta(path)
