@@ -73,7 +73,15 @@ _TABLE = (
            # benchmarks/results/city_build.md for its time on 2 cores). 2% keyframes (1.5 MB): the
            # bundle stays within its 10 MB budget.
            build=dict(field_preset="default", n_nodes=32000, train="default",
-                      train_overrides=dict(epochs=12, batch_size=2048, patience=None), keyframe_fraction=0.02)),
+                      train_overrides=dict(epochs=12, batch_size=2048, patience=None), keyframe_fraction=0.02),
+           # One seed of the main rows (``--groups main``) on the shared 2-core, 24 GB machine in about
+           # half an hour of one core. The dense grid's cell is 1 m, not campus's 0.5 m: its build
+           # accumulates float32 sums over every cell of the 1 km x 1 km square before it keeps the observed
+           # ones, 2000^2 x 384 x 4 B = 6.1 GB at 0.5 m (plus the observed cells' copies, ~10 GB a grid row),
+           # 1.5 GB at 1 m. 60 objects x 2 phrasings x 3 starts = 360 present + 40 absent queries a row,
+           # as campus asks (queries are cheap next to the grids' splats and the memory-matched node
+           # maps' re-samplings of the 47k-node graph).
+           bench=dict(starts=3, grid_dense_cell_m=1.0, grid_sizes_m=(2.0, 4.0, 8.0), retrain_seeds=1)),
     Preset("building", "3 indoor levels of 57 m x 57 m, a lift and stairs, 12 objects a level",
            # One level of the 3-level indoor ``building`` (lamp_core.sim.building): corridors 3 m wide,
            # walled rooms and open halls, objects of an indoor catalogue.

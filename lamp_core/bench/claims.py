@@ -11,11 +11,15 @@ BEST_EQUAL_MEMORY = "the best memory-matched baseline"
 """Claim 1's row b: whichever memory-matched node or grid row (matched to the headline row's
 bytes) has the highest SR on easy objects (:func:`best_equal_memory`)."""
 
+DENSE_GRID = "the dense grid"
+"""Claim 3's row a: the main table's image-level grid at the preset's dense cell (``Grid dense (0.5 m)``
+on campus, ``Grid dense (1 m)`` on city: :func:`dense_grid`)."""
+
 CLAIMS = (
     # (claim "a beats b", row a, row b, the paper's SR easy a - b)
     ("implicit beats the best memory-matched baseline", HEADLINE, BEST_EQUAL_MEMORY, 0.67 - 0.41),
     ("implicit beats the memory-matched sparse grid", HEADLINE, "Grid sparse (memory-matched)", 0.67 - 0.08),
-    ("the dense grid beats implicit (at many times its memory)", "Grid dense (0.5 m)", HEADLINE, 0.83 - 0.67),
+    ("the dense grid beats implicit (at many times its memory)", DENSE_GRID, HEADLINE, 0.83 - 0.67),
     ("implicit beats the dense node map (the paper: on a par)", HEADLINE, "Node dense (every capture pose)",
      0.67 - 0.67),
     ("LAMP's score (all three) beats random nodes for the implicit map", "all three", "RN", 0.51 - 0.48),
@@ -58,6 +62,17 @@ def best_equal_memory(doc: dict, agg: dict) -> dict | None:
     return best
 
 
+def dense_grid(doc: dict) -> dict | None:
+    """The main table's dense image-level grid: its first grid row at a fixed cell size (not
+    memory-matched) that splats the image-level embeddings at fp16."""
+    for v in doc["variants"]:
+        b = v.get("baseline") or {}
+        if v["group"] == "main" and v["kind"] == "grid" and isinstance(b.get("cell_m"), (int, float)) \
+                and b.get("observe", "image") == "image" and b.get("precision", "fp16") == "fp16":
+            return v
+    return None
+
+
 def claims_table(doc: dict, agg: dict | None = None) -> list[str]:
     """The paper's comparative claims, each "a beats b", measured here as paired SR differences
     (easy objects, as the paper's headline numbers; all queries beside); the verdict is
@@ -70,6 +85,9 @@ def claims_table(doc: dict, agg: dict | None = None) -> list[str]:
     best = best_equal_memory(doc, agg)
     if best is not None:
         names[BEST_EQUAL_MEMORY] = best["key"]
+    dense = dense_grid(doc)
+    if dense is not None:
+        names[DENSE_GRID] = dense["key"]
     lines = ["| claim: a beats b | paper: SR easy difference | paper says | measured: SR easy difference (95% CI) | "
              "measured: SR all difference (95% CI) | verdict (easy) | agrees with the paper? |",
              "|---|---|---|---|---|---|---|"]
@@ -83,7 +101,8 @@ def claims_table(doc: dict, agg: dict | None = None) -> list[str]:
         def cell(d):
             return f"{d['diff']:+.2f} [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]" if d["ci"] else f"{d['diff']:+.2f}"
 
-        text = claim if b != BEST_EQUAL_MEMORY else f"{claim} ({best['name']})"
+        text = f"{claim} ({best['name']})" if b == BEST_EQUAL_MEMORY else (
+            f"{claim} ({dense['name']})" if a == DENSE_GRID else claim)
         got, said = verdict(de["ci"]), paper_verdict(round(paper, 6))
         lines.append(f"| {text} | {paper:+.2f} | {said} | {cell(de)} | {cell(da)} | {got} | "
                      f"{'yes' if got == said else 'no'} |")

@@ -140,6 +140,10 @@ HEADLINE = "Implicit: field + keyframe memory (this project's default; a hybrid:
 """The headline row's label: what this project's default map adds beyond the paper's."""
 PAPER_LAMP = "Implicit: LAMP as in the paper (field only, nodes store poses; sampled search + Adam)"
 """The paper's LAMP as its own row."""
+FIELD_ONLY = "Implicit: field only (the default without its keyframe memory: this project's coarse stage on the field)"
+"""The default map's field alone (graph, traversal and site atoms kept, no keyframe memory; the default
+planner): the same configuration as the coarse table's "without the keyframe memory" row, so both
+labels are one measurement."""
 
 
 PAPER_PLANNER: dict[str, Any] = {"keyframes": False, "edge_support_m": 0.0, "coarse_headings": 1, "fine": True,
@@ -172,6 +176,7 @@ def default_variants(preset: BenchPreset) -> list[Variant]:
         # points, the stored heading only); its fine stage: sampled local search, then 15 Adam steps on
         # sim − λ·dist; the goal is the refined viewing pose (no approach step).
         V(PAPER_LAMP, "main", "implicit", without=("keyframes", "atoms"), planner=dict(PAPER_PLANNER)),
+        V(FIELD_ONLY, "main", "implicit", planner={"keyframes": False}, without=("keyframes",)),
         V(f"Grid dense ({dense:g} m)", "main", "grid", baseline={"cell_m": dense}),
         V("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"}),
     ]

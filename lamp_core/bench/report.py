@@ -307,7 +307,15 @@ def found_sentence(doc: dict) -> str:
 
 
 def source_sentence(doc: dict) -> str:
+    """The commit the report ran at; for a merged report (``lamp bench merge``), each run's seeds,
+    tables and commit."""
     src = doc.get("source") or {}
+    runs = [r for r in src.get("runs") or [] if r.get("commit")]
+    if len(runs) > 1:
+        parts = [f"seed(s) {', '.join(str(x) for x in r.get('seeds', []))} ({', '.join(r.get('groups') or [])}) "
+                 f"at {r['commit'][:10]}" + (" with uncommitted changes in lamp_core/" if r.get("dirty") else "")
+                 for r in runs]
+        return "Runs merged: " + "; ".join(parts) + "."
     if not src.get("commit"):
         return "Commit: not recorded."
     return f"Commit {src['commit'][:10]}" + (" (lamp_core/ had uncommitted changes)." if src.get("dirty") else ".")

@@ -203,3 +203,21 @@ def test_results_of_seeds_run_apart_merge(tmp_path):
     assert aggregate(m)[k]["all"]["success_rate"] == aggregate(doc)[k]["all"]["success_rate"]
     with pytest.raises(ConfigError, match="two results documents"):
         merge_results([a, a])
+
+
+def test_a_merged_report_names_each_runs_commit():
+    from lamp_core.bench.cli import merge_results
+    from lamp_core.bench.report import source_sentence
+
+    doc = _fixture_doc()
+    a, b = json.loads(json.dumps(doc)), json.loads(json.dumps(doc))
+    for d, keep, commit in ((a, "1", "a" * 40), (b, "2", "b" * 40)):
+        d["seeds"] = [int(keep)]
+        d["seed_info"] = {keep: d["seed_info"][keep]}
+        d["source"] = {"commit": commit, "dirty": keep == "2"}
+        for r in d["results"].values():
+            r["per_seed"] = {keep: r["per_seed"][keep]}
+    text = source_sentence(merge_results([a, b]))
+    assert "seed(s) 1 (" in text and "at aaaaaaaaaa" in text
+    assert "seed(s) 2 (" in text and "at bbbbbbbbbb with uncommitted changes" in text
+    assert source_sentence(a) == "Commit aaaaaaaaaa."
