@@ -16,7 +16,19 @@ absent one, as
 beside the dense node map (every capture pose's embedding). Success easy / hard = large / small
 objects within the truth's radius, as in the reports.
 
-    python benchmarks/field_mixture.py --capture CAP --work /tmp/fm --components 1,2,3 --name campus_seed0
+A build is ``C`` (the preset's training, early stopping included) or ``C:nostop`` (the same with
+``patience = None``: every planned epoch, the best held-out epoch's weights), so that a C-component
+build can be compared with a one-component one trained for as many epochs. Each row after the first
+build's is paired with the same row of the first build (and with the dense node map): the SR
+difference over the same queries with two 95% bootstrap intervals, queries resampled (the bench's
+``paired_difference``) and objects resampled (a query's starts and phrasings share its object, so
+this is the honest one). Every build's resident memory (``LampMap.resident_breakdown`` after a
+query) and bytes at rest (``served_bytes``) are recorded.
+
+    python benchmarks/field_mixture.py --capture CAP --work /tmp/fm --components 1,1:nostop,2:nostop --name campus_seed0
+
+Without ``--capture`` the bench's own capture of ``--preset``/``--seed`` is simulated (cached under
+``--work``).
 
 Writes ``benchmarks/results/field_mixture_<name>.json`` and ``.md``.
 """
@@ -25,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -40,15 +53,139 @@ def _sr(rows: list[dict], cls: str | None) -> float:
     return float(np.mean(r)) if r else float("nan")
 
 
+def parse_build(token: str) -> tuple[int, bool]:
+    """``"C"`` or ``"C:nostop"`` as ``(components, early_stop)``."""
+    c, _, mode = token.strip().partition(":")
+    if not c.isdigit() or int(c) < 1 or mode not in ("", "nostop"):
+        raise ValueError(f"build {token!r}: expected C or C:nostop with C >= 1")
+    return int(c), mode == ""
+
+
+def build_label(c: int, early_stop: bool) -> str:
+    return f"C={c}" + ("" if early_stop else " no early stop")
+
+
+def build_overrides(c: int, early_stop: bool, extra: dict) -> dict:
+    """The bench build overrides of one build: ``extra`` with ``components`` (C > 1) and ``patience``."""
+    build = dict(extra)
+    if c > 1:
+        build["field_overrides"] = {**extra.get("field_overrides", {}), "components": c}
+    if not early_stop:
+        build["patience"] = None
+    return build
+
+
+def paired(a: list[dict], b: list[dict], cls: str | None, n: int = 2000, seed: int = 0) -> dict | None:
+    """SR(a) - SR(b) over the same present queries (rows in the same order) of size class ``cls``
+    (None: all), with 95% percentile bootstrap intervals: ``ci_queries`` resampling queries,
+    ``ci_objects`` resampling objects (each with all its queries; queries of one object are not
+    independent). None when the rows do not align."""
+    keep = [i for i, r in enumerate(a) if cls is None or r["size_class"] == cls]
+    if len(a) != len(b) or not keep or any(a[i]["object"] != b[i]["object"] for i in keep):
+        return None
+    d = np.array([float(a[i]["success"]) - float(b[i]["success"]) for i in keep])
+    objs = np.array([str(a[i]["object"]) for i in keep])
+    rng = np.random.default_rng(seed)
+    q = d[rng.integers(0, len(d), size=(n, len(d)))].mean(1)
+    names = sorted(set(objs))
+    sums = np.array([d[objs == o].sum() for o in names])
+    counts = np.array([(objs == o).sum() for o in names])
+    pick = rng.integers(0, len(names), size=(n, len(names)))
+    o = sums[pick].sum(1) / counts[pick].sum(1)
+    return {"diff": float(d.mean()), "n": int(len(d)), "objects": len(names),
+            "ci_queries": [float(np.quantile(q, 0.025)), float(np.quantile(q, 0.975))],
+            "ci_objects": [float(np.quantile(o, 0.025)), float(np.quantile(o, 0.975))]}
+
+
+def memory_of(bundle: Path, z: np.ndarray, start: np.ndarray) -> dict:
+    """A fresh load of ``bundle`` (the default planner: field + keyframes) after one query: its
+    resident bytes by part (``LampMap.resident_breakdown``) and its bytes at rest (``served_bytes``)."""
+    from lamp_core.bundle import load_bundle
+
+    lm = load_bundle(bundle)
+    lm.query(z, start)
+    res = lm.resident_breakdown()
+    served = int(lm.meta.get("served_bytes") or 0)
+    return {"served_bytes": served, "resident": res,
+            "resident_over_served": res["total"] / served if served else None}
+
+
+SEED_KINDS = {0: "tuning seed", 4: "tuning seed", 1: "held-out seed", 2: "held-out seed", 3: "held-out seed"}
+
+
+def _f(x, fmt: str) -> str:
+    return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else fmt.format(x)
+
+
+def _pd(p: dict | None) -> str:
+    if p is None:
+        return "—"
+    lo, hi = p["ci_objects"]
+    return f"{p['diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+
+
+def render(doc: dict) -> str:
+    """The markdown report of a result document."""
+    kind = SEED_KINDS.get(doc["seed"], "seed")
+    lines = [f"# vMF mixture head — `{doc['preset']}` seed {doc['seed']} ({kind})", "",
+             f"{doc['present_queries']} present queries, {doc['absent_queries']} absent; success within "
+             f"{doc['success_radius_m']:g} m. Command: `{doc.get('command', '')}`. Build extras: "
+             f"`{json.dumps(doc['build_extra'])}`. Commit {doc.get('commit') or '?'}; load average at the end "
+             f"{_f(doc.get('load_avg') and doc['load_avg'][0], '{:.1f}')} (1 min); {_f(doc.get('seconds'), '{:.0f}')} s.", "",
+             "| row | build | min weight | epochs (best) | bytes at rest | planner RAM | val NLL | SR easy | SR hard | "
+             "AUC (score) | found present | rejected absent |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in doc["rows"]:
+        ep = f"{r['epochs_run']} ({r['best_epoch']})" if r.get("epochs_run") else "—"
+        lines.append(f"| {r['row']} | {r.get('build') or '—'} | {_f(r.get('min_weight'), '{:g}')} | {ep} | "
+                     f"{_f(r['bytes_at_rest'] and r['bytes_at_rest'] / 1e6, '{:.2f} MB')} | "
+                     f"{_f(r.get('coarse_cache_bytes') and r['coarse_cache_bytes'] / 1e6, '{:.1f} MB')} | "
+                     f"{_f(r.get('val_nll'), '{:.1f}')} | {r['sr_easy']:.1%} | {r['sr_hard']:.1%} | "
+                     f"{_f(r['auc_score'], '{:.3f}')} | {_f(r['found_present'], '{:.1%}')} | "
+                     f"{_f(r['rejected_absent'], '{:.1%}')} |")
+    if doc.get("paired"):
+        lines += ["", "Paired SR differences over the same queries (row's build minus the reference), 95% bootstrap "
+                  "interval resampling objects (each object with all its phrasings and starts):", "",
+                  "| row | build | minus | easy | hard | all |", "|---|---|---|---|---|---|"]
+        for p in doc["paired"]:
+            lines.append(f"| {p['row']} | {p['build']} | {p['minus']} | {_pd(p['easy'])} | {_pd(p['hard'])} | "
+                         f"{_pd(p['all'])} |")
+    if doc.get("memory"):
+        lines += ["", "Memory of the default map (field + keyframes), a fresh load after one query "
+                  "(`LampMap.resident_breakdown`):", "",
+                  "| build | at rest (served) | resident | of which planner | coarse index | resident / at rest |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        for m in doc["memory"]:
+            r = m["resident"]
+            lines.append(f"| {m['build']} | {m['served_bytes'] / 1e6:.2f} MB | {r['total'] / 1e6:.2f} MB | "
+                         f"{r['planner'] / 1e6:.2f} MB | {r['coarse_index'] / 1e6:.2f} MB | "
+                         f"{_f(m['resident_over_served'], '{:.2f}')}x |")
+    return "\n".join(lines) + "\n"
+
+
+def _commit() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--capture", type=Path, required=True, help="simulated capture (with truth.json)")
+    ap.add_argument("--capture", type=Path, default=None,
+                    help="simulated capture (with truth.json); default: the bench's capture of --preset/--seed, "
+                         "simulated under --work/cache")
     ap.add_argument("--preset", default="campus", help="bench preset (its build and query counts)")
-    ap.add_argument("--seed", type=int, default=0, help="recorded only: the seed the capture was simulated with")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="the seed the capture was simulated with (with --capture: recorded only)")
     ap.add_argument("--work", type=Path, required=True, help="where the builds go")
-    ap.add_argument("--components", default="1,2,3")
-    ap.add_argument("--bundle", action="append", default=[], metavar="C=DIR",
-                    help="an already built bundle of the preset's build with C components")
+    ap.add_argument("--components", default="1,2,3",
+                    help="builds, comma-separated: C (the preset's training) or C:nostop (no early stopping)")
+    ap.add_argument("--bundle", action="append", default=[], metavar="C[:nostop]=DIR",
+                    help="an already built bundle of that build")
     ap.add_argument("--min-weights", default="0,0.05,0.15",
                     help="scoring min weights of the field-only row (C > 1); the first for the other rows")
     ap.add_argument("--headings", type=int, default=8)
@@ -75,49 +212,59 @@ def main(argv: list[str] | None = None) -> int:
 
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
-    cap = work / "capture"
-    if not cap.exists():
-        cap.symlink_to(args.capture.resolve())
-    bench_run.cached_site = lambda *a, **k: cap  # the given capture, not a fresh simulation
     preset = BENCH_PRESETS[args.preset]
+    if args.capture is not None:
+        cap = work / "capture"
+        if not cap.exists():
+            cap.symlink_to(args.capture.resolve())
+        bench_run.cached_site = lambda *a, **k: cap  # the given capture, not a fresh simulation
     t0 = time.perf_counter()
     sr = bench_run.SeedRun(preset, args.seed, work, progress=False)
-    given = {int(k): Path(v) for k, v in (b.split("=", 1) for b in args.bundle)}
+    builds = [parse_build(b) for b in args.components.split(",")]
+    given = {parse_build(k): Path(v) for k, v in (b.split("=", 1) for b in args.bundle)}
     extra = json.loads(args.build_extra)
-    comps = [int(c) for c in args.components.split(",")]
     mws = [float(w) for w in args.min_weights.split(",")]
-    doc: dict = {"preset": args.preset, "seed": args.seed, "capture": str(args.capture), "build_extra": extra,
+    doc: dict = {"preset": args.preset, "seed": args.seed, "capture": str(args.capture or sr.cap_dir),
+                 "build_extra": extra, "builds": [build_label(*b) for b in builds],
                  "present_queries": len(sr.present) * len(sr.start_poses), "absent_queries": len(sr.z_absent),
-                 "success_radius_m": float(sr.truth["success_radius_m"]), "rows": []}
+                 "success_radius_m": float(sr.truth["success_radius_m"]), "rows": [], "memory": [],
+                 "paired": []}
+    answers: dict[tuple[str, str], list[dict]] = {}  # (row, build label) -> present rows
 
-    def record(name: str, c: int | None, method, info: dict, **kw) -> None:
+    def record(name: str, c: int | None, method, info: dict, label: str | None = None, **kw) -> None:
         t = time.perf_counter()
         rows, absent, _ = sr.ask(method)
         ab = _absent_stats(rows, absent)
-        row = {"row": name, "components": c, **kw, "sr_easy": _sr(rows, "large"), "sr_hard": _sr(rows, "small"),
-               "sr_all": _sr(rows, None), "bytes_at_rest": info.get("bytes_at_rest"),
+        row = {"row": name, "build": label, "components": c, **kw, "sr_easy": _sr(rows, "large"),
+               "sr_hard": _sr(rows, "small"), "sr_all": _sr(rows, None), "bytes_at_rest": info.get("bytes_at_rest"),
                "auc_score": ab["auc"], "auc_confidence": ab["auc_confidence"],
                "found_present": ab["found_present"], "rejected_absent": ab["rejected_absent"],
                "ask_s": time.perf_counter() - t}
+        if kw.get("min_weight") in (None, mws[0]) and "minor_penalty" not in kw:
+            answers.setdefault((name, label or name), rows)
+        row["success"] = [int(r["success"]) for r in rows]
         doc["rows"].append(row)
-        print(json.dumps(row), flush=True)
+        print(json.dumps({k: v for k, v in row.items() if k != "success"}), flush=True)
 
     dense = Variant("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"})
-    for c in comps:
-        build = {**extra, **({"field_overrides": {**extra.get("field_overrides", {}), "components": c}}
-                            if c > 1 else {})}
-        if c in given:
-            sr._maps[canonical(build)] = load_bundle(given[c])
-            sr.builds[canonical(build)] = {"build": build, "bundle": str(given[c]), "build_s": None, "cached": True}
+    for bi, (c, early) in enumerate(builds):
+        label = build_label(c, early)
+        build = build_overrides(c, early, extra)
+        if (c, early) in given:
+            sr._maps[canonical(build)] = load_bundle(given[c, early])
+            sr.builds[canonical(build)] = {"build": build, "bundle": str(given[c, early]), "build_s": None,
+                                           "cached": True}
         t = time.perf_counter()
         m = sr.lamp_map(build)
         built = sr.builds[canonical(build)]
         tr = m.meta.get("training") or {}
-        print(f"C={c}: bundle {built['bundle']} ({'given' if c in given else f'{time.perf_counter() - t:.0f} s'})",
-              flush=True)
+        print(f"{label}: bundle {built['bundle']} "
+              f"({'given' if (c, early) in given else f'{time.perf_counter() - t:.0f} s'})", flush=True)
         field_info = {"build_s": built.get("build_s"), "bundle": built["bundle"],
-                      "val_mean_cos": tr.get("val_mean_cos"), "val_nll": tr.get("val_nll")}
-        if c == comps[0] and not args.no_dense:
+                      "val_mean_cos": tr.get("val_mean_cos"), "val_nll": tr.get("val_nll"),
+                      "epochs_run": tr.get("epochs_run"), "best_epoch": tr.get("best_epoch"),
+                      "stop_reason": tr.get("stop_reason")}
+        if bi == 0 and not args.no_dense:
             nm, info = sr.prepare(dense, {}, {}, {})
             record(dense.name, None, nm, info)
         variants = [("field only", {"keyframes": False}, ("keyframes",)),
@@ -136,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
             for mw in (mws if c > 1 and name == "field only" else [mws[0]] if c > 1 else [None]):
                 if mw is not None:
                     pl.set_mixture(mw)
-                record(name, c, lm, info, min_weight=mw, coarse_cache_bytes=cache_b, **field_info)
+                record(name, c, lm, info, label, min_weight=mw, coarse_cache_bytes=cache_b, **field_info)
             if c > 1 and args.minor_penalties and "headings" not in name:
                 mix = []
                 for poses in (pl.heading_poses, pl.sup_poses):
@@ -152,32 +299,29 @@ def main(argv: list[str] | None = None) -> int:
                             out.append((sc + (off[..., None] if Z.ndim == 2 else off)).max(axis=2))
                         return out[0], out[1]
                     pl._coarse_scores = scores
-                    record(f"{name}, minor component penalty {pen:g}", c, lm, info, min_weight=0.0,
+                    record(f"{name}, minor component penalty {pen:g}", c, lm, info, label, min_weight=0.0,
                            coarse_cache_bytes=cache_b, minor_penalty=pen, **field_info)
                 del pl._coarse_scores
+        doc["memory"].append({"build": label, **memory_of(Path(built["bundle"]), sr.z_present[0], sr.start_poses[0])})
+        print(json.dumps(doc["memory"][-1]), flush=True)
+    first = build_label(*builds[0])
+    for (name, label), rows in answers.items():
+        refs = [(first, answers.get((name, first)))] if label != first and name != dense.name else []
+        if name != dense.name and (dense.name, dense.name) in answers:
+            refs.append((dense.name, answers[dense.name, dense.name]))
+        for ref, rb in refs:
+            if rb is None:
+                continue
+            pd = {sub: paired(rows, rb, cls) for sub, cls in (("easy", "large"), ("hard", "small"), ("all", None))}
+            doc["paired"].append({"row": name, "build": label, "minus": ref, **pd})
     doc["seconds"] = time.perf_counter() - t0
+    doc["commit"] = _commit()
+    doc["load_avg"] = list(os.getloadavg())
     args.out_dir.mkdir(parents=True, exist_ok=True)
     base = args.out_dir / f"field_mixture_{args.name}"
+    doc["command"] = "python benchmarks/field_mixture.py " + " ".join(argv if argv is not None else sys.argv[1:])
     base.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
-    lines = [f"# vMF mixture head — `{args.preset}` seed {args.seed} (tuning seed)", "",
-             f"{doc['present_queries']} present queries, {doc['absent_queries']} absent; success within "
-             f"{doc['success_radius_m']:g} m. Command: `python benchmarks/field_mixture.py "
-             f"{' '.join(argv if argv is not None else sys.argv[1:])}`. Build extras: `{json.dumps(extra)}`.", "",
-             "| row | C | min weight | bytes at rest | planner RAM | val cos | SR easy | SR hard | "
-             "AUC (score) | found present | rejected absent |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-
-    def f(x, fmt):
-        return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else fmt.format(x)
-
-    for r in doc["rows"]:
-        lines.append(f"| {r['row']} | {f(r['components'], '{}')} | {f(r.get('min_weight'), '{:g}')} | "
-                     f"{f(r['bytes_at_rest'] and r['bytes_at_rest'] / 1e6, '{:.2f} MB')} | "
-                     f"{f(r.get('coarse_cache_bytes') and r['coarse_cache_bytes'] / 1e6, '{:.1f} MB')} | "
-                     f"{f(r.get('val_mean_cos'), '{:.3f}')} | {r['sr_easy']:.1%} | {r['sr_hard']:.1%} | "
-                     f"{f(r['auc_score'], '{:.3f}')} | {f(r['found_present'], '{:.1%}')} | "
-                     f"{f(r['rejected_absent'], '{:.1%}')} |")
-    base.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    base.with_suffix(".md").write_text(render(doc))
     print(f"wrote {base}.json/.md ({doc['seconds']:.0f} s)")
     return 0
 
