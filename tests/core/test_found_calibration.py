@@ -30,8 +30,13 @@ def test_site_calibration_equals_the_model_on_standardised_features():
         s == pytest.approx(np.quantile(feats[:, 0], fc.Q_HI) - c)
 
 
-@pytest.mark.xfail(strict=False, reason="issue 23, opt-in calibration: in the lead's full-suite run at 1409c84 "
-                   "(after the lean coarse index) 1 of 10 synthetic absent goals scored 0.501 (> 0.5); not yet investigated")
+@pytest.mark.xfail(strict=False, reason="issue 23, opt-in calibration, a margin case, not a bug: the synthetic absent "
+                   "goals score noise (best ~0.01) whose prominence (max - q99) / std has a heavy tail (0.54-3.04 on the "
+                   "exact coarse index); the lean index's sketch scores of the rows it does not re-rank (624 of tiny's 880) "
+                   "spread less than the exact ones, lifting prominence 2-6%: the worst goal goes from 0.486 (exact, "
+                   "coarse_sketch_dims=0) to 0.501 (the calibration's weights agree, b -2.311 both ways). A fix (prominence "
+                   "from the re-ranked rows only) would change every map's default confidence: left for a session "
+                   "that may change defaults")
 def test_calibration_accepts_a_present_goal_and_rejects_a_synthetic_absent_one_on_tiny(tiny_site):
     from lamp_core.bundle import load_bundle
     from lamp_core.capture import read_capture
