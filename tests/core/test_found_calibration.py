@@ -32,8 +32,8 @@ def test_site_calibration_equals_the_model_on_standardised_features():
 
 @pytest.mark.xfail(strict=False, reason="issue 23, opt-in calibration, a margin case, not a bug: the synthetic absent "
                    "goals score noise (best ~0.01) whose prominence (max - q99) / std has a heavy tail (0.54-3.04 on the "
-                   "exact coarse index); the lean index's sketch scores of the rows it does not re-rank (624 of tiny's 880) "
-                   "spread less than the exact ones, lifting prominence 2-6%: the worst goal goes from 0.486 (exact, "
+                   "exact coarse index); the lean index's sketch scores of the rows it does not re-rank (368 of tiny's 880) "
+                   "spread less than the exact ones (std 1-6% lower, max and q99 unchanged), lifting prominence as much: the worst goal goes from 0.486 (exact, "
                    "coarse_sketch_dims=0) to 0.501 (the calibration's weights agree, b -2.311 both ways). A fix (prominence "
                    "from the re-ranked rows only) would change every map's default confidence: left for a session "
                    "that may change defaults")
