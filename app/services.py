@@ -9,7 +9,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -24,6 +24,7 @@ from .settings import Settings
 from .sharing import MapSync
 from .store import MapStore
 from .viewer_backend import ServiceViewerBackend
+from . import slots
 
 log = logging.getLogger("lamp.service")
 
@@ -41,12 +42,16 @@ class Readiness:
         """What the demo build is doing now (``simulating``, ``training L1``, ...), or None."""
         self.progress: float | None = None
         """Fraction of the demo build done, in [0, 1] (None outside a build)."""
+        self.listeners: list[Callable[[str, str], None]] = []
+        """Called with ``(state, detail)`` after each change (the worker's ready marker, ``app.slots``)."""
 
     def set(self, state: str, detail: str) -> None:
         with self._lock:
             self.state, self.detail, self.since = state, detail, time.time()
             if state != "building_demo":
                 self.stage = self.progress = None
+            for fn in self.listeners:  # under the lock: markers are written in the order of the states
+                fn(state, detail)
         if state in ("ready", "failed"):
             self.event.set()
         log.info("readiness: %s (%s)", state, detail)
@@ -99,6 +104,10 @@ class Services:
         budget = settings.map_memory_mb << 20 if settings.map_memory_mb else None
         registry = MapRegistry(budget_bytes=budget, load_wait_s=settings.map_load_wait_s)
         readiness = Readiness()
+        if settings.worker_slot is not None:  # one of lamp serve's workers: others read its state (app.slots)
+            slot, wdir = settings.worker_slot, settings.resolved_data_dir / "workers"
+            readiness.listeners.append(lambda state, detail: slots.write_marker(wdir, slot, state, detail))
+            slots.write_marker(wdir, slot, readiness.state, readiness.detail)
         store = MapStore(settings, sessions, registry, metrics)
         registry.loader = store.load_level  # evicted levels load on use (LAMP_MAP_MEMORY_MB)
         from .viewer_backend import level_summary
@@ -111,6 +120,15 @@ class Services:
         return cls(settings=settings, db=db, sessions=sessions, metrics=metrics, registry=registry, store=store,
                    engine=engine, backend=ServiceViewerBackend(registry, engine, readiness), readiness=readiness,
                    sync=MapSync(store, db, settings.sync_interval_s, listen=settings.listen))
+
+    def serve_readiness(self) -> dict[str, Any] | None:
+        """Every worker's start-up state when this process is one of ``lamp serve``'s workers
+        (:func:`app.slots.serve_readiness`), else None."""
+        s = self.settings
+        if s.worker_slot is None or s.workers <= 1:
+            return None
+        return slots.serve_readiness(s.resolved_data_dir / "workers", s.workers, s.worker_slot,
+                                       self.readiness.report())
 
     # ------------------------------------------------------------------ start-up
     def start_background(self) -> None:
@@ -132,6 +150,7 @@ class Services:
                     if self.store.has_any_level():
                         ok, failed = self.store.load_all()
                         self.load_failures = failed
+                        self._remember_demo_example(preset)  # the /docs example of the demo the other built
                     else:
                         rd.set("building_demo", f"building the simulated '{preset}' demo site (simulated "
                                                 f"sensor); this can take minutes on first start")
@@ -270,6 +289,8 @@ class Services:
         return f"http://{host}:{port}/"
 
     def shutdown(self) -> None:
+        if self.settings.worker_slot is not None:
+            slots.remove_marker(self.settings.resolved_data_dir / "workers", self.settings.worker_slot)
         if self.viewer is not None:
             try:
                 self.viewer.stop()

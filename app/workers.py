@@ -22,6 +22,18 @@ queries that worker answered. ``/metrics`` covers every worker in one scrape
 (prometheus-client's multiprocess mode, ``app.metrics``); ``/healthz`` names the worker's slot
 and pid.
 
+**Ready means every worker is ready** (:func:`app.slots.serve_readiness`). Each worker loads the maps
+itself after the fork, and the kernel hands each health check to whichever worker accepts it, so
+one worker's readiness says nothing of the others'. Each worker therefore writes its start-up
+state to ``<data_dir>/workers/slot-<i>.ready.json`` (atomically, at every change of state), with
+its pid and the process's start time; ``/readyz`` answers 200 only when this worker is ready
+*and* every slot's marker says ``ready`` and was written by the process that holds the slot's
+lock now (pid and start time checked against ``/proc``). A marker of a dead worker, of its
+predecessor in a restarted slot or of an earlier ``lamp serve`` never counts; until the slot's
+current worker reports ready, ``/readyz`` answers ``503 NOT_READY`` with state
+``waiting_for_workers`` on every worker. ``/healthz`` lists every slot's state. (The markers:
+:mod:`app.slots`.)
+
 **Forked after pre-loading** (:func:`serve_workers`): the supervisor imports torch, the
 service and the text tower once, then forks the workers (uvicorn's supervisor with the
 ``fork`` start method instead of ``spawn``), so the pages those imports wrote are shared
@@ -47,6 +59,7 @@ from typing import Any
 from lamp_core import threads
 
 from .logs import configure_logging
+from .slots import marker_path
 from .settings import ENV_PREFIX, Settings, load_settings
 
 log = logging.getLogger("lamp.workers")
@@ -92,6 +105,10 @@ def claim_slot(directory: Path, workers: int) -> int:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         _slot_fd = fd
+        try:  # the ready marker of this slot's predecessor (dead: it held the lock) is void
+            marker_path(directory, i).unlink()
+        except FileNotFoundError:
+            pass
         return i
     raise RuntimeError(f"all {workers} worker slots in {directory} are held by live processes "
                        f"(is another `lamp serve` running on this data dir?)")

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from app import workers
+from app import slots, workers
 from app.replicas import Replica
 from app.settings import load_settings
 
@@ -83,13 +83,16 @@ def test_export_overrides_reach_the_workers_environment(monkeypatch):
     assert (s.port, s.viewer, s.workers) == (8123, False, 3)
 
 
-def _health_by_slot(rep: Replica, want: set[int], timeout: float) -> dict[int, dict]:
+def _health_by_slot(rep: Replica, want: set[int], timeout: float, all_ready: bool = False) -> dict[int, dict]:
     """``/healthz`` of every slot in ``want`` (each request a new connection, which the kernel
-    hands to whichever worker accepts it first), waiting until each says ready."""
+    hands to whichever worker accepts it first), waiting until each says ready; ``all_ready``:
+    every answer must already say so (``/readyz`` said ready: every worker is)."""
     seen: dict[int, dict] = {}
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         status, h = rep.get("/healthz", timeout=30)
+        if all_ready:
+            assert status == 200 and h["ready"] and h["serve_ready"] and h["maps"], h
         if status == 200 and h.get("ready"):
             seen[h["worker"]["slot"]] = h
             if want <= set(seen):
@@ -106,13 +109,19 @@ def test_two_workers_answer_on_one_port_follow_swaps_and_replace_a_killed_one(tm
                   env={"LAMP_WORKERS": "2", "LAMP_DEMO_PRESET": "tiny", "LAMP_ADMIN_KEYS": admin_key}).start()
     try:
         rep.wait_ready(400)
-        health = _health_by_slot(rep, {0, 1}, 300)
+        # /readyz said ready: so has every worker, each serving the demo (issue 24's race).
+        health = _health_by_slot(rep, {0, 1}, 300, all_ready=True)
         assert {h["worker"]["workers"] for h in health.values()} == {2}
+        assert all(h["worker"]["ready_workers"] == 2 for h in health.values())
+        example = json.loads((data / "demo" / "tiny-seed0" / "demo.json").read_text())["example"]
+        for _ in range(6):  # the /docs example names the demo site on every worker
+            status, spec = rep.get("/openapi.json", timeout=30)
+            ex = spec["paths"]["/v1/query"]["post"]["requestBody"]["content"]["application/json"]["examples"]
+            assert status == 200 and ex["text_goal"]["value"]["site_id"] == example["site_id"], ex
         assert health[0]["replica"] != health[1]["replica"]  # two processes
         assert [m["version"] for m in health[1]["maps"]] == [1]
         assert all(h["torch_threads"]["threads"] >= 1 for h in health.values())
 
-        example = json.loads((data / "demo" / "tiny-seed0" / "demo.json").read_text())["example"]
         src = data / "demo" / "tiny-seed0" / "bundles" / LEVEL
         path = clone(src, data / "in" / "v2", meta={"map_id": "2" * 32, "note": "v2"})
         status, body = rep.put(f"/v1/admin/maps/{SITE}/{LEVEL}", {"path": str(path)},
@@ -142,7 +151,22 @@ def test_two_workers_answer_on_one_port_follow_swaps_and_replace_a_killed_one(tm
         # kill -9 the worker in slot 1: the supervisor starts another, which takes slot 1.
         pid1 = int(health[1]["replica"].rsplit(":", 1)[1])
         os.kill(pid1, signal.SIGKILL)
-        again = _health_by_slot(rep, {0, 1}, 300)
+        t_kill = time.monotonic()
+        while slots.process_start(pid1) is not None and time.monotonic() < t_kill + 30:
+            time.sleep(0.02)  # dead (a zombie until the supervisor reaps it)
+        not_ready = []
+        while time.monotonic() < t_kill + 300:  # /readyz waits for the slot's new worker
+            status, r = rep.get("/readyz", timeout=30)
+            if status == 200:
+                break
+            assert status == 503 and r["code"] == "NOT_READY", r
+            not_ready.append(r["state"])  # slot 0: waiting_for_workers; the new worker: its own start-up
+            time.sleep(0.1)
+        assert status == 200 and not_ready and set(not_ready) <= {"waiting_for_workers", "starting", "loading"}, \
+            not_ready
+        print(f"/readyz 503 {len(not_ready)} times ({sorted(set(not_ready))}), ready again "
+              f"{time.monotonic() - t_kill:.1f} s after the kill")
+        again = _health_by_slot(rep, {0, 1}, 300, all_ready=True)
         assert again[1]["replica"] != health[1]["replica"] and again[0]["replica"] == health[0]["replica"]
         assert [m["version"] for m in again[1]["maps"]] == [2]  # the new worker loads the current version
     finally:
