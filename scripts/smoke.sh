@@ -45,10 +45,9 @@ fi
 echo "smoke: starting '${SERVE[*]}' on $BASE (demo preset $PRESET, data dir $WORK/data)"
 (
   cd "$ROOT"
-  # One worker: with lamp serve's default (one per core) /readyz and /openapi.json may come from
-  # different workers, one of which has not loaded the demo yet (a known race, issue 24).
+  # lamp serve's default worker count (one per core): /readyz is ready only once every worker
+  # is (app/workers.py), so the queries below may land on any of them. LAMP_WORKERS chooses.
   export LAMP_DATA_DIR="$WORK/data" LAMP_DEMO_PRESET="$PRESET" LAMP_VIEWER=0 LAMP_LOG_LEVEL=info
-  export LAMP_WORKERS="${LAMP_WORKERS:-1}"
   exec "${SERVE[@]}" --host 127.0.0.1 --port "$PORT"
 ) >"$LOG" 2>&1 &
 SERVER_PID=$!
@@ -61,6 +60,9 @@ until curl -fsS "$BASE/readyz" >/dev/null 2>&1; do
   sleep 2
 done
 echo "smoke: ready: $(curl -fsS "$BASE/readyz")"
+for _ in 1 2 3 4; do  # new connections: any worker; /readyz said ready, so each must be
+  curl -fsS "$BASE/healthz" | "$PYTHON" -c 'import json,sys; h=json.load(sys.stdin); w=h["worker"]; assert h["ready"] and h["serve_ready"] and h["maps_loaded"] > 0, h; print("smoke: worker", w["slot"], "of", w["workers"], "ready,", h["maps_loaded"], "map(s)")'
+done
 
 # A query that works on the demo site: the example /docs shows.
 curl -fsS "$BASE/openapi.json" -o "$WORK/openapi.json"
