@@ -78,9 +78,10 @@ _TABLE = (
            # half an hour of one core. The dense grid's cell is 1 m, not campus's 0.5 m: its build
            # accumulates float32 sums over every cell of the 1 km x 1 km square before it keeps the observed
            # ones, 2000^2 x 384 x 4 B = 6.1 GB at 0.5 m (plus the observed cells' copies, ~10 GB a grid row),
-           # 1.5 GB at 1 m. 60 objects x 2 phrasings x 3 starts = 360 present + 40 absent queries a row,
-           # as campus asks (queries are cheap next to the grids' splats and the memory-matched node
-           # maps' re-samplings of the 47k-node graph).
+           # 1.5 GB at 1 m (seed 1: 423k of the 1M cells observed, 333 MB at rest, 672 MB in RAM). 60 objects
+           # x 2 phrasings x 3 starts = 360 present queries a row (and 10 absent: 60 of the 65 categories are
+           # placed), as campus asks: queries are cheap next to the build and the grids' splats. Seed 1 took
+           # 12 min wall, 435 s CPU, peak RSS 4.4 GB (docs/benchmarks/city).
            bench=dict(starts=3, grid_dense_cell_m=1.0, grid_sizes_m=(2.0, 4.0, 8.0), retrain_seeds=1)),
     Preset("building", "3 indoor levels of 57 m x 57 m, a lift and stairs, 12 objects a level",
            # One level of the 3-level indoor ``building`` (lamp_core.sim.building): corridors 3 m wide,
