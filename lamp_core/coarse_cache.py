@@ -6,6 +6,11 @@ one file ``.<kind>-<key>.lampcache`` in the bundle's directory, atomically
 (:func:`lamp_core.fsio.atomic_write_bytes`), and every process maps it read-only: the page cache then
 holds one copy for N workers.
 
+Arrays named *lazy* (``lazy=`` of :func:`read` / :func:`load_or_build`) are not mapped: they are read
+row by row from the file when asked (:class:`FileRows`, ``os.pread``), so they cost the process no
+resident memory; the kernel's page cache holds the rows read (one copy for every process, and
+reclaimable). The coarse index keeps its exact rows this way (:mod:`lamp_core.coarse_index`).
+
 A file is never trusted blindly. Its header names the format, the **key** (a sha256 of everything
 the content derives from: the field's weights, the graph's arrays and the settings, never a path)
 and every array's dtype, shape and offset, and carries the sha256 of the data. A file whose key,
@@ -79,9 +84,80 @@ def encode(key: str, arrays: dict[str, np.ndarray]) -> bytes:
     return head + b"\x00" * (start - len(head)) + bytes(data)
 
 
-def read(path: str | os.PathLike, key: str, expect: Expect) -> dict[str, np.ndarray] | None:
-    """The arrays of the cache file ``path``, memory-mapped read-only, or None (and why, logged) when
-    it is missing, of another key, of other shapes or corrupt."""
+class FileRows:
+    """A lazy array of a cache file: rows ``[n, ...]`` read from the file when asked (``os.pread``),
+    never mapped. The descriptor stays open for the object's life (``pread`` takes no file position,
+    so forked processes may share it)."""
+
+    def __init__(self, fd: int, offset: int, dtype: np.dtype, shape: tuple[int, ...]):
+        self._fd, self.offset, self.dtype, self.shape = fd, int(offset), np.dtype(dtype), tuple(shape)
+        self.row_bytes = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    @property
+    def nbytes_on_disk(self) -> int:
+        return self.shape[0] * self.row_bytes
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """Rows ``rows`` (any order, repeats allowed) as a new array ``[len(rows), ...]``: one read per
+        run of consecutive rows."""
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if len(rows) and (rows.min() < 0 or rows.max() >= self.shape[0]):
+            raise IndexError(f"rows outside [0, {self.shape[0]})")
+        uniq, inv = np.unique(rows, return_inverse=True)
+        buf = bytearray(len(uniq) * self.row_bytes)
+        view = memoryview(buf)
+        cut = np.flatnonzero(np.diff(uniq) != 1) + 1
+        for lo, hi in zip(np.concatenate([[0], cut]), np.concatenate([cut, [len(uniq)]])):
+            want = (hi - lo) * self.row_bytes
+            got = os.preadv(self._fd, [view[lo * self.row_bytes:hi * self.row_bytes]],
+                            self.offset + int(uniq[lo]) * self.row_bytes)
+            if got != want:
+                raise OSError(f"short read of a cache file ({got} of {want} bytes)")
+        view.release()
+        out = np.frombuffer(buf, dtype=self.dtype).reshape((len(uniq),) + self.shape[1:])
+        return out[inv]
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except OSError:
+            pass
+
+
+def take(a: "np.ndarray | FileRows", rows: np.ndarray) -> np.ndarray:
+    """Rows ``rows`` of an array or of a :class:`FileRows` (a copy either way)."""
+    return a.take(rows) if isinstance(a, FileRows) else np.asarray(a)[np.asarray(rows, dtype=np.int64)]
+
+
+def _file_sha256(fd: int, start: int, size: int) -> str:
+    """sha256 of ``size`` bytes of ``fd`` from ``start``, read in blocks (not mapped: hashing a lazy
+    part leaves no pages resident in this process)."""
+    h = hashlib.sha256()
+    block = bytearray(1 << 22)
+    view = memoryview(block)
+    pos, end = start, start + size
+    while pos < end:
+        n = os.preadv(fd, [view[:min(len(block), end - pos)]], pos)
+        if n <= 0:
+            break
+        h.update(view[:n])
+        pos += n
+    view.release()
+    return h.hexdigest()
+
+
+def read(path: str | os.PathLike, key: str, expect: Expect, lazy: tuple[str, ...] = ()) -> dict[str, np.ndarray] | None:
+    """The arrays of the cache file ``path``, memory-mapped read-only (those named in ``lazy``: as
+    :class:`FileRows`), or None (and why, logged) when it is missing, of another key, of other shapes
+    or corrupt."""
     path = Path(path)
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
@@ -91,36 +167,38 @@ def read(path: str | os.PathLike, key: str, expect: Expect) -> dict[str, np.ndar
         size = os.fstat(fd).st_size
         if size < len(MAGIC) + 8:
             return _stale(path, "truncated")
-        mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
+        head = os.pread(fd, len(MAGIC) + 8, 0)
+        if head[:len(MAGIC)] != MAGIC:
+            return _stale(path, "not a cache file")
+        n = int.from_bytes(head[len(MAGIC):], "little")
+        try:
+            header = json.loads(os.pread(fd, n, len(MAGIC) + 8))
+        except (ValueError, UnicodeDecodeError):
+            return _stale(path, "unreadable header")
+        if not isinstance(header, dict) or header.get("key") != key:
+            return _stale(path, "another key")
+        start = -(-(len(MAGIC) + 8 + n) // ALIGN) * ALIGN
+        if size != start + int(header.get("data_bytes", -1)):
+            return _stale(path, f"size {size} is not the header's")
+        metas = {m["name"]: m for m in header.get("arrays", [])}
+        want = {k: (np.dtype(d).str, tuple(s)) for k, (d, s) in expect.items()}
+        got = {k: (m["dtype"], tuple(m["shape"])) for k, m in metas.items()}
+        if got != want:
+            return _stale(path, f"arrays {got} are not {want}")
+        if _file_sha256(fd, start, size - start) != header.get("data_sha256"):
+            return _stale(path, "data hash mismatch")
+        mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ) if set(metas) - set(lazy) else None
+        out: dict[str, np.ndarray] = {}
+        for k, m in metas.items():
+            if k in lazy:
+                out[k] = FileRows(os.dup(fd), start + m["offset"], np.dtype(m["dtype"]), tuple(m["shape"]))  # type: ignore[assignment]
+                continue
+            count = int(np.prod(m["shape"], dtype=np.int64))
+            out[k] = np.frombuffer(mm, dtype=np.dtype(m["dtype"]), count=count,  # type: ignore[arg-type]
+                                   offset=start + m["offset"]).reshape(m["shape"])
+        return out
     finally:
         os.close(fd)
-    if mm[:len(MAGIC)] != MAGIC:
-        return _stale(path, "not a cache file")
-    n = int.from_bytes(mm[len(MAGIC):len(MAGIC) + 8], "little")
-    try:
-        header = json.loads(bytes(mm[len(MAGIC) + 8:len(MAGIC) + 8 + n]))
-    except (ValueError, UnicodeDecodeError):
-        return _stale(path, "unreadable header")
-    if header.get("key") != key:
-        return _stale(path, "another key")
-    start = -(-(len(MAGIC) + 8 + n) // ALIGN) * ALIGN
-    if size != start + int(header.get("data_bytes", -1)):
-        return _stale(path, f"size {size} is not the header's")
-    metas = {m["name"]: m for m in header.get("arrays", [])}
-    want = {k: (np.dtype(d).str, tuple(s)) for k, (d, s) in expect.items()}
-    got = {k: (m["dtype"], tuple(m["shape"])) for k, m in metas.items()}
-    if got != want:
-        return _stale(path, f"arrays {got} are not {want}")
-    data = memoryview(mm)[start:]
-    if hashlib.sha256(data).hexdigest() != header.get("data_sha256"):
-        data.release()
-        return _stale(path, "data hash mismatch")
-    data.release()
-    out: dict[str, np.ndarray] = {}
-    for k, m in metas.items():
-        count = int(np.prod(m["shape"], dtype=np.int64))
-        out[k] = np.frombuffer(mm, dtype=np.dtype(m["dtype"]), count=count, offset=start + m["offset"]).reshape(m["shape"])
-    return out
 
 
 def _stale(path: Path, why: str) -> dict[str, np.ndarray] | None:
@@ -139,20 +217,22 @@ def is_mapped(a: np.ndarray) -> bool:
 
 
 def load_or_build(directory: str | os.PathLike | None, kind: str, key: str, expect: Expect,
-                  build: Callable[[], dict[str, np.ndarray]]) -> tuple[dict[str, np.ndarray], str]:
+                  build: Callable[[], dict[str, np.ndarray]],
+                  lazy: tuple[str, ...] = ()) -> tuple[dict[str, np.ndarray], str]:
     """The arrays of cache ``kind``/``key`` in ``directory``: mapped from its file when that is
-    valid, else built by ``build()``, written atomically and mapped. Returns ``(arrays, how)`` with
-    ``how`` one of ``"mapped"`` (a valid file), ``"built"`` (built and written here) or ``"memory"``
-    (no directory, or it cannot be written: built and held in this process)."""
+    valid (``lazy`` ones as :class:`FileRows`), else built by ``build()``, written atomically and
+    mapped. Returns ``(arrays, how)`` with ``how`` one of ``"mapped"`` (a valid file), ``"built"``
+    (built and written here) or ``"memory"`` (no directory, or it cannot be written: built and held
+    in this process, lazy ones too)."""
     if directory is None or not Path(directory).is_dir():
         return _checked(build(), expect), "memory"
     path = cache_path(directory, kind, key)
-    got = read(path, key, expect)
+    got = read(path, key, expect, lazy)
     if got is not None:
         return got, "mapped"
     lock = _lock_dir(Path(directory))
     try:
-        got = read(path, key, expect)  # another process built it while this one waited
+        got = read(path, key, expect, lazy)  # another process built it while this one waited
         if got is not None:
             return got, "mapped"
         arrays = _checked(build(), expect)
@@ -162,7 +242,7 @@ def load_or_build(directory: str | os.PathLike | None, kind: str, key: str, expe
             log.warning("cannot write cache %s (%s); holding it in memory", path, e)
             return arrays, "memory"
         _prune(Path(directory), kind, keep=path)
-        got = read(path, key, expect)
+        got = read(path, key, expect, lazy)
         return (got, "built") if got is not None else (arrays, "memory")
     finally:
         if lock is not None:

@@ -15,10 +15,18 @@ computed from the graph when it is needed, never cached.
   (``ŝ = scale · codes · basisᵀz``); each approximation is off by at most
   ``w = resid·‖z⊥‖ + scale/2·‖basisᵀz‖₁`` (``z⊥``: the goal's part outside the basis). The rows
   that may hold the best scores (upper bound ``ŝ + w`` at least the m-th best lower bound ``ŝ − w``)
-  are then re-ranked with the exact field, so the best rows, their κ and poses are those of the
+  are then re-ranked with the exact rows, so the best rows, their κ and poses are those of the
   exact form; a check of the caller's (the planner's top-k) says whether enough rows were exact,
   else ``m`` grows (:meth:`CoarseIndex.scores`). The bulk of the scores (the "not on this map"
   confidence's quantiles, ``node_scores``) are the sketch's.
+
+  The exact rows are the field's means stored in fp16 (``rows [R, d]``, the bundle's precision for
+  every stored vector) and ``rows_kappa [R]``, kept in the same cache file but never mapped: the
+  re-rank reads its few hundred rows from the file (:class:`lamp_core.coarse_cache.FileRows`), so they
+  cost no resident memory (the kernel's page cache holds the rows read, shared and reclaimable). The
+  sketch is fitted to those fp16 rows, so its bounds hold for them. Where no cache file can be written
+  (``how == "memory"``) the rows are not kept and the re-rank evaluates the field at the rows instead
+  (the same means up to fp16 rounding).
 
 Both forms are a :mod:`lamp_core.coarse_cache` file beside the bundle, mapped read-only (one copy in
 the page cache for every worker), keyed by the field's weights, the graph and these settings.
@@ -41,7 +49,7 @@ from .coarse import support_geometry, turned
 from .fine import _np_qmul, _np_yaw_quat
 from .geometry import canonicalize_quat
 
-FORMAT = "lamp-coarse/1"
+FORMAT = "lamp-coarse/2"
 """Part of every index key: a change of how the index is computed changes this."""
 SAMPLE_ROWS = 16384
 """Rows (seeded sample) the sketch's basis is fitted to."""
@@ -50,9 +58,11 @@ CHUNK_NODES = 4096
 SCAN_ROWS = 16384
 """Rows per block of the sketch scan (the int8 block converted to float32 stays in cache)."""
 RERANK_ROWS = 32
-"""Rows of the sketch's best re-ranked with the field per goal, first (``CoarseIndex.scores``)."""
+"""Rows of the sketch's best re-ranked exactly per goal, first (``CoarseIndex.scores``)."""
 RERANK_MOST = 256
 """At most this many rows a goal are re-ranked."""
+LAZY = ("rows", "rows_kappa")
+"""The sketch's exact rows: in the cache file, read when re-ranked, never mapped (module docstring)."""
 SIGMAS = 2.0
 """Re-ranking goes on while a row left out could beat the caller's least pick by this many of the
 sketch's standard deviations (:meth:`CoarseIndex.spread`; the largest error seen on the small site's
@@ -113,6 +123,9 @@ class CoarseIndex:
         """``"mapped"`` / ``"built"`` (a cache file, shared) or ``"memory"`` (this process's own)."""
         self.key = key
         self.mode = "sketch" if "codes" in arrays else "exact"
+        self.rows: Any = None
+        """The sketch's exact rows ``[R, d]`` fp16 (a :class:`~lamp_core.coarse_cache.FileRows`) or None."""
+        self.rows_kappa: Any = None
         for k, a in arrays.items():
             setattr(self, k, a)
         if self.mode == "sketch":
@@ -139,7 +152,8 @@ class CoarseIndex:
         expect: coarse_cache.Expect
         if r:
             expect = {"basis": ("<f4", (d, r)), "codes": ("|i1", (R, r)), "scale": ("<f2", (R,)),
-                      "resid": ("<f2", (R,)), "kappa0": ("<f4", (K + S,))}
+                      "resid": ("<f2", (R,)), "kappa0": ("<f4", (K + S,)), "rows": ("<f2", (R, d)),
+                      "rows_kappa": ("<f4", (R,))}
         else:
             expect = {"mu": ("<f4", (R, d)), "kappa": ("<f4", (R,))}
         base_s = np.concatenate([sup_pos, graph.poses[sup_node, 3:]], 1) if S else np.zeros((0, 7))
@@ -149,7 +163,9 @@ class CoarseIndex:
                 return _exact_arrays(field, graph.poses, base_s, offsets, node_mu, node_kappa)
             return _sketch_arrays(field, graph.poses, base_s, offsets, r, node_mu, node_kappa)
 
-        arrays, how = coarse_cache.load_or_build(cache_dir, "coarse", key, expect, make)
+        arrays, how = coarse_cache.load_or_build(cache_dir, "coarse", key, expect, make, lazy=LAZY)
+        if how == "memory":  # no file to read them from: not held (the re-rank evaluates the field)
+            arrays = {k: v for k, v in arrays.items() if k not in LAZY}
         return cls(arrays, field=field, node_poses=graph.poses, sup_pos=sup_pos, sup_edge=sup_edge,
                    sup_arc=sup_arc, sup_node=sup_node, offsets=offsets, dim=d, how=how, key=key)
 
@@ -184,6 +200,8 @@ class CoarseIndex:
         p, h = divmod(int(row), self.H)
         if h == 0:
             return float(self.kappa0[p])
+        if self.rows_kappa is not None:
+            return float(coarse_cache.take(self.rows_kappa, np.array([row]))[0])
         return float(self.field.predict(self.row_poses(np.array([row])))[1][0])
 
     @property
@@ -226,6 +244,9 @@ class CoarseIndex:
         """The field at ``rows``: ``(mu [n, d], kappa [n])``."""
         if self.mode == "exact":
             return np.asarray(self.mu[rows]), np.asarray(self.kappa[rows])
+        if self.rows is not None:
+            return (_f32(coarse_cache.take(self.rows, rows)),
+                    np.asarray(coarse_cache.take(self.rows_kappa, rows), dtype=np.float32))
         return self.field.predict(self.row_poses(rows))
 
     def scores(self, Z: np.ndarray, check: Callable[[int, np.ndarray, np.ndarray, np.ndarray], float | None] | None = None,
@@ -248,7 +269,7 @@ class CoarseIndex:
             todo, m = list(range(B)), first
             # Per goal, not shared across the batch: a goal's field pass then has the same rows in the
             # same order batched or alone, so its answer is bit for bit the same either way.
-            caches: list[dict[int, tuple[np.ndarray, float]]] = [{} for _ in range(B)]
+            fetched = [np.zeros(0, dtype=np.int64) for _ in range(B)]  # rows of each goal scored exactly so far
             approx = A.copy()
             while todo:
                 mm = min(m, self.R)
@@ -259,14 +280,14 @@ class CoarseIndex:
                         rows = np.flatnonzero(approx[:, b] >= t)
                     else:
                         rows = np.arange(self.R)
-                    cache = caches[b]
-                    new = rows[[int(x) not in cache for x in rows]]
+                    # A round's rows hold the last round's (the same ranking, more of it): only the new
+                    # ones are read and scored.
+                    new = rows[~np.isin(rows, fetched[b], assume_unique=True)]
                     if len(new):
                         mu, kp = self.exact(new)
-                        for x, v, k in zip(new.tolist(), mu, kp):
-                            cache[x] = (v, float(k))
-                    A[rows, b] = np.array([cache[int(x)][0] for x in rows]) @ Z[:, b]
-                    kap[b] = {int(x): cache[int(x)][1] for x in rows}
+                        A[new, b] = mu @ Z[:, b]
+                        kap[b].update(zip(new.tolist(), np.asarray(kp, dtype=np.float64).tolist()))
+                        fetched[b] = np.concatenate([fetched[b], new])
                     done[b] = len(rows)
                     exact = np.zeros(self.R, bool)
                     exact[rows] = True
@@ -284,9 +305,13 @@ class CoarseIndex:
         return Scores(HS, SS, kap, done, cert, self)
 
     def nbytes(self) -> int:
-        """Bytes of the index's arrays (mapped or not)."""
+        """Bytes of the index's arrays held or mapped (not the exact rows read from the file)."""
         names = ("basis", "codes", "scale", "resid", "kappa0") if self.mode == "sketch" else ("mu", "kappa")
         return int(sum(getattr(self, n).nbytes for n in names))
+
+    def disk_nbytes(self) -> int:
+        """Bytes of the exact rows left in the cache file and read on re-rank (0: none)."""
+        return int(sum(a.nbytes_on_disk for a in (self.rows, self.rows_kappa) if isinstance(a, coarse_cache.FileRows)))
 
 
 def as_tensor(a: np.ndarray) -> torch.Tensor:
@@ -366,6 +391,7 @@ def _sketch_arrays(field, node_poses, base_s, offsets, r, node_mu, node_kappa) -
     codes = np.zeros((R, r), np.int8)
     scale, resid = np.zeros(R, np.float16), np.zeros(R, np.float16)
     kappa0 = np.zeros(P, np.float32)
+    rows, rows_kappa = np.zeros((R, d), np.float16), np.zeros(R, np.float32)
     for a in range(0, P, CHUNK_NODES):
         b = min(P, a + CHUNK_NODES)
         mu, kp = field.predict(_rows_of_chunk(node_poses, base_s, offsets, a, b, K))
@@ -373,12 +399,15 @@ def _sketch_arrays(field, node_poses, base_s, offsets, r, node_mu, node_kappa) -
             n = min(b, K) - a
             mu.reshape(-1, H, d)[:n, 0] = node_mu[a:a + n]
             kp.reshape(-1, H)[:n, 0] = node_kappa[a:a + n]
+        sl = slice(a * H, b * H)
+        rows[sl], rows_kappa[sl] = mu, kp
+        mu = rows[sl].astype(np.float32)  # the exact rows as stored: the sketch and its bounds are theirs
         c = mu @ basis  # [n, r]
         res = np.linalg.norm(mu.astype(np.float64) - c.astype(np.float64) @ basis.T.astype(np.float64), axis=1)
         s = _fp16_up(np.maximum(np.abs(c).max(1), 1e-6) / 127.0)  # the scale as stored (fp16, rounded up)
         q = np.clip(np.rint(c / s.astype(np.float32)[:, None]), -127, 127)  # |c - q·s| <= s/2 per coordinate
-        sl = slice(a * H, b * H)
         codes[sl], scale[sl] = q.astype(np.int8), s
         resid[sl] = _fp16_up(res * (1 + 1e-4) + 1e-6)  # rounded up: the bound stays a bound
         kappa0[a:b] = kp.reshape(-1, H)[:, 0]
-    return {"basis": basis, "codes": codes, "scale": scale, "resid": resid, "kappa0": kappa0}
+    return {"basis": basis, "codes": codes, "scale": scale, "resid": resid, "kappa0": kappa0, "rows": rows,
+            "rows_kappa": rows_kappa}

@@ -72,6 +72,8 @@ class EdgeLocator:
         # polylines are row slices of one array), not copies of their ends: on a city level the copies
         # were 2.2 MB, as much as the polylines.
         self._pts, starts = _flat_points(polylines)
+        self.starts = np.asarray(starts, dtype=np.int64)
+        """Row of each polyline's first point in :attr:`points` ``[E]``."""
         seg_first, seg_edge, seg_arc = [], [], []
         for e, pl in enumerate(polylines):
             pl = np.asarray(pl, dtype=np.float64)
@@ -98,6 +100,11 @@ class EdgeLocator:
         self._tree = cKDTree(pts) if len(pts) else None
         self._node_tree = cKDTree(self.node_pos[:, :2]) if len(self.node_pos) else None
         self.spacing_m = float(spacing_m)
+
+    @property
+    def points(self) -> np.ndarray:
+        """Every polyline point ``[P, 3]`` in one array (the loaded graph's own, when it is one)."""
+        return self._pts
 
     @property
     def seg_a(self) -> np.ndarray:
@@ -203,25 +210,30 @@ def route_between(locator: EdgeLocator, polylines: list[np.ndarray], shortest_pa
     candidates are each end's Dijkstra distances plus the metres along the edges); when both lie
     on one edge, staying on it is a candidate too.
     """
-    best: tuple[float, list, np.ndarray] | None = None
+    # The cheapest way first (costs only), then its points: building every cheaper-so-far route's
+    # polyline cost a city query several milliseconds.
+    best: tuple[float, int, int] | None = None  # (metres, leave by, enter by); -1, -1: stay on the edge
     if a.edge >= 0 and a.edge == b.edge and a.node < 0 and b.node < 0:
-        pts = locator.piece(polylines[a.edge], a.edge, a.arc, b.arc)
-        best = (abs(b.arc - a.arc), [], pts)
+        best = (abs(b.arc - a.arc), -1, -1)
     for na, la in edge_ends(locator, a):
         dist, _ = shortest_paths(na)
         for nb, lb in edge_ends(locator, b):
             c = la + float(dist[nb]) + lb
             if not math.isfinite(c) or (best is not None and c >= best[0] - 1e-9):
                 continue
-            nodes = path_nodes(na, nb)
-            parts = [to_end(locator, polylines, a, na), node_polyline(nodes)]
-            parts.append(to_end(locator, polylines, b, nb)[::-1])
-            best = (c, nodes, np.concatenate(parts, 0))
+            best = (c, na, nb)
     if best is None:
         return None
-    pts = best[2]
+    if best[1] < 0:
+        nodes: list = []
+        pts = locator.piece(polylines[a.edge], a.edge, a.arc, b.arc)
+    else:
+        na, nb = best[1], best[2]
+        nodes = path_nodes(na, nb)
+        pts = np.concatenate([to_end(locator, polylines, a, na), node_polyline(nodes),
+                              to_end(locator, polylines, b, nb)[::-1]], 0)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]) if len(pts) > 1 else \
         np.ones(len(pts), dtype=bool)
     pts = pts[keep]
     length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
-    return Route(list(best[1]), pts, length)
+    return Route(list(nodes), pts, length)

@@ -75,32 +75,44 @@ def path_headings(points: np.ndarray, final_yaw: float | None = None) -> np.ndar
 
 def simplify_polyline(points: np.ndarray, tolerance: float) -> np.ndarray:
     """Indices of the vertices kept by Ramer–Douglas–Peucker in the floor plane (the kept
-    polyline stays within ``tolerance`` of every dropped vertex); first and last always kept."""
+    polyline stays within ``tolerance`` of every dropped vertex); first and last always kept.
+
+    Every open span of one recursion depth is split at once (each interior point's distance to its
+    span's chord in one array pass, the first farthest point of each span by a segmented maximum):
+    the spans are the recursive algorithm's, with the same arithmetic, so the kept vertices are
+    too, and a city route's thousands of points cost a few array passes instead of a Python step
+    per kept vertex. Points must be finite."""
     P = len(points)
     if P <= 2:
         return np.arange(P)
+    xy = np.asarray(points, dtype=np.float64)[:, :2]
+    if not np.all(np.isfinite(xy)):
+        raise ValueError("simplify_polyline: points must be finite")
+    X, Y = xy[:, 0], xy[:, 1]
     keep = np.zeros(P, dtype=bool)
     keep[[0, -1]] = True
-    stack = [(0, P - 1)]
-    xy = np.asarray(points, dtype=np.float64)[:, :2]
-    X, Y = xy[:, 0], xy[:, 1]
-    while stack:
-        a, b = stack.pop()
-        if b <= a + 1:
-            continue
+    A, B = np.array([0]), np.array([P - 1])  # spans (a, b) with interior points a+1..b-1
+    while len(A):
+        inner = B - A - 1
+        first_of = np.cumsum(inner) - inner  # where each span's interior starts in the flat arrays
+        own = np.repeat(np.arange(len(A)), inner)
+        idx = np.arange(int(inner.sum())) - np.repeat(first_of, inner) + A[own] + 1
+        a, b = A[own], B[own]
         sx, sy = X[b] - X[a], Y[b] - Y[a]
         L2 = sx * sx + sy * sy
-        rx, ry = X[a + 1:b] - X[a], Y[a + 1:b] - Y[a]
-        if L2 < 1e-18:
-            d = np.hypot(rx, ry)
-        else:
+        rx, ry = X[idx] - X[a], Y[idx] - Y[a]
+        with np.errstate(divide="ignore", invalid="ignore"):
             t = np.clip((rx * sx + ry * sy) / L2, 0.0, 1.0)
-            d = np.hypot(rx - t * sx, ry - t * sy)
-        i = int(np.argmax(d))
-        if d[i] > tolerance:
-            m = a + 1 + i
-            keep[m] = True
-            stack += [(a, m), (m, b)]
+            d = np.where(L2 < 1e-18, np.hypot(rx, ry), np.hypot(rx - t * sx, ry - t * sy))
+        mx = np.maximum.reduceat(d, first_of)
+        hit = np.flatnonzero(d == np.repeat(mx, inner))
+        far = idx[hit[np.unique(own[hit], return_index=True)[1]]]  # the first farthest point of each span
+        split = mx > tolerance
+        m = far[split]
+        keep[m] = True
+        A, B = np.concatenate([A[split], m]), np.concatenate([m, B[split]])
+        wide = B - A > 1
+        A, B = A[wide], B[wide]
     return np.flatnonzero(keep)
 
 

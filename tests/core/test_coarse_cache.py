@@ -109,3 +109,38 @@ def test_old_keys_are_pruned(tmp_path):
         coarse_cache.load_or_build(tmp_path, "coarse", f"{i:02d}" + "0" * 62, {"x": ("<f4", (1,))},
                                    lambda: {"x": np.zeros(1, np.float32)})
     assert len(cache_files(tmp_path)) == coarse_cache.KEEP
+
+
+def test_lazy_arrays_are_read_from_the_file_not_mapped(tmp_path):
+    rows = np.arange(40, dtype=np.float16).reshape(10, 4)
+    p = tmp_path / "c.lampcache"
+    p.write_bytes(coarse_cache.encode("k", {"x": np.ones(3, np.float32), "rows": rows}))
+    got = coarse_cache.read(p, "k", {"x": ("<f4", (3,)), "rows": ("<f2", (10, 4))}, lazy=("rows",))
+    lazy = got["rows"]
+    assert isinstance(lazy, coarse_cache.FileRows) and coarse_cache.is_mapped(got["x"])
+    assert lazy.nbytes_on_disk == rows.nbytes and len(lazy) == 10
+    pick = np.array([7, 2, 3, 4, 2, 9])  # any order, repeats, runs
+    np.testing.assert_array_equal(lazy.take(pick), rows[pick])
+    np.testing.assert_array_equal(coarse_cache.take(rows, pick), rows[pick])
+    with pytest.raises(IndexError):
+        lazy.take(np.array([10]))
+    only_lazy = coarse_cache.read(p, "k", {"x": ("<f4", (3,)), "rows": ("<f2", (10, 4))}, lazy=("x", "rows"))
+    assert all(isinstance(a, coarse_cache.FileRows) for a in only_lazy.values())
+
+
+def test_sketch_reranks_from_the_file_rows_without_the_field(toy_field, toy_graph, tmp_path, monkeypatch):
+    a = planner(toy_field, toy_graph, tmp_path)
+    ix = a.index
+    assert isinstance(ix.rows, coarse_cache.FileRows) and ix.disk_nbytes() == ix.R * ix.dim * 2 + ix.R * 4
+    mu, kappa = toy_field.predict(ix.row_poses(np.arange(ix.R)))
+    got_mu, got_kappa = ix.exact(np.arange(ix.R))
+    np.testing.assert_allclose(got_mu, mu, atol=2e-3)  # fp16 rows
+    np.testing.assert_allclose(got_kappa, kappa, rtol=1e-6)
+    calls = []
+    monkeypatch.setattr(toy_field, "predict", lambda *x, **k: calls.append(1) or (_ for _ in ()).throw(AssertionError))
+    z = np.random.default_rng(1).normal(size=32).astype(np.float32)
+    res = a.query(z, toy_graph.poses[0])
+    assert res.goal_node >= 0 and not calls  # the re-rank read rows; it never ran the field
+    monkeypatch.undo()
+    m = planner(toy_field, toy_graph, None)  # no cache file: no rows held, the field re-ranks
+    assert m.index.how == "memory" and m.index.rows is None and m.index.disk_nbytes() == 0

@@ -293,3 +293,21 @@ def test_approach_step_moves_the_goal_along_its_optical_axis(toy_field, toy_grap
     assert np.min(np.linalg.norm(p.visited - out[:3], axis=1)) == pytest.approx(1.5)
     with pytest.raises(ValueError, match="approach_m"):
         PlannerConfig(approach_m=-1.0)
+
+
+def test_route_polyline_is_the_edges_polylines_oriented_along_the_route(toy_field, toy_graph):
+    from lamp_core.graph import GraphError
+
+    p = Planner(toy_field, toy_graph, config=PlannerConfig(coarse_sketch_dims=0))
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        s, g = (int(x) for x in rng.integers(0, toy_graph.num_nodes, 2))
+        nodes = p.route(s, g)
+        want = [p.node_pos[nodes[0]][None]]
+        for a, b in zip(nodes[:-1], nodes[1:]):
+            e = next(i for i, (u, v) in enumerate(toy_graph.edges.tolist()) if {u, v} == {a, b})
+            want.append(toy_graph.polyline(e, a)[1:])
+        np.testing.assert_array_equal(p.route_polyline(nodes), np.concatenate(want, 0))
+    far = [0, int(np.argmax(np.linalg.norm(p.node_pos - p.node_pos[0], axis=1)))]
+    with pytest.raises(GraphError, match="not joined"):
+        p.route_polyline(far)
