@@ -39,6 +39,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
 
+    from lamp_core import coarse_index
     from lamp_core.baselines import ram_nbytes
     from lamp_core.bundle import load_bundle
     from lamp_core.encoders import get_encoder
@@ -47,6 +48,7 @@ def main() -> None:
     from lamp_core.planner import PlannerConfig
 
     m = load_bundle(args.bundle)
+    DEFAULT_MOST = coarse_index.RERANK_MOST
     truth = json.loads((Path(args.capture) / "truth.json").read_text())
     starts, start_poses = truth_starts(truth, args.starts)
     scorer = Scorer(truth, starts)
@@ -61,10 +63,13 @@ def main() -> None:
             cfg = PlannerConfig()
         elif form == "exact":
             cfg = PlannerConfig().replace(coarse_sketch_dims=0)
-        else:
-            cfg = PlannerConfig().replace(coarse_sketch_dims=int(form.removeprefix("sketch")))
+        else:  # sketch<r>[x<most>]: r dimensions, at most <most> rows re-ranked a goal (default the module's)
+            r, _, most = form.removeprefix("sketch").partition("x")
+            cfg = PlannerConfig().replace(coarse_sketch_dims=int(r))
+            coarse_index.RERANK_MOST = int(most) if most else DEFAULT_MOST
+        # path: the planner's cache file beside the bundle, as the service loads it (the re-rank reads its rows)
         lm = LampMap(m.meta, m.field, m.graph, traversal=m.traversal, keyframes=m.keyframes, atoms=m.atoms,
-                     planner_config=cfg)
+                     planner_config=cfg, path=m.path)
         t = time.perf_counter()
         pl = lm.planner
         build_s = time.perf_counter() - t

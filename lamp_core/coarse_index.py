@@ -250,7 +250,7 @@ class CoarseIndex:
         return self.field.predict(self.row_poses(rows))
 
     def scores(self, Z: np.ndarray, check: Callable[[int, np.ndarray, np.ndarray, np.ndarray], float | None] | None = None,
-               first: int = RERANK_ROWS, most: int = RERANK_MOST) -> Scores:
+               first: int | None = None, most: int | None = None) -> Scores:
         """The coarse scores of unit goals ``Z [d, B]`` (see the module docstring).
 
         Sketch: per goal the ``m`` best rows by the sketch (``m = first`` first) are re-ranked with the
@@ -258,6 +258,8 @@ class CoarseIndex:
         caller's) gives the least score among its picks when every pick was re-ranked, else None: ``m``
         grows 4× (at most ``most``). A goal is *certified* when no row left out can beat that score
         even at its error bound (then its picks are provably the exact form's)."""
+        first = RERANK_ROWS if first is None else first
+        most = RERANK_MOST if most is None else most
         B = Z.shape[1]
         K, H, S = self.K, self.H, self.S
         A, width = self.approx(Z)

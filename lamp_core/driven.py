@@ -65,14 +65,15 @@ class EdgeLocator:
 
     def __init__(self, node_pos: np.ndarray, edges: np.ndarray, polylines: list[np.ndarray],
                  spacing_m: float = LOCATOR_SPACING_M):
-        self.node_pos = np.asarray(node_pos, dtype=np.float64).reshape(-1, 3)
+        node_pos = np.asarray(node_pos, dtype=np.float64)
+        self.node_pos = node_pos if node_pos.ndim == 2 and node_pos.shape[1] == 3 else node_pos.reshape(-1, 3)  # a view: no copy
         self.edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
         self.lengths = np.zeros(len(polylines))
         # Segments as indices into one array of all polyline points (the loaded graph's own, when its
         # polylines are row slices of one array), not copies of their ends: on a city level the copies
         # were 2.2 MB, as much as the polylines.
         self._pts, starts = _flat_points(polylines)
-        self.starts = np.asarray(starts, dtype=np.int64)
+        self.starts = np.asarray(starts, dtype=np.int32 if len(self._pts) < 2**31 else np.int64)
         """Row of each polyline's first point in :attr:`points` ``[E]``."""
         seg_first, seg_edge, seg_arc = [], [], []
         for e, pl in enumerate(polylines):

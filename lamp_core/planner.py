@@ -134,10 +134,10 @@ class Planner:
         self._adj = graph.adjacency(weighted=True, eps=1e-9)  # [K, K] edge lengths
         keys = np.asarray(graph.edges[:, 0], np.int64) * graph.num_nodes + np.asarray(graph.edges[:, 1], np.int64)
         order = np.argsort(keys, kind="stable")
-        self._edge_keys, self._edge_ids = keys[order], order.astype(np.int64)
+        self._edge_keys, self._edge_ids = keys[order], order.astype(np.int32)
         """Edge ``u·K + v`` (``u < v``) sorted, and the edge of each: a route's edges by one search (a
         dict of a city level's edges held ~3 MB of Python objects)."""
-        self._pl_len = np.fromiter((len(p) for p in graph.polylines), np.int64, len(graph.polylines))
+        self._pl_len = np.fromiter((len(p) for p in graph.polylines), np.int32, len(graph.polylines))
         self._sp_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.device = next(field_model.parameters()).device
 
@@ -325,7 +325,7 @@ class Planner:
             raise GraphError(f"nodes {int(a[bad])} and {int(b[bad])} are not joined by an edge")
         e = self._edge_ids[at]
         fwd = self.graph.edges[e, 0] == a
-        start, length = self.locator.starts[e], self._pl_len[e]
+        start, length = self.locator.starts[e].astype(np.int64), self._pl_len[e].astype(np.int64)
         m = np.maximum(length - 1, 0)  # points each edge adds
         own = np.repeat(np.arange(len(e)), m)
         j = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)  # 0.. within each edge
