@@ -20,6 +20,9 @@ POSE_DIM = 7
 _R_WORLD_OPTICAL_YAW0 = np.array([[0.0, 0.0, 1.0],
                                   [-1.0, 0.0, 0.0],
                                   [0.0, -1.0, 0.0]])
+_Q_WORLD_OPTICAL_YAW0 = tuple(float(v) for v in Rotation.from_matrix(_R_WORLD_OPTICAL_YAW0).as_quat())
+"""The same rotation as a quaternion (xyzw): :func:`camera_quat_from_yaw` of a level camera multiplies
+it by the yaw's (the same quaternion as the matrix path's, within 1e-15)."""
 
 
 def canonicalize_quat(q: np.ndarray) -> np.ndarray:
@@ -66,6 +69,10 @@ def camera_quat_from_yaw(yaw: np.ndarray | float, pitch: np.ndarray | float = 0.
     (rad, counter-clockwise from world +x, REP 103) and is tilted down by ``pitch`` (rad)."""
     yaw = np.asarray(yaw, dtype=np.float64)
     pitch = np.broadcast_to(np.asarray(pitch, dtype=np.float64), yaw.shape)
+    if not np.any(pitch):  # level cameras (every query's): the product yaw ⊗ q0 in closed form
+        c, s = np.cos(yaw / 2), np.sin(yaw / 2)
+        x0, y0, z0, w0 = _Q_WORLD_OPTICAL_YAW0
+        return canonicalize_quat(np.stack([c * x0 - s * y0, c * y0 + s * x0, c * z0 + s * w0, c * w0 - s * z0], -1))
     Rz = Rotation.from_euler("z", yaw.reshape(-1, 1)).as_matrix()  # [N,3,3]
     # Tilt about the camera x axis (right): positive pitch looks down (camera +y is down).
     Rx = Rotation.from_euler("x", -pitch.reshape(-1, 1)).as_matrix()

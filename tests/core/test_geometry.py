@@ -88,3 +88,14 @@ def test_step_along_view_moves_on_the_floor_along_the_optical_axis():
         np.testing.assert_allclose(out[:2], [1.0 + 2.0 * np.cos(yaw), 2.0 + 2.0 * np.sin(yaw)], atol=1e-9)
         np.testing.assert_allclose(out[2:], pose[2:])  # height and orientation kept
         assert out is not pose and pose[0] == 1.0  # the input is not modified
+
+
+def test_level_camera_quaternion_closed_form_matches_the_matrix_path():
+    from scipy.spatial.transform import Rotation
+
+    from lamp_core import geometry as g
+
+    yaws = np.concatenate([np.arange(-32, 33) * np.pi / 16, np.random.default_rng(0).uniform(-7, 7, 500)])
+    Rz = Rotation.from_euler("z", yaws.reshape(-1, 1)).as_matrix()
+    want = g.matrix_to_quat(Rz @ g._R_WORLD_OPTICAL_YAW0)  # the general path at pitch 0
+    np.testing.assert_allclose(g.camera_quat_from_yaw(yaws), want, atol=1e-12)
