@@ -55,6 +55,8 @@ class Replica:
     """Extra ``LAMP_*`` (or other) environment variables."""
     port: int = field(default_factory=free_port)
     proc: subprocess.Popen | None = None
+    workers: int | None = 1
+    """``LAMP_WORKERS`` (one process a replica); None: ``lamp serve``'s default (one per core)."""
 
     @property
     def base(self) -> str:
@@ -69,8 +71,9 @@ class Replica:
         env = {k: v for k, v in os.environ.items() if not k.startswith("LAMP_")}
         env.update({"LAMP_DATA_DIR": str(self.data_dir), "LAMP_DATABASE_URL": self.database_url,
                     "LAMP_VIEWER": "0", "LAMP_DEMO_PRESET": "none", "LAMP_TORCH_THREADS": "1",
-                    "LAMP_WORKERS": "1",  # one process a replica (lamp serve's default is one per core); env overrides
                     "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"})
+        if self.workers is not None:  # one process a replica unless asked (lamp serve's default is one per core)
+            env["LAMP_WORKERS"] = str(self.workers)
         env.update(self.env)
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen([sys.executable, "-m", "app", "serve", "--host", "127.0.0.1",

@@ -24,7 +24,6 @@ import argparse
 import http.client
 import json
 import os
-import shutil
 import signal
 import sys
 import tempfile
@@ -35,7 +34,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rehearse_pg_restart import TEXTS, add_common_args, git_rev, write_results  # noqa: E402
+from rehearse_pg_restart import (TEXTS, add_server_args, rehearsal_main, result_head, server_line,  # noqa: E402
+                                 stop_server)
 from rehearse_slow_clients import start_server  # noqa: E402
 
 PORT = 8727
@@ -105,12 +105,7 @@ def run(args) -> dict:
         for t in threads:
             t.join(60)
     finally:
-        gone.set()
-        if rep is not None:
-            rep.stop()
-            if args.keep_logs and rep.log_path.is_file():
-                shutil.copy(rep.log_path, args.keep_logs / f"drain-{args.label}.log")
-        shutil.rmtree(work, ignore_errors=True)
+        stop_server(rep, args, "drain", work, gone)
 
     def label(r) -> str:
         if r[5]:
@@ -124,8 +119,7 @@ def run(args) -> dict:
     fivexx = [r for r in all_rows if isinstance(r[2], int) and r[2] >= 500 and r[3] != "SHUTTING_DOWN"]
     drain_503 = [r for r in after if r[3] == "SHUTTING_DOWN"]
     exit_s = round(t_exit - t_term, 2)
-    res = {"rehearsal": "drain", "label": args.label, "git": args.code or git_rev(), "server_root": str(args.server_root),
-           "env": args.env, "clients": args.clients, "sigterm_after_s": args.before,
+    res = {**result_head(args, "drain"), "clients": args.clients, "sigterm_after_s": args.before,
            "returncode": rc, "exit_after_sigterm_s": exit_s,
            "before_sigterm": dict(Counter(label(r) for r in before)),
            "in_flight_at_sigterm": dict(Counter(label(r) for r in inflight)),
@@ -147,8 +141,7 @@ def run(args) -> dict:
 def markdown(res: dict) -> str:
     return "\n".join([
         f"# Rehearsal: SIGTERM during a {res['clients']}-client burst ({res['label']})", "",
-        f"Code: `{res['git']}` (server from `{res['server_root']}`); extra env: `{' '.join(res['env']) or 'none'}`. "
-        f"Closed-loop clients on keep-alive connections, tiny demo; SIGTERM after {res['sigterm_after_s']:.0f} s.", "",
+        f"{server_line(res)} Closed-loop clients on keep-alive connections, tiny demo; SIGTERM after {res['sigterm_after_s']:.0f} s.", "",
         "| queries | outcome |", "|---|---|",
         f"| answered before SIGTERM | {res['before_sigterm']} |",
         f"| in flight at SIGTERM | {res['in_flight_at_sigterm']} |",
@@ -165,23 +158,15 @@ def markdown(res: dict) -> str:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description="SIGTERM during a burst of queries (issue 26).")
-    p.add_argument("--label", default="after")
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--before", type=float, default=8.0, help="seconds of load before SIGTERM")
     p.add_argument("--wait", type=float, default=60.0, help="longest wait for the exit (then SIGKILL)")
-    p.add_argument("--port", type=int, default=PORT)
-    p.add_argument("--env", action="append", default=[], help="KEY=VALUE for the server (repeatable)")
-    p.add_argument("--server-root", type=Path, default=ROOT, help="checkout the server runs from")
-    p.add_argument("--ready-timeout", type=float, default=900.0)
-    add_common_args(p)
+    add_server_args(p, PORT)
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    res = run(args)
-    write_results(args, "drain", res, markdown(res))
-    return 0 if res["passed"] else 1
+    return rehearsal_main("drain", parse_args, run, markdown, argv)
 
 
 if __name__ == "__main__":

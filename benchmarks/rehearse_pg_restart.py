@@ -364,6 +364,53 @@ def write_results(args: argparse.Namespace, name: str, res: dict, md: str) -> No
     print(md)
 
 
+# ---------------------------------------------------------------------- rehearsals on one lamp serve
+def add_server_args(p: argparse.ArgumentParser, port: int, workers: int | None = 1) -> None:
+    """Options of a rehearsal on one ``lamp serve`` (``rehearse_slow_clients.start_server``), and the
+    common ones: ``--label``, ``--port``, ``--workers`` (``LAMP_WORKERS``; 0: ``lamp serve``'s default),
+    ``--env``, ``--server-root``, ``--ready-timeout``."""
+    p.add_argument("--label", default="after")
+    p.add_argument("--port", type=int, default=port)
+    p.add_argument("--workers", type=int, default=workers or 0,
+                   help="worker processes (LAMP_WORKERS); 0: lamp serve's default (one per core)")
+    p.add_argument("--env", action="append", default=[], help="KEY=VALUE for the server (repeatable)")
+    p.add_argument("--server-root", type=Path, default=ROOT, help="checkout the server runs from")
+    p.add_argument("--ready-timeout", type=float, default=900.0)
+    add_common_args(p)
+
+
+def server_line(res: dict) -> str:
+    """The report's first sentence: the code, the server's checkout and its extra environment."""
+    return (f"Code: `{res['git']}` (server from `{res['server_root']}`); extra env: "
+            f"`{' '.join(res['env']) or 'none'}`.")
+
+
+def stop_server(rep: Replica | None, args: argparse.Namespace, tag: str, work: Path, *events: threading.Event) -> None:
+    """The end of a rehearsal on one server: set ``events`` (its clients stop), stop the server, keep
+    its log as ``<keep-logs>/<tag>-<label>.log`` when asked, remove the work directory."""
+    for e in events:
+        e.set()
+    if rep is not None:
+        rep.stop()
+        if args.keep_logs and rep.log_path.is_file():
+            shutil.copy(rep.log_path, args.keep_logs / f"{tag}-{args.label}.log")
+    shutil.rmtree(work, ignore_errors=True)
+
+
+def result_head(args: argparse.Namespace, name: str) -> dict[str, Any]:
+    """The first keys of a rehearsal's result: what ran, from which checkout, with what environment."""
+    return {"rehearsal": name, "label": args.label, "git": args.code or git_rev(), "server_root": str(args.server_root),
+            "env": [e for e in args.env if not e.startswith("LAMP_ADMIN_KEYS=")]}
+
+
+def rehearsal_main(name: str, parse, run, markdown, argv: list[str] | None) -> int:
+    """Parse, run, write ``rehearsal_<name>_<label>.{json,md}``; exit status 0 when ``passed``."""
+    args = parse(argv)
+    res = run(args)
+    write_results(args, name, res, markdown(res))
+    return 0 if res["passed"] else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     res = run(args)

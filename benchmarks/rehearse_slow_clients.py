@@ -42,7 +42,8 @@ import app.replicas as replicas  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_replicas import percentile  # noqa: E402
-from rehearse_pg_restart import TEXTS, add_common_args, git_rev, write_results  # noqa: E402
+from rehearse_pg_restart import (TEXTS, add_server_args, rehearsal_main, result_head, server_line,  # noqa: E402
+                                 stop_server)
 
 PORT = 8726
 
@@ -54,7 +55,8 @@ def start_server(args, data: Path) -> replicas.Replica:
     if args.demo_cache is not None and (args.demo_cache / "tiny-seed0" / "demo.json").is_file():
         shutil.copytree(args.demo_cache / "tiny-seed0", data / "demo" / "tiny-seed0")
     replicas.ROOT = args.server_root  # Replica.start runs `python -m app serve` in this directory
-    rep = replicas.Replica("server", data, f"sqlite:///{data}/lamp.db", env=env, port=args.port).start()
+    rep = replicas.Replica("server", data, f"sqlite:///{data}/lamp.db", env=env, port=args.port,
+                           workers=getattr(args, "workers", 1) or None).start()
     rep.wait_ready(args.ready_timeout)
     if args.demo_cache is not None and not (args.demo_cache / "tiny-seed0").exists():
         shutil.copytree(data / "demo" / "tiny-seed0", args.demo_cache / "tiny-seed0")
@@ -175,15 +177,8 @@ def run(args) -> dict:
         slow.join(30)
         alive = rep.proc is not None and rep.proc.poll() is None
     finally:
-        stop.set()
-        stop_slow.set()
-        if rep is not None:
-            rep.stop()
-            if args.keep_logs and rep.log_path.is_file():
-                shutil.copy(rep.log_path, args.keep_logs / f"slow-{args.label}.log")
-        shutil.rmtree(work, ignore_errors=True)
-    res: dict = {"rehearsal": "slow_clients", "label": args.label, "git": args.code or git_rev(),
-                 "server_root": str(args.server_root), "env": args.env, "clients": args.clients,
+        stop_server(rep, args, "slow", work, stop, stop_slow)
+    res: dict = {**result_head(args, "slow_clients"), "clients": args.clients,
                  "slow_connections": args.slow, "trickle_s": args.trickle_s, "seconds": args.seconds, "warmup": args.warmup,
                  "process_alive": alive}
     for kind, pick in (("keep_alive", lambda c: not c.fresh), ("new_connection", lambda c: c.fresh)):
@@ -203,8 +198,7 @@ def run(args) -> dict:
 
 def markdown(res: dict) -> str:
     lines = [f"# Rehearsal: {res['slow_connections']} slow clients trickling headers ({res['label']})", "",
-             f"Code: `{res['git']}` (server from `{res['server_root']}`); extra env: "
-             f"`{' '.join(res['env']) or 'none'}`. {res['clients']} keep-alive clients + 1 opening a new connection "
+             f"{server_line(res)} {res['clients']} keep-alive clients + 1 opening a new connection "
              f"per query, closed loop, tiny demo, {res['warmup']:.0f} s of warm-up, then {res['seconds']:.0f} s per phase; slow connections send one header "
              f"byte every {res['trickle_s']} s and never finish.", "",
              "| clients | phase | queries | by status | p50 ms | p99 ms | max ms |", "|---|---|---|---|---|---|---|"]
@@ -225,26 +219,18 @@ def markdown(res: dict) -> str:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description="Slow clients trickling headers beside normal clients (issue 26).")
-    p.add_argument("--label", default="after")
     p.add_argument("--clients", type=int, default=4, help="keep-alive normal clients (plus one on new connections)")
     p.add_argument("--slow", type=int, default=200)
     p.add_argument("--trickle-s", type=float, default=1.0)
     p.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
     p.add_argument("--max-ratio", type=float, default=2.0)
     p.add_argument("--warmup", type=float, default=5.0, help="seconds of queries before the baseline counts")
-    p.add_argument("--port", type=int, default=PORT)
-    p.add_argument("--env", action="append", default=[], help="KEY=VALUE for the server (repeatable)")
-    p.add_argument("--server-root", type=Path, default=ROOT, help="checkout the server runs from")
-    p.add_argument("--ready-timeout", type=float, default=900.0)
-    add_common_args(p)
+    add_server_args(p, PORT)
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    res = run(args)
-    write_results(args, "slow_clients", res, markdown(res))
-    return 0 if res["passed"] else 1
+    return rehearsal_main("slow_clients", parse_args, run, markdown, argv)
 
 
 if __name__ == "__main__":
