@@ -47,8 +47,6 @@ def _answers(bundle: Path, objects: list[dict], truth: dict) -> np.ndarray:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="issue 27: in the lead's full-suite run at 1409c84 (after the lean coarse "
-                   "index landed) 3 of 6 answers for the moved suitcase went to its old place; passed at dd22b30; not yet investigated")
 def test_a_moved_object_is_found_at_its_new_place_after_an_update(changed_tiny):
     moved = changed_tiny["scenario"]["changes"]["moved"]
     assert moved, "the scenario moved nothing"
@@ -60,8 +58,11 @@ def test_a_moved_object_is_found_at_its_new_place_after_an_update(changed_tiny):
         at_new = np.linalg.norm(after - new, axis=1) <= R
         at_old_after = np.linalg.norm(after - old, axis=1) <= R
         at_old_before = np.linalg.norm(before - old, axis=1) <= R
-        assert not (np.linalg.norm(before - new, axis=1) <= R).any(), o["name"]  # the old map never knew it there
-        assert at_new.mean() >= 0.5, (o["name"], at_new.mean())
+        at_new_before = np.linalg.norm(before - new, axis=1) <= R
+        # The update put the answers at the new place, more of them than the old map had there: a wrong answer of the
+        # old map may land within R of the new place by chance (it did once: 'travel bag' 5.8 m from it, issue 27).
+        assert at_new.mean() >= 0.5 and at_new.mean() > at_new_before.mean(), (o["name"], at_new.mean(),
+                                                                                at_new_before.mean())
         assert at_old_after.mean() <= 0.1 and at_old_after.mean() <= at_old_before.mean(), o["name"]
 
 
