@@ -77,7 +77,9 @@ def test_node_cache_matches_fresh_field_evaluation(tmp_path, toy_field, toy_grap
         turned[:, 3:] = (R * Rotation.from_quat(turned[:, 3:])).as_quat()
         fresh, _ = m.field.predict(turned)
         sims.append(fresh @ z)
-    np.testing.assert_allclose(m.node_similarities(z), np.max(sims, axis=0), atol=1e-5)
+    # The coarse index's exact rows are the field's means stored in fp16 (lamp_core.coarse_index): a
+    # unit goal's cosine with one is within 2^-11 (fp16's relative rounding) of the float32 field's.
+    np.testing.assert_allclose(m.node_similarities(z), np.max(sims, axis=0), atol=2.0 ** -11)
 
 
 def test_hash_mismatch_refused(tmp_path, toy_field, toy_graph):
