@@ -1,6 +1,7 @@
-"""The vMF mixture head on a tuning seed: field-only success (keyframes off) for C = 1, 2, 3 components.
+"""The vMF mixture head on one seed: field-only success (keyframes off) for C = 1, 2, 3 components.
 
-One simulated site (a tuning seed; held-out seeds are for ``lamp bench paper``), the bench's own
+One simulated site (choose on the tuning seeds 0 and 4; held-out seeds 1-3 only to confirm a choice
+made there; pool seeds with ``benchmarks/field_mixture_pool.py``), the bench's own
 machinery (``lamp_core.bench.run.SeedRun``: the bench preset's build, queries, starts and scoring,
 so a row here is the row ``lamp bench paper`` would give on this seed): for each component count C
 the campus build with ``field_overrides.components = C`` is built once (or taken from ``--bundle``),
@@ -77,22 +78,44 @@ def build_overrides(c: int, early_stop: bool, extra: dict) -> dict:
 
 def paired(a: list[dict], b: list[dict], cls: str | None, n: int = 2000, seed: int = 0) -> dict | None:
     """SR(a) - SR(b) over the same present queries (rows in the same order) of size class ``cls``
-    (None: all), with 95% percentile bootstrap intervals: ``ci_queries`` resampling queries,
-    ``ci_objects`` resampling objects (each with all its queries; queries of one object are not
-    independent). None when the rows do not align."""
+    (None: all), with 95% percentile bootstrap intervals (:func:`paired_groups`). None when the rows
+    do not align."""
+    g = aligned(a, b, cls)
+    return None if g is None else paired_groups([g], n, seed)
+
+
+def aligned(a: list[dict], b: list[dict], cls: str | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(success differences, object ids)`` of the queries of class ``cls`` that rows ``a`` and ``b``
+    share in the same order (None when they do not align)."""
     keep = [i for i, r in enumerate(a) if cls is None or r["size_class"] == cls]
     if len(a) != len(b) or not keep or any(a[i]["object"] != b[i]["object"] for i in keep):
         return None
-    d = np.array([float(a[i]["success"]) - float(b[i]["success"]) for i in keep])
-    objs = np.array([str(a[i]["object"]) for i in keep])
+    return (np.array([float(a[i]["success"]) - float(b[i]["success"]) for i in keep]),
+            np.array([str(a[i]["object"]) for i in keep]))
+
+
+def paired_groups(groups: list[tuple[np.ndarray, np.ndarray]], n: int = 2000, seed: int = 0) -> dict:
+    """The pooled mean of per-query differences ``groups`` (one ``(diffs, object ids)`` per seed) with
+    95% percentile bootstrap intervals: ``ci_queries`` resampling queries within each seed,
+    ``ci_objects`` resampling objects within each seed (each with all its queries: queries of one
+    object are not independent)."""
     rng = np.random.default_rng(seed)
-    q = d[rng.integers(0, len(d), size=(n, len(d)))].mean(1)
-    names = sorted(set(objs))
-    sums = np.array([d[objs == o].sum() for o in names])
-    counts = np.array([(objs == o).sum() for o in names])
-    pick = rng.integers(0, len(names), size=(n, len(names)))
-    o = sums[pick].sum(1) / counts[pick].sum(1)
-    return {"diff": float(d.mean()), "n": int(len(d)), "objects": len(names),
+    total = sum(len(d) for d, _ in groups)
+    q = np.zeros(n)
+    o_sum, o_cnt = np.zeros(n), np.zeros(n)
+    names_all = 0
+    for d, objs in groups:
+        q += d[rng.integers(0, len(d), size=(n, len(d)))].sum(1)
+        names = sorted(set(objs))
+        names_all += len(names)
+        sums = np.array([d[objs == o].sum() for o in names])
+        counts = np.array([(objs == o).sum() for o in names])
+        pick = rng.integers(0, len(names), size=(n, len(names)))
+        o_sum += sums[pick].sum(1)
+        o_cnt += counts[pick].sum(1)
+    q /= total
+    o = o_sum / o_cnt
+    return {"diff": float(np.concatenate([d for d, _ in groups]).mean()), "n": int(total), "objects": names_all,
             "ci_queries": [float(np.quantile(q, 0.025)), float(np.quantile(q, 0.975))],
             "ci_objects": [float(np.quantile(o, 0.025)), float(np.quantile(o, 0.975))]}
 
@@ -228,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
                  "build_extra": extra, "builds": [build_label(*b) for b in builds],
                  "present_queries": len(sr.present) * len(sr.start_poses), "absent_queries": len(sr.z_absent),
                  "success_radius_m": float(sr.truth["success_radius_m"]), "rows": [], "memory": [],
-                 "paired": []}
+                 "paired": [], "queries": [{"object": obj["id"], "size_class": obj["size_class"]}
+                                           for obj, _ in sr.present for _ in sr.start_poses]}
     answers: dict[tuple[str, str], list[dict]] = {}  # (row, build label) -> present rows
 
     def record(name: str, c: int | None, method, info: dict, label: str | None = None, **kw) -> None:
