@@ -13,8 +13,12 @@ FROM python:3.11.7-slim-bookworm
 # Where torch and torchvision come from (same versions as the lock; the CPU build).
 ARG LAMP_TORCH_INDEX=https://download.pytorch.org/whl/cpu
 
+# MALLOC_ARENA_MAX=2: glibc's per-thread malloc arenas (up to 8 per core) fragment a server that loads
+# and evicts many levels from its thread pool; two arenas cut the peak RSS of 50 campus levels under
+# LAMP_MAP_MEMORY_MB=512 from 1300 to 1250 MB (benchmarks/results/many_sites_campus_50_arena2.md).
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
+    MALLOC_ARENA_MAX=2 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     HF_HUB_OFFLINE=1 \
