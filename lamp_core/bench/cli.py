@@ -181,7 +181,7 @@ def add_bench_subparser(sub) -> None:
     p = bs.add_parser("paper", help="the paper's comparisons: grid/node baselines, node selection, ablations, seeds",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--preset", default="tiny", choices=presets.names("bench"), help=presets.describe("bench"))
-    p.add_argument("--seeds", default="1,2,3", help="simulator seeds of the sites (seed 0 is for tuning)")
+    p.add_argument("--seeds", default="1,2,3", help="simulator seeds of the sites (seeds 0 and 4 are for tuning; 1-3 held out, 5-7 fresh)")
     p.add_argument("--out", default=None, help="output directory (default: bench-<preset>)")
     p.add_argument("--cache", default=None,
                    help="cache of sites and builds (default: $LAMP_BENCH_CACHE or ~/.cache/lamp/bench)")
