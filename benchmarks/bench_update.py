@@ -38,7 +38,7 @@ from lamp_core.bundle import load_bundle  # noqa: E402
 from lamp_core.capture import Capture, read_capture, write_capture  # noqa: E402
 from lamp_core.encoders import get_encoder  # noqa: E402
 from lamp_core.evaluate import truth_starts  # noqa: E402
-from lamp_core.sim.scenario import write_scenario  # noqa: E402
+from lamp_core.sim.scenario import ScenarioConfig, write_scenario  # noqa: E402
 from lamp_core.threads import set_threads  # noqa: E402
 from lamp_core.update import UpdateConfig, update_map  # noqa: E402
 
@@ -127,8 +127,6 @@ def paired_ci(a: list[dict], b: list[dict], key: str, n_boot: int = 2000, seed: 
 def run_scenario(kind: str, args, cfg: UpdateConfig) -> dict:
     work = Path(args.work) / f"{args.preset}-{kind}-seed{args.seed}"
     if not (work / "scenario.json").is_file():
-        from lamp_core.sim.scenario import ScenarioConfig
-
         write_scenario(work, args.preset, args.seed, kind,
                        scenario=ScenarioConfig(kind=kind, **json.loads(args.scenario_config)))
     if not (work / "union" / "capture.json").is_file():

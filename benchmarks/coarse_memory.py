@@ -26,6 +26,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lamp_core import coarse_index
+from lamp_core.baselines import ram_nbytes
+from lamp_core.bundle import load_bundle
+from lamp_core.encoders import get_encoder
+from lamp_core.evaluate import Scorer, truth_starts
+from lamp_core.lampmap import LampMap
+from lamp_core.planner import PlannerConfig
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -39,13 +47,6 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
 
-    from lamp_core import coarse_index
-    from lamp_core.baselines import ram_nbytes
-    from lamp_core.bundle import load_bundle
-    from lamp_core.encoders import get_encoder
-    from lamp_core.evaluate import Scorer, truth_starts
-    from lamp_core.lampmap import LampMap
-    from lamp_core.planner import PlannerConfig
 
     m = load_bundle(args.bundle)
     DEFAULT_MOST = coarse_index.RERANK_MOST

@@ -123,6 +123,8 @@ def paired_groups(groups: list[tuple[np.ndarray, np.ndarray]], n: int = 2000, se
 def memory_of(bundle: Path, z: np.ndarray, start: np.ndarray) -> dict:
     """A fresh load of ``bundle`` (the default planner: field + keyframes) after one query: its
     resident bytes by part (``LampMap.resident_breakdown``) and its bytes at rest (``served_bytes``)."""
+    # lamp_core (and torch) only where a build is measured: field_mixture_pool.py and the tests import
+    # this module's helpers without them (module doc of main's imports).
     from lamp_core.bundle import load_bundle
 
     lm = load_bundle(bundle)
@@ -223,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
 
+    # torch and lamp_core are imported here, not at the top: field_mixture_pool.py and the tests import
+    # this module's helpers (paired differences, parsing) without paying for torch.
     import torch
 
     torch.set_num_threads(args.threads)

@@ -37,7 +37,7 @@ def queries_of(doc: dict, queries_per_object: int | None = None, starts: int | N
     if doc.get("queries"):
         return doc["queries"]
     if queries_per_object is None or starts is None:
-        from lamp_core.bench.config import BENCH_PRESETS
+        from lamp_core.bench.config import BENCH_PRESETS  # late: pooling reads JSON; the bench's presets only when a result lacks its queries
 
         bp = BENCH_PRESETS[doc["preset"]]
         queries_per_object, starts = bp.queries_per_object, bp.starts

@@ -60,6 +60,7 @@ from bench_replicas import percentile  # noqa: E402
 from rehearse_pg_restart import (KEY, TEXTS, add_server_args, rehearsal_main, result_head,  # noqa: E402
                                  server_line, stop_server)
 from rehearse_slow_clients import start_server  # noqa: E402
+from app.replicas import free_port  # noqa: E402
 
 PORT = 8728
 SYNC_INTERVAL_S = 0.5
@@ -68,6 +69,8 @@ SYNC_INTERVAL_S = 0.5
 
 def scenario_drive(args, work: Path) -> tuple[Path, dict]:
     """The change scenario of the demo's preset and seed: ``(update capture dir, scenario.json)``."""
+    # late: the simulator (torch, the text encoder) is loaded into the load generator only here, once,
+    # to write the drive; the measured part of the run keeps a light client process.
     from lamp_core.sim.scenario import ScenarioConfig, write_scenario
 
     cache = args.scenario_cache / f"{args.preset}-seed0-{args.scenario}" if args.scenario_cache else None
@@ -385,8 +388,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = p.parse_args(argv)
     args.env = [*args.env, f"LAMP_DEMO_PRESET={args.preset}"]
     if args.viewer:
-        from app.replicas import free_port
-
         args.env += ["LAMP_VIEWER=1", f"LAMP_VIEWER_PORT={free_port()}"]
     return args
 

@@ -19,6 +19,8 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .graph import GraphError
+
 LOCATOR_SPACING_M = 1.0
 """Spacing (m) of the index points along the polylines: the nearest index point is within
 half of it of the nearest polyline point, and the answer is then projected exactly."""
@@ -73,8 +75,16 @@ class EdgeLocator:
         # polylines are row slices of one array), not copies of their ends: on a city level the copies
         # were 2.2 MB, as much as the polylines.
         self._pts, starts = _flat_points(polylines)
-        self.starts = np.asarray(starts, dtype=np.int32 if len(self._pts) < 2**31 else np.int64)
+        idx = np.int32 if len(self._pts) < 2**31 else np.int64
+        self.starts = np.asarray(starts, dtype=idx)
         """Row of each polyline's first point in :attr:`points` ``[E]``."""
+        self.counts = np.fromiter((len(p) for p in polylines), idx, len(polylines))
+        """Points of each polyline ``[E]``."""
+        keys = self.edges[:, 0] * len(self.node_pos) + self.edges[:, 1]
+        order = np.argsort(keys, kind="stable")
+        self._edge_keys, self._edge_ids = keys[order], order.astype(idx)
+        """Edge keys ``u·K + v`` (``u < v``) sorted, and the edge of each: a route's edges by one search
+        (the graph's ``edge_lookup`` dict of a city level held ~3 MB of Python objects)."""
         seg_first, seg_edge, seg_arc = [], [], []
         for e, pl in enumerate(polylines):
             pl = np.asarray(pl, dtype=np.float64)
@@ -116,6 +126,30 @@ class EdgeLocator:
     def seg_b(self) -> np.ndarray:
         """``[G, 3]`` the last point of every segment (computed)."""
         return self._pts[self._seg + 1] if len(self._seg) else np.zeros((0, 3))
+
+    def node_route(self, nodes) -> np.ndarray:
+        """The driven points of a node route ``[P, 3]``: the first node's position, then each edge's
+        polyline (oriented from the node it leaves) without its first point, gathered from
+        :attr:`points` at once (a loop over a city route's ~300 edges cost ~7 ms)."""
+        nv = np.asarray(nodes, dtype=np.int64).reshape(-1)
+        head = self.node_pos[nv[0]][None]
+        if len(nv) < 2:
+            return head.copy()
+        a, b = nv[:-1], nv[1:]
+        key = np.minimum(a, b) * len(self.node_pos) + np.maximum(a, b)
+        at = np.searchsorted(self._edge_keys, key, side="right") - 1  # the last of equal keys, as a dict kept
+        bad = (at < 0) | (self._edge_keys[np.maximum(at, 0)] != key)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise GraphError(f"nodes {int(a[i])} and {int(b[i])} are not joined by an edge")
+        e = self._edge_ids[at]
+        fwd = self.edges[e, 0] == a
+        start, length = self.starts[e].astype(np.int64), self.counts[e].astype(np.int64)
+        m = np.maximum(length - 1, 0)  # points each edge adds
+        own = np.repeat(np.arange(len(e)), m)
+        j = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)  # 0.. within each edge
+        idx = np.where(fwd[own], start[own] + 1 + j, start[own] + length[own] - 2 - j)
+        return np.concatenate([head, self._pts[idx]], 0)
 
     def locate(self, position) -> GraphPoint:
         """The point of the graph nearest ``position`` (``[>=2]``, floor plane)."""

@@ -33,7 +33,6 @@ from .fine import FineStage
 from .mixture import SCORE_MIN_WEIGHT, best_component_scores, scoring_directions
 from .planner_config import PlannerConfig
 from .geometry import quat_to_matrix, yaw_from_camera_quat
-from .graph import GraphError
 
 if TYPE_CHECKING:  # pragma: no cover
     from .graph import TopoGraph
@@ -132,12 +131,6 @@ class Planner:
         self._visited_tree_xy = cKDTree(self.visited[:, :2])
         self.fine_stage = FineStage(field_model, self.visited, self._offsets)
         self._adj = graph.adjacency(weighted=True, eps=1e-9)  # [K, K] edge lengths
-        keys = np.asarray(graph.edges[:, 0], np.int64) * graph.num_nodes + np.asarray(graph.edges[:, 1], np.int64)
-        order = np.argsort(keys, kind="stable")
-        self._edge_keys, self._edge_ids = keys[order], order.astype(np.int32)
-        """Edge ``u·K + v`` (``u < v``) sorted, and the edge of each: a route's edges by one search (a
-        dict of a city level's edges held ~3 MB of Python objects)."""
-        self._pl_len = np.fromiter((len(p) for p in graph.polylines), np.int32, len(graph.polylines))
         self._sp_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.device = next(field_model.parameters()).device
 
@@ -310,27 +303,8 @@ class Planner:
         return path[::-1]
 
     def route_polyline(self, nodes: list[int]) -> np.ndarray:
-        """The driven points of a node route ``[P, 3]``: the first node's position, then each edge's
-        polyline (oriented from the node it leaves) without its first point. One gather from the
-        polylines' flat array (a loop over a city route's ~300 edges cost ~7 ms)."""
-        nv = np.asarray(nodes, dtype=np.int64).reshape(-1)
-        head = self.node_pos[nv[0]][None]
-        if len(nv) < 2:
-            return head.copy()
-        a, b = nv[:-1], nv[1:]
-        key = np.minimum(a, b) * self.graph.num_nodes + np.maximum(a, b)
-        at = np.searchsorted(self._edge_keys, key, side="right") - 1  # the last of equal keys, as a dict kept
-        if np.any(at < 0) or np.any(self._edge_keys[np.maximum(at, 0)] != key):
-            bad = int(np.flatnonzero((at < 0) | (self._edge_keys[np.maximum(at, 0)] != key))[0])
-            raise GraphError(f"nodes {int(a[bad])} and {int(b[bad])} are not joined by an edge")
-        e = self._edge_ids[at]
-        fwd = self.graph.edges[e, 0] == a
-        start, length = self.locator.starts[e].astype(np.int64), self._pl_len[e].astype(np.int64)
-        m = np.maximum(length - 1, 0)  # points each edge adds
-        own = np.repeat(np.arange(len(e)), m)
-        j = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)  # 0.. within each edge
-        idx = np.where(fwd[own], start[own] + 1 + j, start[own] + length[own] - 2 - j)
-        return np.concatenate([head, self.locator.points[idx]], 0)
+        """The driven points of a node route ``[P, 3]`` (:meth:`lamp_core.driven.EdgeLocator.node_route`)."""
+        return self.locator.node_route(nodes)
 
     def top_candidates(self, sims: np.ndarray, k: int) -> list[int]:
         """The ``k`` best nodes by ``sims [K]``, each at least ``candidate_separation_m`` from the

@@ -13,8 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
+from fastapi.testclient import TestClient
 
 from app import slots
+from app.main import create_app
 
 HELPER = """
 import sys
@@ -117,10 +119,6 @@ def test_a_slot_counts_only_the_marker_of_its_live_holder(hold_slot0):
 
 
 def test_readyz_and_healthz_wait_for_every_worker(make_settings, hold_slot0):
-    from fastapi.testclient import TestClient
-
-    from app.main import create_app
-
     d = hold_slot0
     app = create_app(make_settings(workers=2, worker_slot=0))
     w = Worker(d)

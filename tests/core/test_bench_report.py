@@ -8,10 +8,12 @@ import json
 import numpy as np
 import pytest
 
+from lamp_core.bench.cli import merge_results
 from lamp_core.bench.config import HEADLINE, PAPER_LAMP
 from lamp_core.bench.found import balanced_threshold, calibrate, load_thresholds, write_thresholds
 from lamp_core.bench.report import (_absent_stats, aggregate, best_equal_memory, claims_table, fine_moves,
-                                    is_memory_matched, paired_difference, render_markdown, verdict)
+                                    is_memory_matched, paired_difference, render_markdown, source_sentence,
+                                    verdict)
 
 from test_bench import _fixture_doc
 
@@ -187,7 +189,6 @@ def test_memory_section_sets_rest_beside_ram():
 
 
 def test_results_of_seeds_run_apart_merge(tmp_path):
-    from lamp_core.bench.cli import merge_results
     from lamp_core.errors import ConfigError
 
     doc = _fixture_doc()
@@ -206,8 +207,6 @@ def test_results_of_seeds_run_apart_merge(tmp_path):
 
 
 def test_a_merged_report_names_each_runs_commit():
-    from lamp_core.bench.cli import merge_results
-    from lamp_core.bench.report import source_sentence
 
     doc = _fixture_doc()
     a, b = json.loads(json.dumps(doc)), json.loads(json.dumps(doc))

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from lamp_core import geometry as g
 from lamp_core.errors import LampError
@@ -91,10 +92,6 @@ def test_step_along_view_moves_on_the_floor_along_the_optical_axis():
 
 
 def test_level_camera_quaternion_closed_form_matches_the_matrix_path():
-    from scipy.spatial.transform import Rotation
-
-    from lamp_core import geometry as g
-
     yaws = np.concatenate([np.arange(-32, 33) * np.pi / 16, np.random.default_rng(0).uniform(-7, 7, 500)])
     Rz = Rotation.from_euler("z", yaws.reshape(-1, 1)).as_matrix()
     want = g.matrix_to_quat(Rz @ g._R_WORLD_OPTICAL_YAW0)  # the general path at pitch 0

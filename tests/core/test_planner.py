@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from lamp_core.errors import QueryError
 from lamp_core.geometry import camera_quat_from_yaw
-from lamp_core.graph import TopoGraph
+from lamp_core.graph import GraphError, TopoGraph
 from lamp_core.planner import Planner, PlannerConfig
 
 
@@ -296,8 +296,6 @@ def test_approach_step_moves_the_goal_along_its_optical_axis(toy_field, toy_grap
 
 
 def test_route_polyline_is_the_edges_polylines_oriented_along_the_route(toy_field, toy_graph):
-    from lamp_core.graph import GraphError
-
     p = Planner(toy_field, toy_graph, config=PlannerConfig(coarse_sketch_dims=0))
     rng = np.random.default_rng(3)
     for _ in range(20):
