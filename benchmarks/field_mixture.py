@@ -135,6 +135,82 @@ def memory_of(bundle: Path, z: np.ndarray, start: np.ndarray) -> dict:
             "resident_over_served": res["total"] / served if served else None}
 
 
+def output_args(ap: argparse.ArgumentParser) -> None:
+    """The arguments every per-seed script of these results takes: the name, torch threads, where to write."""
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
+
+
+def seed_run(preset: str, seed: int, work: Path, capture: Path | None, threads: int = 1):
+    """The bench's ``SeedRun`` of ``preset``/``seed`` under ``work`` (torch on ``threads`` threads);
+    with ``capture``: that capture (linked as ``work/capture``), not a fresh simulation."""
+    # torch and lamp_core are imported here, not at the top: field_mixture_pool.py and the tests import
+    # this module's helpers (paired differences, parsing) without paying for torch.
+    import torch
+
+    torch.set_num_threads(threads)
+    from lamp_core.bench import run as bench_run
+    from lamp_core.bench.config import BENCH_PRESETS
+
+    work.mkdir(parents=True, exist_ok=True)
+    if capture is not None:
+        cap = work / "capture"
+        if not cap.exists():
+            cap.symlink_to(capture.resolve())
+        bench_run.cached_site = lambda *a, **k: cap  # the given capture, not a fresh simulation
+    return bench_run.SeedRun(BENCH_PRESETS[preset], seed, work, progress=False)
+
+
+def seed_doc(sr, preset: str, seed: int, capture: Path | None, **extra) -> dict:
+    """The result document's head for one seed: sizes, and the present queries in the order asked."""
+    return {"preset": preset, "seed": seed, "capture": str(capture or sr.cap_dir), **extra,
+            "present_queries": len(sr.present) * len(sr.start_poses), "absent_queries": len(sr.z_absent),
+            "success_radius_m": float(sr.truth["success_radius_m"]), "rows": [], "memory": [], "paired": [],
+            "queries": [{"object": obj["id"], "size_class": obj["size_class"]}
+                        for obj, _ in sr.present for _ in sr.start_poses]}
+
+
+def asked_row(sr, method, info: dict, **fields) -> tuple[dict, list[dict]]:
+    """``(row, present answers)``: ``method`` asked every query of ``sr``; the row holds ``fields``,
+    SR easy / hard / all, the absent-target figures, bytes at rest, seconds and each query's success."""
+    from lamp_core.bench.report import _absent_stats
+
+    t = time.perf_counter()
+    rows, absent, _ = sr.ask(method)
+    ab = _absent_stats(rows, absent)
+    row = {**fields, "sr_easy": _sr(rows, "large"), "sr_hard": _sr(rows, "small"), "sr_all": _sr(rows, None),
+           "bytes_at_rest": info.get("bytes_at_rest"), "auc_score": ab["auc"],
+           "auc_confidence": ab["auc_confidence"], "found_present": ab["found_present"],
+           "rejected_absent": ab["rejected_absent"], "ask_s": time.perf_counter() - t,
+           "success": [int(r["success"]) for r in rows]}
+    print(json.dumps({k: v for k, v in row.items() if k != "success"}), flush=True)
+    return row, rows
+
+
+def add_paired(doc: dict, name: str, label: str, ref: str, rows: list[dict], ref_rows: list[dict] | None) -> None:
+    """Append to ``doc["paired"]`` row ``name`` of build ``label`` minus ``ref``'s answers (easy, hard, all)."""
+    if ref_rows is None:
+        return
+    pd = {sub: paired(rows, ref_rows, cls) for sub, cls in (("easy", "large"), ("hard", "small"), ("all", None))}
+    doc["paired"].append({"row": name, "build": label, "minus": ref, **pd})
+
+
+def write_doc(doc: dict, out_dir: Path, name: str, script: str, argv: list[str] | None, t0: float,
+              md_of=None) -> None:
+    """Stamp ``doc`` (seconds since ``t0``, commit, load, command) and write ``field_mixture_<name>.json``
+    and its markdown (``md_of(doc)``, default :func:`render`) under ``out_dir``."""
+    doc["seconds"] = time.perf_counter() - t0
+    doc["commit"] = _commit()
+    doc["load_avg"] = list(os.getloadavg())
+    doc["command"] = f"python {script} " + " ".join(argv if argv is not None else sys.argv[1:])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = out_dir / f"field_mixture_{name}"
+    base.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
+    base.with_suffix(".md").write_text((md_of or render)(doc))
+    print(f"wrote {base}.json/.md ({doc['seconds']:.0f} s)")
+
+
 SEED_KINDS = {0: "tuning seed", 4: "tuning seed", 1: "held-out seed", 2: "held-out seed", 3: "held-out seed"}
 
 
@@ -220,59 +296,28 @@ def main(argv: list[str] | None = None) -> int:
                     help="field-only and default rows (C > 1) scoring a pose by max(dominant cos, best minor cos - penalty) "
                          "for each of these penalties (comma-separated; the planner's coarse scores patched here)")
     ap.add_argument("--rows", default="field,headings,default", help="which of field,headings,default,fine to ask")
-    ap.add_argument("--name", required=True)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--out-dir", type=Path, default=ROOT / "benchmarks" / "results")
+    output_args(ap)
     args = ap.parse_args(argv)
 
-    # torch and lamp_core are imported here, not at the top: field_mixture_pool.py and the tests import
-    # this module's helpers (paired differences, parsing) without paying for torch.
-    import torch
-
-    torch.set_num_threads(args.threads)
-    from lamp_core.baselines import ram_nbytes
-    from lamp_core.bench import run as bench_run
-    from lamp_core.bench.config import BENCH_PRESETS, Variant
-    from lamp_core.bench.report import _absent_stats
-    from lamp_core.bundle import load_bundle
-    from lamp_core.bench.config import canonical
-
-    work = args.work
-    work.mkdir(parents=True, exist_ok=True)
-    preset = BENCH_PRESETS[args.preset]
-    if args.capture is not None:
-        cap = work / "capture"
-        if not cap.exists():
-            cap.symlink_to(args.capture.resolve())
-        bench_run.cached_site = lambda *a, **k: cap  # the given capture, not a fresh simulation
     t0 = time.perf_counter()
-    sr = bench_run.SeedRun(preset, args.seed, work, progress=False)
+    sr = seed_run(args.preset, args.seed, args.work, args.capture, args.threads)
+    from lamp_core.baselines import ram_nbytes  # lamp_core after seed_run set torch's threads
+    from lamp_core.bench.config import Variant, canonical
+    from lamp_core.bundle import load_bundle
+
     builds = [parse_build(b) for b in args.components.split(",")]
     given = {parse_build(k): Path(v) for k, v in (b.split("=", 1) for b in args.bundle)}
     extra = json.loads(args.build_extra)
     mws = [float(w) for w in args.min_weights.split(",")]
-    doc: dict = {"preset": args.preset, "seed": args.seed, "capture": str(args.capture or sr.cap_dir),
-                 "build_extra": extra, "builds": [build_label(*b) for b in builds],
-                 "present_queries": len(sr.present) * len(sr.start_poses), "absent_queries": len(sr.z_absent),
-                 "success_radius_m": float(sr.truth["success_radius_m"]), "rows": [], "memory": [],
-                 "paired": [], "queries": [{"object": obj["id"], "size_class": obj["size_class"]}
-                                           for obj, _ in sr.present for _ in sr.start_poses]}
+    doc = seed_doc(sr, args.preset, args.seed, args.capture, build_extra=extra,
+                   builds=[build_label(*b) for b in builds])
     answers: dict[tuple[str, str], list[dict]] = {}  # (row, build label) -> present rows
 
     def record(name: str, c: int | None, method, info: dict, label: str | None = None, **kw) -> None:
-        t = time.perf_counter()
-        rows, absent, _ = sr.ask(method)
-        ab = _absent_stats(rows, absent)
-        row = {"row": name, "build": label, "components": c, **kw, "sr_easy": _sr(rows, "large"),
-               "sr_hard": _sr(rows, "small"), "sr_all": _sr(rows, None), "bytes_at_rest": info.get("bytes_at_rest"),
-               "auc_score": ab["auc"], "auc_confidence": ab["auc_confidence"],
-               "found_present": ab["found_present"], "rejected_absent": ab["rejected_absent"],
-               "ask_s": time.perf_counter() - t}
+        row, rows = asked_row(sr, method, info, row=name, build=label, components=c, **kw)
         if kw.get("min_weight") in (None, mws[0]) and "minor_penalty" not in kw:
             answers.setdefault((name, label or name), rows)
-        row["success"] = [int(r["success"]) for r in rows]
         doc["rows"].append(row)
-        print(json.dumps({k: v for k, v in row.items() if k != "success"}), flush=True)
 
     dense = Variant("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"})
     for bi, (c, early) in enumerate(builds):
@@ -338,19 +383,8 @@ def main(argv: list[str] | None = None) -> int:
         if name != dense.name and (dense.name, dense.name) in answers:
             refs.append((dense.name, answers[dense.name, dense.name]))
         for ref, rb in refs:
-            if rb is None:
-                continue
-            pd = {sub: paired(rows, rb, cls) for sub, cls in (("easy", "large"), ("hard", "small"), ("all", None))}
-            doc["paired"].append({"row": name, "build": label, "minus": ref, **pd})
-    doc["seconds"] = time.perf_counter() - t0
-    doc["commit"] = _commit()
-    doc["load_avg"] = list(os.getloadavg())
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    base = args.out_dir / f"field_mixture_{args.name}"
-    doc["command"] = "python benchmarks/field_mixture.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    base.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
-    base.with_suffix(".md").write_text(render(doc))
-    print(f"wrote {base}.json/.md ({doc['seconds']:.0f} s)")
+            add_paired(doc, name, label, ref, rows, rb)
+    write_doc(doc, args.out_dir, args.name, "benchmarks/field_mixture.py", argv, t0)
     return 0
 
 

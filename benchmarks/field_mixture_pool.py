@@ -49,8 +49,10 @@ def queries_of(doc: dict, queries_per_object: int | None = None, starts: int | N
     return out
 
 
-def pool(docs: list[dict], queries: list[list[dict]], n: int = 2000) -> dict:
-    """The pooled document of per-seed results ``docs`` with their present ``queries``."""
+def pool(docs: list[dict], queries: list[list[dict]], n: int = 2000, also: tuple[str, ...] = ()) -> dict:
+    """The pooled document of per-seed results ``docs`` with their present ``queries``; every row is
+    paired with the first build's same row, with each build of ``also`` (its same row) and with the
+    dense node map."""
     per: dict[tuple[str, str], dict[int, dict]] = {}  # (row, build) -> seed -> row
     for doc, qs in zip(docs, queries):
         for r in doc["rows"]:
@@ -77,7 +79,8 @@ def pool(docs: list[dict], queries: list[list[dict]], n: int = 2000) -> dict:
     for (name, label), by_seed in per.items():
         if name == DENSE:
             continue
-        refs = ([(first, per.get((name, first)))] if label != first else []) + [(DENSE, per.get((DENSE, DENSE)))]
+        refs = [(ref, per.get((name, ref))) for ref in dict.fromkeys((first, *also)) if ref != label] + \
+            [(DENSE, per.get((DENSE, DENSE)))]
         for ref, rb in refs:
             if rb is None:
                 continue
@@ -138,10 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("results", nargs="+", type=Path, help="field_mixture_<name>.json of each seed")
     ap.add_argument("--name", required=True)
+    ap.add_argument("--also-minus", action="append", default=[], metavar="BUILD",
+                    help="pair every row with this build's same row too (besides the first build's)")
     ap.add_argument("--out-dir", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
     docs = [json.loads(p.read_text()) for p in args.results]
-    doc = pool(docs, [queries_of(d) for d in docs])
+    doc = pool(docs, [queries_of(d) for d in docs], also=tuple(args.also_minus))
     args.out_dir.mkdir(parents=True, exist_ok=True)
     base = args.out_dir / f"field_mixture_{args.name}"
     base.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")

@@ -15,6 +15,7 @@ from .capture import Capture
 from .config import require, require_int
 from .errors import CaptureError
 from .graph import GraphConfig, build_graph
+from .keyframes import KEYFRAME_FITS
 from .presets import fields as preset_fields
 from .replay import REPLAY_STEP_M, replay_poses
 from .sampling import SamplingConfig, sample_graph
@@ -48,6 +49,14 @@ class BuildConfig:
     keyframe_fraction: float = KEYFRAME_FRACTION
     """Fraction of the capture's poses kept as the keyframe memory: those the trained field fits
     worst, with their own embeddings (fp16; ``lamp_core.keyframes``). 0: none."""
+    keyframe_fit: str = "dominant"
+    """How a mixture field's fit of a pose is rated for the keyframe choice (``lamp_core.keyframes.
+    KEYFRAME_FITS``): "dominant" (the components a query scores) or "best" (any component)."""
+    keyframe_spread_m: float = 0.0
+    """> 0: a worst-fitted pose within this distance (m) of a kept keyframe whose embedding it nearly
+    repeats (cosine > ``keyframe_spread_cos``) is skipped for the next one (same count); 0: off."""
+    keyframe_spread_cos: float = 0.95
+    """The cosine above which two keyframes within ``keyframe_spread_m`` count as repeats."""
     site_atoms: int = SITE_ATOMS
     """Atoms of the site dictionary fitted to the capture's embeddings, for the "not on this map"
     confidence (fp16; ``lamp_core.atoms``). 0: none (the confidence uses the coarse scores alone)."""
@@ -68,6 +77,12 @@ class BuildConfig:
         require(self.traversal_step_m > 0, "BuildConfig", "traversal_step_m", self.traversal_step_m, "must be > 0")
         require(isinstance(self.keyframe_fraction, (int, float)) and 0.0 <= self.keyframe_fraction <= 1.0,
                 "BuildConfig", "keyframe_fraction", self.keyframe_fraction, "must be a number in [0, 1]")
+        require(self.keyframe_fit in KEYFRAME_FITS, "BuildConfig", "keyframe_fit", self.keyframe_fit,
+                f"must be one of {KEYFRAME_FITS}")
+        require(isinstance(self.keyframe_spread_m, (int, float)) and 0.0 <= self.keyframe_spread_m < float("inf"),
+                "BuildConfig", "keyframe_spread_m", self.keyframe_spread_m, "must be a finite number >= 0")
+        require(isinstance(self.keyframe_spread_cos, (int, float)) and -1.0 <= self.keyframe_spread_cos <= 1.0,
+                "BuildConfig", "keyframe_spread_cos", self.keyframe_spread_cos, "must be a number in [-1, 1]")
         require_int(self, "site_atoms", lo=0)
         require(self.replay_step_m is None or (isinstance(self.replay_step_m, (int, float))
                                                and self.replay_step_m >= 0), "BuildConfig", "replay_step_m",
@@ -237,15 +252,17 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     explicit = emb[sampled.source_index] if with_baseline else None
     keyframes, kf_meta = None, None
     if cfg.keyframe_fraction > 0:
-        from .keyframes import field_fit, select_keyframes
+        from .keyframes import field_fit, keyframe_choice_meta, select_keyframes
 
         with stages("keyframes", f"{cfg.keyframe_fraction:.1%} of {len(capture)} poses"):
-            fit = field_fit(field_model, capture.poses, emb)
-            idx = select_keyframes(fit, int(round(cfg.keyframe_fraction * len(capture))))
+            fit = field_fit(field_model, capture.poses, emb, fit=cfg.keyframe_fit)
+            idx = select_keyframes(fit, int(round(cfg.keyframe_fraction * len(capture))), capture.poses, emb,
+                                   spread_m=cfg.keyframe_spread_m, spread_cos=cfg.keyframe_spread_cos)
             keyframes = (capture.poses[idx], emb[idx])
             kf_meta = {"count": int(len(idx)), "fraction": float(cfg.keyframe_fraction),
                        "fit_cos_mean": float(fit.mean()),
-                       "fit_cos_max_kept": float(fit[idx].max()) if len(idx) else None}
+                       "fit_cos_max_kept": float(fit[idx].max()) if len(idx) else None,
+                       **keyframe_choice_meta(cfg)}
     atoms = None
     if cfg.site_atoms > 0:
         from .atoms import fit_atoms

@@ -283,12 +283,16 @@ def update_map(bundle: str | Path, capture: Capture, out: str | Path, cfg: Updat
         ke = np.zeros((0, lm.dim), np.float32) if lm.keyframes is None else lm.keyframes[1]
         stay = replay_weights(kp[:, :2], new_poses[:, :2], cfg.change_radius_m, 0.0) > 0 if len(kp) else \
             np.zeros(0, bool)
-        fit = field_fit(field, new_poses, emb)
-        idx = select_keyframes(fit, int(round(frac * len(new_poses))))
+        choice = meta.get("keyframes") or {}  # the parent build's keyframe choice (keyframe_choice_meta)
+        fit = field_fit(field, new_poses, emb, fit=choice.get("fit", "dominant"))
+        idx = select_keyframes(fit, int(round(frac * len(new_poses))), new_poses, emb,
+                               spread_m=float(choice.get("spread_m", 0.0)),
+                               spread_cos=float(choice.get("spread_cos", 0.95)))
         keyframes = (np.concatenate([kp[stay], new_poses[idx]]), np.concatenate([ke[stay], emb[idx]]))
         kf_meta = {"count": int(len(keyframes[0])), "fraction": frac, "kept_from_parent": int(stay.sum()),
                    "dropped_near_new_drive": int((~stay).sum()), "from_new_drive": int(len(idx)),
-                   "fit_cos_mean_new_drive": float(fit.mean())}
+                   "fit_cos_mean_new_drive": float(fit.mean()),
+                   **{k: choice[k] for k in ("fit", "spread_m", "spread_cos") if k in choice}}
     atoms = lm.atoms
     if atoms is not None:
         from .atoms import fit_atoms

@@ -101,3 +101,67 @@ def test_a_keyframe_that_matches_better_is_the_goal_and_the_route_reaches_it(toy
 def test_keyframes_of_the_wrong_shape_are_refused(toy_field, toy_graph):
     with pytest.raises(ValueError, match="keyframes"):
         _planner(toy_field, toy_graph, (np.zeros((2, 7)), np.zeros((2, 16), np.float32)))
+
+
+class _StubMixture:
+    """A two-component field whose outputs are given: ``predict_mixture`` returns them as they are."""
+
+    def __init__(self, mu, w):
+        from types import SimpleNamespace
+
+        self.cfg = SimpleNamespace(components=mu.shape[1])
+        self.mu, self.w = mu, w
+
+    def predict_mixture(self, poses, batch_size=16384):
+        return self.mu, np.ones(self.w.shape, np.float32), self.w
+
+
+def test_best_fit_rates_a_mixture_pose_by_any_component_dominant_by_the_scoring_one():
+    e = np.eye(4, dtype=np.float32)
+    mu = np.stack([np.stack([e[0], e[1]])] * 3)  # every pose: dominant e0, minor e1
+    w = np.array([[0.99, 0.01]] * 3, np.float32)
+    z = np.stack([e[0], e[1], _unit([1, 0, 1, 0])])  # explained by the dominant, by the minor, by neither
+    f = _StubMixture(mu, w)
+    dom = field_fit(f, np.zeros((3, 7)), z)
+    best = field_fit(f, np.zeros((3, 7)), z, fit="best")
+    np.testing.assert_allclose(dom, [1.0, 0.0, 2 ** -0.5], atol=1e-6)
+    np.testing.assert_allclose(best, [1.0, 1.0, 2 ** -0.5], atol=1e-6)
+    assert select_keyframes(dom, 1).tolist() == [1]  # the minor's view looks worst to the scoring component
+    assert select_keyframes(best, 1).tolist() == [2]  # ... but the mixture explains it
+    with pytest.raises(ValueError, match="keyframe fit"):
+        field_fit(f, np.zeros((3, 7)), z, fit="worst")
+
+
+def test_spread_skips_near_repeats_and_keeps_the_count():
+    rng = np.random.default_rng(0)
+    a, b = _unit(rng.normal(size=32)), _unit(rng.normal(size=32))
+    # Poses 0-4: one spot (within 1 m), near-identical views; pose 5: 0.5 m away, another view;
+    # pose 6: 10 m away, a repeat of pose 0's view; poses 7-9 fit well.
+    emb = np.stack([a + 0.01 * rng.normal(size=32) for _ in range(5)] + [b, a] + [_unit(rng.normal(size=32))
+                                                                                  for _ in range(3)])
+    xy = np.array([[0, 0], [0.2, 0], [0, 0.3], [0.5, 0.5], [0.1, 0.1], [0.5, 0], [10, 0], [20, 0], [30, 0], [40, 0]])
+    poses = np.concatenate([xy, np.zeros((10, 5))], 1)
+    fit = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.9, 0.95, 0.99])
+    assert select_keyframes(fit, 3).tolist() == [0, 1, 2]  # today: the three worst, all one view
+    kept = select_keyframes(fit, 3, poses, emb, spread_m=2.0, spread_cos=0.95)
+    assert kept.tolist() == [0, 5, 6]  # one of the repeats; another view close by; the same view far away
+    # Fewer distinct poses than asked: the skipped fill up, worst first, so the count holds.
+    kept = select_keyframes(fit[:5], 3, poses[:5], emb[:5], spread_m=2.0, spread_cos=0.95)
+    assert kept.tolist() == [0, 1, 2]
+    assert select_keyframes(fit, 3, poses, emb, spread_m=2.0, spread_cos=1.0).tolist() == [0, 1, 2]
+    with pytest.raises(ValueError, match="positions and embeddings"):
+        select_keyframes(fit, 3, spread_m=2.0)
+
+
+def test_build_config_keyframe_choice_is_checked_and_recorded_only_when_not_the_default():
+    from lamp_core.build import BuildConfig
+    from lamp_core.errors import ConfigError
+    from lamp_core.keyframes import keyframe_choice_meta
+
+    assert keyframe_choice_meta(BuildConfig()) == {}
+    assert keyframe_choice_meta(BuildConfig(keyframe_fit="best", keyframe_spread_m=2.0)) == \
+        {"fit": "best", "spread_m": 2.0, "spread_cos": 0.95}
+    for bad in ({"keyframe_fit": "worst"}, {"keyframe_spread_m": -1.0}, {"keyframe_spread_m": float("inf")},
+                {"keyframe_spread_cos": 1.5}):
+        with pytest.raises(ConfigError):
+            BuildConfig(**bad)
