@@ -12,12 +12,20 @@ phrasings from the truth's starts:
   the success radius of their old place; removed objects: the share answered "not on this map"
   (``found`` false) against the rate for absent categories; untouched objects: SR of the update
   against the map before.
+* **repeated** (issue 27's "five updates in a row"): the first drive, then 1 + ``--changes`` updates in
+  a row (the extend drive, then change revisits of each corner in turn, each drawn on the site as the
+  previous drive left it, ``lamp_core.sim.scenario.simulate_repeated``), against the rebuild on the
+  union of all drives, on the last truth: SR on objects no step changed (update vs rebuild, with a
+  paired bootstrap interval), after each update too; moved (new place, any old place), removed,
+  added; the updates' summed time against the rebuild's. Five bundle lineages chain.
 
 Success: the goal within the truth's ``success_radius_m`` of the object's centre (floor plane). The
 sensor is simulated (the simulator's semantic camera). Work files are cached under ``--work``
-(delete them to redo a step). Tune on seed 0; report on a held-out seed.
+(delete them to redo a step). Tune on seeds 0 and 4; report on a held-out seed.
 
     python benchmarks/bench_update.py --preset campus --seed 1 --work /tmp/upd --out benchmarks/results/update_campus_seed1
+    python benchmarks/bench_update.py --preset campus --seed 1 --scenarios repeated --work /tmp/upd \
+        --out benchmarks/results/update_campus_repeated_seed1
 """
 
 from __future__ import annotations
@@ -38,25 +46,28 @@ from lamp_core.bundle import load_bundle  # noqa: E402
 from lamp_core.capture import Capture, read_capture, write_capture  # noqa: E402
 from lamp_core.encoders import get_encoder  # noqa: E402
 from lamp_core.evaluate import truth_starts  # noqa: E402
-from lamp_core.sim.scenario import ScenarioConfig, write_scenario  # noqa: E402
+from lamp_core.sim.scenario import ScenarioConfig, write_repeated, write_scenario  # noqa: E402
 from lamp_core.threads import set_threads  # noqa: E402
 from lamp_core.update import UpdateConfig, update_map  # noqa: E402
 
 
-def union_capture(a: Path, b: Path, out: Path) -> Path:
-    """Both drives as one capture (the second's steps after the first's), with the first's Nav2 map."""
-    ca, cb = read_capture(a), read_capture(b)
-    off = int(ca.steps.max()) + 1
-    stamp = np.concatenate([ca.stamp, cb.stamp]) if ca.stamp is not None and cb.stamp is not None else None
-    cap = Capture(site=ca.site, level=ca.level, encoder=ca.encoder, poses=np.concatenate([ca.poses, cb.poses]),
-                  ids=[f"a{i}" for i in ca.ids] + [f"b{i}" for i in cb.ids],
-                  embeddings=np.concatenate([ca.embeddings, cb.embeddings]),
-                  trajectory_step=np.concatenate([ca.steps, cb.steps + off]), stamp=stamp, frame_id=ca.frame_id,
-                  embedding_dim=ca.embedding_dim, elevation=ca.elevation, meta=dict(ca.meta))
+def union_capture(*parts: Path, out: Path) -> Path:
+    """The drives as one capture (each one's steps after the previous one's; ids prefixed a, b, c, ...),
+    with the first's Nav2 map."""
+    caps = [read_capture(p) for p in parts]
+    ca = caps[0]
+    offs = np.cumsum([0] + [int(c.steps.max()) + 1 for c in caps[:-1]])
+    stamps = [c.stamp for c in caps]
+    stamp = np.concatenate(stamps) if all(t is not None for t in stamps) else None
+    cap = Capture(site=ca.site, level=ca.level, encoder=ca.encoder, poses=np.concatenate([c.poses for c in caps]),
+                  ids=[f"{chr(97 + k)}{i}" for k, c in enumerate(caps) for i in c.ids],
+                  embeddings=np.concatenate([c.embeddings for c in caps]),
+                  trajectory_step=np.concatenate([c.steps + o for c, o in zip(caps, offs)]), stamp=stamp,
+                  frame_id=ca.frame_id, embedding_dim=ca.embedding_dim, elevation=ca.elevation, meta=dict(ca.meta))
     d = write_capture(cap, out)
     for f in ("map.yaml", "map.pgm"):
-        if (a / f).is_file():
-            shutil.copyfile(a / f, d / f)
+        if (parts[0] / f).is_file():
+            shutil.copyfile(parts[0] / f, d / f)
     return d
 
 
@@ -98,8 +109,9 @@ def ask(lamp_map, objects: list[dict], starts: list[np.ndarray], enc, R: float, 
                 row = {"object": o["id"], "start": si, "found": bool(r.found)}
                 if "center" in o:
                     row["success"] = bool(np.linalg.norm(g - np.asarray(o["center"][:2])) <= R)
-                if "from" in o:
-                    row["at_old_place"] = bool(np.linalg.norm(g - np.asarray(o["from"][:2])) <= R)
+                olds = o.get("previous_centers") or ([o["from"]] if "from" in o else [])
+                if olds:  # within R of the place it stood before (any earlier one)
+                    row["at_old_place"] = bool(min(np.linalg.norm(g - np.asarray(c[:2])) for c in olds) <= R)
                 rows.append(row)
     return rows
 
@@ -130,7 +142,7 @@ def run_scenario(kind: str, args, cfg: UpdateConfig) -> dict:
         write_scenario(work, args.preset, args.seed, kind,
                        scenario=ScenarioConfig(kind=kind, **json.loads(args.scenario_config)))
     if not (work / "union" / "capture.json").is_file():
-        union_capture(work / "original", work / "update", work / "union")
+        union_capture(work / "original", work / "update", out=work / "union")
     t_before = build(work / "original", work / "before", args.preset, work / "before.json")
     t_rebuild = build(work / "union", work / "rebuild", args.preset, work / "rebuild.json")
     tag = args.tag or "updated"
@@ -193,6 +205,94 @@ def run_scenario(kind: str, args, cfg: UpdateConfig) -> dict:
     return out
 
 
+REPEATED_CHANGES = {"moved": 2, "removed": 1, "added": 1}
+"""Changes per change step of ``repeated`` (fewer than ``change``'s 4/3/3: at 4/3/3, four change steps
+take every object the revisits re-observe on campus - 28 of seed 0's 40 - and leave 12 untouched,
+mostly ones no later drive saw again; chosen from seed 0's draw, before any map was built)."""
+
+
+def run_repeated(args, cfg: UpdateConfig) -> dict:
+    """``before`` (the first drive), updated ``1 + changes`` times in a row (extend, then change
+    revisits of each corner in turn; ``lamp_core.sim.scenario.simulate_repeated``), against the
+    rebuild on the union of all drives, on the site as the last drive left it."""
+    work = Path(args.work) / f"{args.preset}-repeated-seed{args.seed}"
+    if not (work / "scenario.json").is_file():
+        write_repeated(work, args.preset, args.seed, changes=args.changes,
+                       scenario=ScenarioConfig(kind="change", **(REPEATED_CHANGES | json.loads(args.scenario_config))))
+    sc = json.loads((work / "scenario.json").read_text())
+    n = len(sc["steps"])
+    drives = [work / "original"] + [work / f"step{i}" for i in range(1, n + 1)]
+    t_before = build(work / "original", work / "before", args.preset, work / "before.json")
+    tag = args.tag or "updated"
+    names = ["before"] + [f"{tag}{i}" for i in range(1, n + 1)]
+    t_steps = [update(work / names[i - 1], drives[i], work / names[i], cfg, work / f"{names[i]}.json")
+               for i in range(1, n + 1)]
+    if not (work / "union" / "capture.json").is_file():
+        union_capture(*drives, out=work / "union")
+    t_rebuild = build(work / "union", work / "rebuild", args.preset, work / "rebuild.json")
+    final = json.loads((drives[-1] / "truth.json").read_text())
+    R = float(final["success_radius_m"])
+    _, starts = truth_starts(json.loads((drives[0] / "truth.json").read_text()), args.starts)
+    enc = get_encoder(final["encoder"])
+    untouched = [o for o in final["objects"] if o["change"] == "none"]
+    moved = [o for o in final["objects"] if o["change"] == "moved"]
+    added = [o for o in final["objects"] if o["change"] == "added"]
+    removed = sc["final"]["removed"]
+    removed_names = {o["name"] for o in removed}
+    absent = [a for a in final["absent_queries"] if a["name"] not in removed_names]
+
+    def rows(d: str, groups: dict[str, list[dict]]) -> dict[str, list[dict]]:
+        m = load_bundle(work / d, evaluation=False)
+        return {g: ask(m, objs, starts, enc, R, args.per_object) for g, objs in groups.items()}
+
+    groups = {"untouched": untouched, "moved": moved, "removed": removed, "added": added, "absent": absent}
+    res_by = {"before": rows("before", groups), "update": rows(names[-1], groups), "rebuild": rows("rebuild", groups)}
+    res = {g: {m: res_by[m][g] for m in res_by} for g in groups}
+    by_step = [rate(rows(d, {"untouched": untouched})["untouched"], "success") for d in names[1:-1]]
+    by_step.append(rate(res["untouched"]["update"], "success"))
+    lin = json.loads((work / names[-1] / "bundle.json").read_text())["lineage"]
+    cpu = sum(t["timing"]["cpu_s"] for t in t_steps)
+    wall = sum(t["timing"]["wall_s"] for t in t_steps)
+    out: dict = {"scenario": "repeated", "preset": args.preset, "seed": args.seed, "success_radius_m": R,
+                 "starts": len(starts), "queries_per_object": args.per_object, "updates": n,
+                 "steps": [{"step": s["step"], "kind": s["kind"], "corner": s.get("corner"),
+                            **{k: [o["id"] for o in s["changes"][k]] for k in ("moved", "removed", "added")
+                               if "changes" in s}} for s in sc["steps"]],
+                 "timing": {"before": t_before, "rebuild": t_rebuild,
+                            "update": {"timing": {"cpu_s": cpu, "wall_s": wall}, "nodes": t_steps[-1]["nodes"]},
+                            "update_steps": t_steps},
+                 "lineage": {"updates": lin["updates"], "parents": [h["parent"]["bundle_sha256"]
+                                                                    for h in lin["history"]] + [
+                     lin["parent"]["bundle_sha256"]]},
+                 "update_config": {k: v for k, v in cfg.__dict__.items() if k != "merge"} | {
+                     "merge": cfg.merge.__dict__},
+                 "scenario_config": sc["config"]}
+    out["groups"] = {
+        "untouched": {"objects": len(untouched), **{f"{m}_sr": rate(res["untouched"][m], "success") for m in res_by}},
+        "moved": {"objects": len(moved), **{f"{m}_sr_new_place": rate(res["moved"][m], "success") for m in res_by},
+                  **{f"{m}_at_old_place": rate(res["moved"][m], "at_old_place") for m in res_by}},
+        "removed": {"objects": len(removed), **{f"{m}_not_on_map": rate(res["removed"][m], "found", False)
+                                                for m in res_by}},
+        "absent": {"categories": len(absent), **{f"{m}_not_on_map": rate(res["absent"][m], "found", False)
+                                                 for m in res_by}},
+        "added": {"objects": len(added), **{f"{m}_sr": rate(res["added"][m], "success") for m in res_by}}}
+    out["untouched_sr_by_update"] = by_step
+    g = out["groups"]
+    out["checks"] = {
+        "untouched_sr_update_minus_rebuild": _diff(res["untouched"], "update", "rebuild"),
+        "untouched_ci95_vs_rebuild": paired_ci(res["untouched"]["update"], res["untouched"]["rebuild"], "success"),
+        "untouched_sr_update_minus_before": _diff(res["untouched"], "update", "before"),
+        "untouched_ci95_vs_before": paired_ci(res["untouched"]["update"], res["untouched"]["before"], "success"),
+        "moved_sr_update_minus_rebuild": _diff(res["moved"], "update", "rebuild"),
+        "moved_at_old_place_update": g["moved"]["update_at_old_place"],
+        "removed_not_on_map_minus_absent_update": _sub(g["removed"]["update_not_on_map"],
+                                                       g["absent"]["update_not_on_map"]),
+        "updates_over_rebuild_cpu": cpu / t_rebuild["timing"]["cpu_s"],
+        "updates_over_rebuild_wall": wall / t_rebuild["timing"]["wall_s"]}
+    out["rows"] = res
+    return out
+
+
 def _sub(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None else a - b
 
@@ -222,6 +322,12 @@ def report_md(results: list[dict], cmd: str) -> str:
                   "| map | CPU s | wall s | nodes |", "|---|---|---|---|"]
         for m in ("before", "rebuild", "update"):
             lines.append(f"| {m} | {t[m]['timing']['cpu_s']:.1f} | {t[m]['timing']['wall_s']:.1f} | {t[m]['nodes']} |")
+        for i, (st, ts) in enumerate(zip(r.get("steps", []), t.get("update_steps", []))):
+            what = st["kind"] + (f" {st['corner']}: moved {len(st['moved'])}, removed {len(st['removed'])}, "
+                                 f"added {len(st['added'])}" if st["kind"] == "change" else "")
+            sr = r["untouched_sr_by_update"][i]
+            lines.append(f"| update {i + 1} ({what}; untouched SR {sr:.3f}) | {ts['timing']['cpu_s']:.1f} | "
+                         f"{ts['timing']['wall_s']:.1f} | {ts['nodes']} |")
         for g, vals in r["groups"].items():
             lines += ["", "| group | " + " | ".join(vals) + " |", "|---" * (len(vals) + 1) + "|"]
             cols = [f"{v:.3f}" if isinstance(v, float) else ("—" if v is None else str(v)) for v in vals.values()]
@@ -237,7 +343,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="campus")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--scenarios", nargs="+", default=["extend", "change"])
+    p.add_argument("--scenarios", nargs="+", default=["extend", "change"], choices=["extend", "change", "repeated"])
+    p.add_argument("--changes", type=int, default=4, help="repeated: change steps after the extend (5 updates)")
     p.add_argument("--work", required=True)
     p.add_argument("--out", required=True, help="results path without extension (.md and .json are written)")
     p.add_argument("--starts", type=int, default=3)
@@ -249,7 +356,7 @@ def main() -> int:
     args = p.parse_args()
     set_threads("bench", 1)
     cfg = UpdateConfig(**json.loads(args.update))
-    results = [run_scenario(k, args, cfg) for k in args.scenarios]
+    results = [run_repeated(args, cfg) if k == "repeated" else run_scenario(k, args, cfg) for k in args.scenarios]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cmd = "python benchmarks/bench_update.py " + " ".join(sys.argv[1:])

@@ -27,6 +27,9 @@
   ``update/`` holds the site after the change: moved objects at their new ``center``, with
   ``previous_center``; removed objects are gone (listed in ``scenario.json`` with their
   queries); every object says ``change``: ``moved``, ``added`` or ``none``.
+- **repeated** (:func:`write_repeated`, for ``benchmarks/bench_update.py``): the extend scenario's
+  two drives, then change revisits of each corner in turn, each change drawn on the site as the
+  previous drive left it (``OUT/original``, ``OUT/step1`` … ``OUT/stepN``).
 
 The sensor is the simulator's semantic camera (a simulated sensor, not real images).
 """
@@ -144,7 +147,17 @@ def _drive(cfg: SimConfig, world: World, encoder, waypoints: np.ndarray, rng: np
     return cap, traj, yaws
 
 
-def _weights(world: World, cfg: SimConfig, encoder, cap: Capture, yaws: np.ndarray,
+@dataclass(frozen=True)
+class _Views:
+    """Camera poses of several drives together (all that the view-weight helpers read of a capture)."""
+
+    poses: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def _weights(world: World, cfg: SimConfig, encoder, cap: Capture | _Views, yaws: np.ndarray,
              objects: list[SimObject]) -> np.ndarray:
     """``[N, O]`` mixture weight of ``objects`` (placed in ``world``'s buildings) in each camera."""
     probe = replace(world, objects=list(objects))
@@ -220,9 +233,11 @@ def simulate_scenario(cfg: SimConfig, scfg: ScenarioConfig, encoder=None) -> dic
     return {"original": (cap0, t0), "update": (cap1, t1), "scenario": info}
 
 
-def _change_world(cfg: SimConfig, scfg: ScenarioConfig, world: World, encoder, cap0: Capture, yaw0: np.ndarray,
-                  traj1: Trajectory, rng: np.random.Generator) -> tuple[World, dict[str, Any]]:
-    """The world after the change and what changed (objects the second drive re-observes)."""
+def _change_world(cfg: SimConfig, scfg: ScenarioConfig, world: World, encoder, cap0: Capture | _Views,
+                  yaw0: np.ndarray, traj1: Trajectory, rng: np.random.Generator,
+                  taken_names: set[str] | None = None) -> tuple[World, dict[str, Any]]:
+    """The world after the change and what changed (objects the second drive re-observes). Added
+    categories are drawn among those not on the site and not in ``taken_names``."""
     near = cKDTree(traj1.positions[:, :2]).query(cap0.poses[:, :2], distance_upper_bound=scfg.overlap_m)[0]
     revisited = np.isfinite(near)  # [N] first-drive cameras the second drive came back to
 
@@ -253,7 +268,7 @@ def _change_world(cfg: SimConfig, scfg: ScenarioConfig, world: World, encoder, c
             continue
         placed.append(new)
         moved_out.append({**_obj_dict(new), "from": o.center.tolist(), "to": new.center.tolist()})
-    names = {o.name for o in world.objects}
+    names = {o.name for o in world.objects} | set(taken_names or ())
     pool = [c for c in CATALOGUE if c.name not in names]
     added_out: list[dict[str, Any]] = []
     for j in rng.permutation(len(pool))[: scfg.added]:
@@ -273,7 +288,7 @@ def _change_world(cfg: SimConfig, scfg: ScenarioConfig, world: World, encoder, c
     return after, changes
 
 
-def _relocate(cfg: SimConfig, scfg: ScenarioConfig, world: World, encoder, cap0: Capture, yaw0: np.ndarray,
+def _relocate(cfg: SimConfig, scfg: ScenarioConfig, world: World, encoder, cap0: Capture | _Views, yaw0: np.ndarray,
               revisited: np.ndarray, road: cKDTree, obj: SimObject, placed: list[SimObject],
               rng: np.random.Generator, cat, away_from: np.ndarray | None = None, tries: int = 60
               ) -> SimObject | None:
@@ -313,16 +328,141 @@ def write_scenario(out_dir, preset: str = "tiny", seed: int = 0, kind: str = "ex
     cfg = sim_config(preset, seed, **(cfg_overrides or {}))
     scfg = scenario or ScenarioConfig(kind=kind)
     res = simulate_scenario(cfg, scfg, encoder)
-    plan = world_floorplan(cfg)  # the buildings do not change: one plan for both drives
+    return _write_drives(out_dir, cfg, [(name, res[name]) for name in ("original", "update")], res["scenario"])
+
+
+def _write_drives(out_dir, cfg: SimConfig, parts: list[tuple[str, tuple[Capture, dict[str, Any]]]],
+                  info: dict[str, Any]) -> Path:
+    """Each ``(name, (capture, truth))`` as ``out_dir/name`` with the site's Nav2 map (the buildings
+    do not change: one plan for every drive), and ``scenario.json`` (atomically)."""
+    plan = world_floorplan(cfg)
     out = Path(out_dir)
     with staging_dir(out) as tmp_parent:
         tmp = tmp_parent / "scenario"
         tmp.mkdir()
-        for name in ("original", "update"):
-            cap, truth = res[name]
+        for name, (cap, truth) in parts:
             d = write_capture(cap, tmp / name)
             (d / "truth.json").write_text(json.dumps(truth, indent=1))
             write_nav2_map(plan, d)
-        (tmp / "scenario.json").write_text(json.dumps(res["scenario"], indent=1))
+        (tmp / "scenario.json").write_text(json.dumps(info, indent=1))
         replace_dir(tmp, out)
     return out
+
+
+REPEATED_FORMAT = "lamp-sim-repeated/1"
+CORNERS = ("sw", "se", "ne", "nw")
+
+
+def corner_route(p: list[float], a: int, corner: str) -> np.ndarray:
+    """The lawnmower (:func:`grid_route`) over the ``a`` × ``a`` blocks at ``corner`` of the grid of
+    roads ``p`` (``sw``, ``se``, ``ne``, ``nw``)."""
+    k = len(p) - 1
+    xs = p[: a + 1] if corner[1] == "w" else p[k - a:]
+    ys = p[: a + 1] if corner[0] == "s" else p[k - a:]
+    return grid_route(xs, ys)
+
+
+def simulate_repeated(cfg: SimConfig, scfg: ScenarioConfig, changes: int = 4, encoder=None) -> dict[str, Any]:
+    """A site driven ``2 + changes`` times (the repeated-updates scenario).
+
+    - ``original``: the extend scenario's first drive (the west columns and the ring road);
+    - step 1: the extend scenario's second drive (the east part; the site does not change), the
+      same captures as ``simulate_scenario`` with ``kind="extend"`` and this seed;
+    - steps 2 … ``1 + changes``: change revisits, each of the ``revisit_fraction`` corner blocks in
+      turn (south-west, south-east, north-east, north-west, …), after ``scfg.moved`` / ``removed`` /
+      ``added`` changes drawn by the change scenario's rule (:func:`_change_world`) on the site as the
+      previous drive left it, re-observed relative to *all* earlier drives' cameras. Every step has its
+      own random streams (``SeedSequence([seed, 27, step])``; step 1 uses the extend scenario's).
+      Added categories are never ones the site had at any time.
+
+    Returns ``{"original": (capture, truth), "steps": [(capture, truth), ...], "scenario": dict}``;
+    the last truth's objects say ``change`` (``moved`` / ``added`` / ``none`` over the whole sequence)
+    and moved ones their ``previous_centers``.
+    """
+    encoder = encoder or get_encoder(MINILM_ID)
+    streams = _rng_streams(cfg.seed)
+    world = build_world(cfg, streams["layout"], streams["objects"])
+    p = [float(v) for v in cfg.road_lines]
+    k = len(p) - 1
+    m = int(np.clip(round(scfg.old_fraction * k), 1, k - 1))
+    a = int(np.clip(round(scfg.revisit_fraction * k), 1, k))
+    old_route = np.concatenate([grid_route(p[: m + 1], p), ring_route(p)[1:]])
+    cap0, traj0, yaw0 = _drive(cfg, world, encoder, old_route, streams["trajectory"], streams["noise"])
+    starts = _starts(cfg, traj0, streams["trajectory"])
+    world0 = world
+    caps, yaws = [cap0], [yaw0]
+    steps: list[tuple[Capture, dict[str, Any]]] = []
+    info: dict[str, Any] = {"format": REPEATED_FORMAT, "kind": "repeated", "preset": cfg.preset, "seed": cfg.seed,
+                            "simulated": True, "sensor": SENSOR_NOTE, "config": scfg.__dict__.copy(),
+                            "changes_per_step": {"moved": scfg.moved, "removed": scfg.removed, "added": scfg.added},
+                            "routes": {"original": old_route.tolist()}, "steps": []}
+    ever = {o.name for o in world.objects}
+    moved_from: dict[str, list[list[float]]] = {}
+    added_ids: set[str] = set()
+    for j in range(1 + changes):
+        key = [cfg.seed, 27] if j == 0 else [cfg.seed, 27, j + 1]
+        rng = {n: np.random.default_rng(s) for n, s in
+               zip(("trajectory", "noise", "change"), np.random.SeedSequence(key).spawn(3))}
+        step: dict[str, Any] = {"step": j + 1}
+        if j == 0:
+            route = grid_route(p[m:], p)
+            step["kind"] = "extend"
+        else:
+            corner = CORNERS[(j - 1) % len(CORNERS)]
+            route = corner_route(p, a, corner)
+            geom = build_trajectory(cfg, np.random.default_rng(0), waypoints=route)  # geometry only
+            seen = _Views(np.concatenate([c.poses for c in caps]))
+            world, ch = _change_world(cfg, scfg, world, encoder, seen, np.concatenate(yaws), geom, rng["change"],
+                                      taken_names=ever)
+            # Objects get new ids per change (obj-add-NN): renumber added ones so ids stay unique.
+            for o in ch["added"]:
+                new_id = f"obj-add-s{j + 1}-{o['id'].rsplit('-', 1)[-1]}"
+                world = replace(world, objects=[replace(w, id=new_id) if w.id == o["id"] else w
+                                                for w in world.objects])
+                o["id"] = new_id
+                added_ids.add(new_id)
+                ever.add(o["name"])
+            world = replace(world, objects=sorted(world.objects, key=lambda w: w.id))
+            for o in ch["moved"]:
+                moved_from.setdefault(o["id"], []).append(o["from"])
+            step.update(kind="change", corner=corner, changes=ch)
+        cap, traj, yaw = _drive(cfg, world, encoder, route, rng["trajectory"], rng["noise"])
+        prev = caps[-1]
+        cap.meta["stamp_offset_s"] = float(prev.stamp[-1] + cfg.step_m / cfg.speed_mps)
+        cap.stamp = cap.stamp + cap.meta["stamp_offset_s"]
+        caps.append(cap)
+        yaws.append(yaw)
+        truth = truth_dict(cfg, world, traj, starts, encoder.id)
+        truth["scenario"] = {"kind": "repeated", "when": f"after step {j + 1}"}
+        steps.append((cap, truth))
+        info["routes"][f"step{j + 1}"] = route.tolist()
+        info["steps"].append(step)
+    removed = [o for s in info["steps"] for o in s.get("changes", {}).get("removed", [])]
+    final_ids = {o.id for o in world.objects}
+    for o in steps[-1][1]["objects"]:
+        o["change"] = "added" if o["id"] in added_ids else ("moved" if o["id"] in moved_from else "none")
+        if o["id"] in moved_from:
+            o["previous_centers"] = moved_from[o["id"]]
+    info["final"] = {"removed": [o for o in removed if o["id"] not in final_ids],
+                     "moved": sorted(i for i in moved_from if i in final_ids and i not in added_ids),
+                     "added": sorted(added_ids & final_ids),
+                     "untouched": sum(o["change"] == "none" for o in steps[-1][1]["objects"])}
+    t0 = truth_dict(cfg, world0, traj0, starts, encoder.id)
+    t0["scenario"] = {"kind": "repeated", "when": "before"}
+    return {"original": (cap0, t0), "steps": steps, "scenario": info}
+
+
+def write_repeated(out_dir, preset: str = "tiny", seed: int = 0, changes: int = 4,
+                   scenario: ScenarioConfig | None = None, cfg_overrides: dict[str, Any] | None = None,
+                   encoder=None) -> Path:
+    """Write ``original/``, ``step1/`` … ``step{1 + changes}/`` (capture + truth.json + Nav2 map each)
+    and ``scenario.json`` under ``out_dir`` (atomically); see :func:`simulate_repeated`."""
+    if preset == "building":
+        raise ConfigError("update scenarios are written for the one-level presets, not 'building'",
+                          pointer="preset")
+    if not isinstance(changes, int) or isinstance(changes, bool) or changes < 0:
+        raise ConfigError(f"changes must be an integer >= 0, got {changes!r}", pointer="changes")
+    cfg = sim_config(preset, seed, **(cfg_overrides or {}))
+    res = simulate_repeated(cfg, scenario or ScenarioConfig(kind="change"), changes, encoder)
+    parts = [("original", res["original"])] + [(f"step{i + 1}", s) for i, s in enumerate(res["steps"])]
+    return _write_drives(out_dir, cfg, parts, res["scenario"])
