@@ -77,6 +77,17 @@ def render_choices(doc: dict) -> str:
     return render(doc).replace("# vMF mixture head", "# Keyframe choice") + "\n".join(lines) + "\n"
 
 
+def stored_rows(poses: np.ndarray, kf_poses: np.ndarray) -> np.ndarray:
+    """The capture rows ``[M]`` (sorted) of a bundle's keyframe poses (stored as float32: the nearest
+    capture pose, which must lie within 1 mm)."""
+    from scipy.spatial import cKDTree
+
+    d, rows = cKDTree(np.asarray(poses, np.float64)).query(np.asarray(kf_poses, np.float64))
+    if len(d) and float(np.max(d)) > 1e-3:
+        raise SystemExit(f"a keyframe pose is {float(np.max(d)):.3g} from every capture pose: another capture")
+    return np.sort(np.asarray(rows, np.int64))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--capture", type=Path, default=None, help="the seed's simulated capture (with truth.json)")
@@ -137,17 +148,20 @@ def main(argv: list[str] | None = None) -> int:
                                    spread_cos=args.spread_cos)
             clabel = choice_label(label, fit_kind, spread)
             if base_idx is None and fit_kind == "dominant" and not spread:
-                base_idx = idx
-                same = stored is not None and np.allclose(poses[idx], stored[0])
-                print(f"{label}: today's choice re-made = the bundle's keyframes: {same}", flush=True)
-                if not same:
+                # Today's choice is the bundle's own keyframes; re-made from the field they must agree
+                # (up to poses at the cut whose fit moved in the last float digits).
+                base_idx = stored_rows(poses, stored[0]) if stored is not None else np.zeros(0, np.int64)
+                shared = int(np.isin(idx, base_idx).sum())
+                print(f"{label}: today's choice re-made shares {shared} of {len(idx)} with the bundle's", flush=True)
+                if shared < 0.99 * len(idx):
                     raise SystemExit(f"{label}: the re-made keyframes differ from {path}'s; not the same build")
+                idx = base_idx
             key = idx.tobytes()
             if key in seen:  # e.g. "best" on a one-component field
                 print(f"{clabel}: the same keyframes as {seen[key]}; not asked again", flush=True)
                 continue
             seen[key] = clabel
-            m.keyframes = (poses[idx], fp16_rows(emb[idx]))
+            m.keyframes = stored if idx is base_idx else (poses[idx], fp16_rows(emb[idx]))
             lm, info = sr.prepare(Variant(DEFAULT_ROW, "coarse", "implicit"), build, {}, {})
             dfit = fits["dominant"]
             ch = {"build": clabel, "fit": fit_kind, "spread": spread, "count": int(len(idx)),

@@ -62,3 +62,12 @@ def test_pool_pairs_with_an_extra_reference():
     assert easy["C=2, keyframes best", "C=2"] == pytest.approx(-1.0)
     assert ("C=1", "C=2") in pd  # the reference is paired with the extra one too
     assert len(pool_mod.pool([doc], [q], n=200)["paired"]) == 2  # without it: the first build only
+
+
+def test_stored_rows_find_the_capture_rows_of_float32_keyframes():
+    rng = np.random.default_rng(1)
+    poses = np.concatenate([rng.uniform(0, 300, (50, 3)), rng.normal(size=(50, 4))], 1)
+    rows = ks.stored_rows(poses, poses[[40, 3, 17]].astype(np.float32))
+    assert rows.tolist() == [3, 17, 40]
+    with pytest.raises(SystemExit, match="another capture"):
+        ks.stored_rows(poses, poses[[3]] + 0.5)
