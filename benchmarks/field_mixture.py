@@ -62,8 +62,8 @@ def parse_build(token: str) -> tuple[int, bool]:
     return int(c), mode == ""
 
 
-def build_label(c: int, early_stop: bool) -> str:
-    return f"C={c}" + ("" if early_stop else " no early stop")
+def build_label(c: int, early_stop: bool, tag: str = "") -> str:
+    return f"C={c}" + ("" if early_stop else " no early stop") + (f", {tag}" if tag else "")
 
 
 def build_overrides(c: int, early_stop: bool, extra: dict) -> dict:
@@ -291,6 +291,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="scoring min weights of the field-only row (C > 1); the first for the other rows")
     ap.add_argument("--headings", type=int, default=8)
     ap.add_argument("--build-extra", default="{}", help="JSON of further build overrides for every build")
+    ap.add_argument("--tag", default="", help="appended to every build's label (e.g. what --build-extra changes), so "
+                                              "its rows pool beside the same seed's untagged ones")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense node map row")
     ap.add_argument("--minor-penalties", default="",
                     help="field-only and default rows (C > 1) scoring a pose by max(dominant cos, best minor cos - penalty) "
@@ -310,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = json.loads(args.build_extra)
     mws = [float(w) for w in args.min_weights.split(",")]
     doc = seed_doc(sr, args.preset, args.seed, args.capture, build_extra=extra,
-                   builds=[build_label(*b) for b in builds])
+                   builds=[build_label(*b, args.tag) for b in builds])
     answers: dict[tuple[str, str], list[dict]] = {}  # (row, build label) -> present rows
 
     def record(name: str, c: int | None, method, info: dict, label: str | None = None, **kw) -> None:
@@ -321,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
 
     dense = Variant("Node dense (every capture pose)", "main", "node", baseline={"nodes": "dense"})
     for bi, (c, early) in enumerate(builds):
-        label = build_label(c, early)
+        label = build_label(c, early, args.tag)
         build = build_overrides(c, early, extra)
         if (c, early) in given:
             sr._maps[canonical(build)] = load_bundle(given[c, early])
@@ -377,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
                 del pl._coarse_scores
         doc["memory"].append({"build": label, **memory_of(Path(built["bundle"]), sr.z_present[0], sr.start_poses[0])})
         print(json.dumps(doc["memory"][-1]), flush=True)
-    first = build_label(*builds[0])
+    first = build_label(*builds[0], args.tag)
     for (name, label), rows in answers.items():
         refs = [(first, answers.get((name, first)))] if label != first and name != dense.name else []
         if name != dense.name and (dense.name, dense.name) in answers:

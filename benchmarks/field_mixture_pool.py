@@ -62,8 +62,11 @@ def pool(docs: list[dict], queries: list[list[dict]], n: int = 2000, also: tuple
             if len(r["success"]) != len(qs):
                 raise ValueError(f"seed {doc['seed']}, {key}: {len(r['success'])} answers, {len(qs)} queries")
             per.setdefault(key, {}).setdefault(doc["seed"], r)
-    seeds = [d["seed"] for d in docs]
-    qmap = dict(zip(seeds, queries))
+    seeds = list(dict.fromkeys(d["seed"] for d in docs))  # a seed's builds may come in several results
+    qmap: dict[int, list[dict]] = {}
+    for d, q in zip(docs, queries):
+        if qmap.setdefault(d["seed"], q) != q:
+            raise ValueError(f"seed {d['seed']}: two results asked different queries")
     first = docs[0]["builds"][0]
     out: dict = {"seeds": seeds, "commits": sorted({d.get("commit") or "?" for d in docs}), "rows": [], "paired": []}
     for key, by_seed in per.items():

@@ -70,6 +70,14 @@ class TrainConfig:
     """Extra loss weight of distinctive views: sample ``i`` weighs ``1 + rare_view_weight · r_i / mean(r)``
     with ``r_i = 1 − cos(z_i, mean of its 16 nearest views in position and heading)``. Small objects
     are seen by few poses, and their views differ from their neighbours'; 0 weighs all views alike."""
+    hard_view_weight: float = 0.0
+    """Hard-view mining: from the second epoch on, the ``hard_view_share`` of the training samples
+    with the worst objective when last seen (the previous epoch's batches, so no extra pass) weigh
+    ``1 + hard_view_weight`` against 1 for the rest, the weights scaled to mean 1 (the step size keeps
+    its meaning). The views the field fits worst are re-weighted each epoch instead of stored.
+    0: off (every view alike; the training is then the same, step for step)."""
+    hard_view_share: float = 0.1
+    """Share of the training samples that count as hard for ``hard_view_weight``."""
     progress: bool = False
     """Show a tqdm progress bar over epochs."""
     device: str = "cpu"
@@ -104,6 +112,10 @@ class TrainConfig:
                 self.lr_min_ratio, "must be in [0, 1]")
         require(is_num(self.rare_view_weight) and self.rare_view_weight >= 0, c, "rare_view_weight",
                 self.rare_view_weight, "must be a finite number >= 0")
+        require(is_num(self.hard_view_weight) and self.hard_view_weight >= 0, c, "hard_view_weight",
+                self.hard_view_weight, "must be a finite number >= 0")
+        require(is_num(self.hard_view_share) and 0 < self.hard_view_share < 1, c, "hard_view_share",
+                self.hard_view_share, "must be in (0, 1)")
         require(isinstance(self.progress, bool), c, "progress", self.progress, "must be a bool")
         require(isinstance(self.device, str) and self.device != "", c, "device", self.device,
                 "must be a torch device string such as 'cpu' or 'cuda'")
@@ -207,10 +219,22 @@ def rare_view_weights(poses: np.ndarray, z: np.ndarray, strength: float, k: int 
     return (1.0 + strength * r / max(float(r.mean()), 1e-12)).astype(np.float32)
 
 
+def hard_view_weights(last: torch.Tensor, share: float, weight: float) -> torch.Tensor:
+    """Loss weights ``[N]`` of hard-view mining: the ``share`` of samples of highest ``last``
+    objective weigh ``1 + weight``, the rest 1, scaled to mean 1 (ties at the cut: lowest index)."""
+    n = len(last)
+    k = int(min(max(round(share * n), 1), n))
+    w = torch.ones(n, dtype=torch.float32, device=last.device)
+    w[torch.topk(last, k, sorted=False).indices] = 1.0 + weight
+    return w / w.mean()
+
+
 def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: TrainConfig,
-               weights: torch.Tensor | None = None) -> torch.Tensor:
+               weights: torch.Tensor | None = None, record: torch.Tensor | None = None,
+               idx: torch.Tensor | None = None) -> torch.Tensor:
     """Scalar loss ``mean(w · (NLL − log prior)) / d`` of one batch (see the module docstring);
-    a mixture field: the mixture NLL, the prior on every component's κ."""
+    a mixture field: the mixture NLL, the prior on every component's κ. With ``record``, each
+    sample's objective (before the weights) is written to ``record[idx]`` (hard-view mining)."""
     if field.cfg.components > 1:
         mu, log_kappa, log_w = field.forward_mixture(poses)  # [B, C, d], [B, C], [B, C]
         obj = mixture.mixture_nll(mu, torch.exp(log_kappa), log_w, z, normalize=False)  # [B]
@@ -220,6 +244,8 @@ def _objective(field: LanguageField, poses: torch.Tensor, z: torch.Tensor, cfg: 
     if cfg.prior_scaling != "none":
         prior = vmf.gamma_log_prior(log_kappa, field.cfg.dim, cfg.prior_alpha, cfg.prior_beta, cfg.prior_scaling)
         obj = obj - (prior.sum(1) if prior.ndim == 2 else prior)
+    if record is not None:
+        record[idx] = obj.detach()
     if weights is not None:
         obj = obj * weights
     return obj.mean() / field.cfg.dim
@@ -294,6 +320,8 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
         W_tr = torch.as_tensor(rare_view_weights(poses, z_np, train_cfg.rare_view_weight)[tr_idx], device=device)
     P_val, Z_val = P[val_idx], Z[val_idx]
     n_tr = len(tr_idx)
+    mining = train_cfg.hard_view_weight > 0
+    last_obj = torch.zeros(n_tr, dtype=torch.float32, device=device) if mining else None  # hard-view mining
 
     opt = torch.optim.Adam(field.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     steps_per_epoch = math.ceil(n_tr / train_cfg.batch_size)
@@ -319,9 +347,14 @@ def train_field(poses: np.ndarray, embeddings: np.ndarray, field_cfg: FieldConfi
         epochs_run = epoch
         order = torch.randperm(n_tr, generator=gen).to(device)
         timed_out = False
+        W_ep = W_tr
+        if mining and epoch > 1:
+            hw = hard_view_weights(last_obj, train_cfg.hard_view_share, train_cfg.hard_view_weight)
+            W_ep = hw if W_tr is None else W_tr * hw
         for s in range(steps_per_epoch):
             idx = order[s * train_cfg.batch_size:(s + 1) * train_cfg.batch_size]
-            loss = _objective(field, P_tr[idx], Z_tr[idx], train_cfg, None if W_tr is None else W_tr[idx])
+            loss = _objective(field, P_tr[idx], Z_tr[idx], train_cfg, None if W_ep is None else W_ep[idx],
+                              record=last_obj, idx=idx)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if train_cfg.grad_clip is not None:

@@ -71,3 +71,21 @@ def test_stored_rows_find_the_capture_rows_of_float32_keyframes():
     assert rows.tolist() == [3, 17, 40]
     with pytest.raises(SystemExit, match="another capture"):
         ks.stored_rows(poses, poses[[3]] + 0.5)
+
+
+def test_pool_takes_one_seed_from_two_results_once():
+    q = [{"object": f"o{i}", "size_class": "small" if i % 2 else "large"} for i in range(4)]
+
+    def doc(builds, rows):
+        return {"seed": 0, "preset": "campus", "capture": ".", "commit": "abc", "present_queries": 4,
+                "builds": builds, "rows": [{"row": "field only", "build": b, "success": s, "bytes_at_rest": 1.0,
+                                            "sr_easy": 0.0, "sr_hard": 0.0, "sr_all": 0.0} for b, s in rows]}
+
+    plain = doc(["C=2"], [("C=2", [1, 0, 1, 0])])
+    mined = doc(["C=2, mined"], [("C=2, mined", [1, 1, 1, 0])])
+    out = pool_mod.pool([plain, mined], [q, q], n=100)
+    assert out["seeds"] == [0]
+    p = next(p for p in out["paired"] if p["build"] == "C=2, mined")
+    assert p["minus"] == "C=2" and p["all"]["diff"] == pytest.approx(0.25) and p["all"]["n"] == 4
+    with pytest.raises(ValueError, match="different queries"):
+        pool_mod.pool([plain, mined], [q, q[::-1]], n=100)

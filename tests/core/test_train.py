@@ -220,3 +220,42 @@ def test_rare_view_weights_favour_views_unlike_their_neighbours():
     assert int(np.argmax(w)) == 100
     with pytest.raises(ConfigError, match="rare_view_weight"):
         TrainConfig(rare_view_weight=-1.0)
+
+
+def test_hard_view_weights_mark_the_worst_share_at_mean_one():
+    from lamp_core.train import hard_view_weights
+
+    last = torch.tensor([0.0, 5.0, 1.0, 9.0, 2.0, 3.0, 4.0, 8.0, 6.0, 7.0])
+    w = hard_view_weights(last, share=0.2, weight=3.0)
+    assert w.mean().item() == pytest.approx(1.0, rel=1e-6)
+    hard = set(torch.nonzero(w > w.min()).flatten().tolist())
+    assert hard == {3, 7}  # the two highest objectives
+    assert (w[3] / w[0]).item() == pytest.approx(4.0)
+    assert torch.equal(hard_view_weights(last, share=0.01, weight=1.0) > 1, last == last.max())  # at least one
+    for bad in (dict(hard_view_weight=-1.0), dict(hard_view_share=0.0), dict(hard_view_share=1.0)):
+        with pytest.raises(ConfigError, match="hard_view"):
+            TrainConfig(**bad)
+
+
+def test_hard_view_mining_fits_a_rarely_seen_thing_better():
+    # A thing B in 4% of the views (one corner), A everywhere else: mining the worst-fitted views each
+    # epoch pulls the field towards B there, at the same epochs, seed and step count.
+    rng = np.random.default_rng(0)
+    n, d = 3000, 32
+    xy = rng.uniform(0, 20, (n, 2))
+    poses = np.concatenate([xy, np.full((n, 1), 1.2), camera_quat_from_yaw(rng.uniform(0, 2 * np.pi, n))], 1)
+    a, b = (x / np.linalg.norm(x) for x in rng.standard_normal((2, d)))
+    spot = (xy[:, 0] > 16) & (xy[:, 1] > 16) & (rng.random(n) < 0.6)
+    z = np.where(spot[:, None], b, a) + 0.05 * rng.standard_normal((n, d))
+    z = (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)
+    cfg = dataclasses.replace(BASE, epochs=15, patience=None, val_fraction=0.1)
+    plain, _ = train_field(poses, z, field_preset("tiny", d), cfg)
+    mined, rep = train_field(poses, z, field_preset("tiny", d), dataclasses.replace(cfg, hard_view_weight=4.0,
+                                                                                     hard_view_share=0.05))
+    fit = {k: (f.predict(poses[spot])[0] * z[spot]).sum(1).mean() for k, f in (("plain", plain), ("mined", mined))}
+    assert fit["mined"] > fit["plain"] + 0.02
+    assert rep.epochs_run == 15
+    # Off (the default): the same training step for step.
+    again, _ = train_field(poses, z, field_preset("tiny", d), dataclasses.replace(cfg, hard_view_share=0.3))
+    for p, q in zip(plain.parameters(), again.parameters()):
+        assert torch.equal(p, q)
