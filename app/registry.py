@@ -10,7 +10,9 @@ served (or than a delete it has applied), so a replica that follows the database
 (``app.sharing.MapSync``) never answers with a version older than one it has served.
 
 **A memory budget** (``LAMP_MAP_MEMORY_MB``, :attr:`MapRegistry.budget_bytes`): the levels held in
-memory are bounded by the sum of their :func:`resident_bytes`. A level is loaded on its first
+memory are bounded by the sum of their :func:`resident_bytes` plus, per level,
+:attr:`MapRegistry.level_overhead_bytes` (``LAMP_MAP_LEVEL_OVERHEAD_MB``: what a level costs the
+process beyond the arrays it counts, measured by ``benchmarks/bench_many_sites.py``). A level is loaded on its first
 use (through :attr:`MapRegistry.loader`, the store's ``load_level``) and, when the resident
 levels exceed the budget, the least recently used ones are *evicted*: the registry drops its
 reference (a query in flight keeps its own) and remembers the level's served version, so the
@@ -130,13 +132,16 @@ class Evicted:
     summary: dict[str, Any] | None = None
     """``app.viewer_backend.level_summary`` of the map when it was resident (None: never loaded here)."""
     since: float = field(default_factory=time.time)
+    nbytes: int = 0
+    """Its bytes under the budget when it was resident (0: never loaded here): room made before it loads again."""
 
 
 class MapRegistry:
     """Thread-safe ``(site_id, level_name) -> LoadedMap``, with resident levels bounded by
     ``budget_bytes`` (None: unbounded) and evicted ones loaded again on use (module doc)."""
 
-    def __init__(self, budget_bytes: int | None = None, load_wait_s: float = 10.0) -> None:
+    def __init__(self, budget_bytes: int | None = None, load_wait_s: float = 10.0,
+                 level_overhead_bytes: int = 0) -> None:
         self._maps: OrderedDict[tuple[str, str], LoadedMap] = OrderedDict()
         """Resident levels, least recently used first."""
         self._lock = threading.Lock()
@@ -146,6 +151,9 @@ class MapRegistry:
         """Per level, the oldest version that may still be installed (the newest served, or one
         past a delete)."""
         self.budget_bytes = budget_bytes if budget_bytes else None
+        self.level_overhead_bytes = max(0, int(level_overhead_bytes))
+        """Bytes each resident level adds to what its map counts (Python objects, the allocator's
+        slack, the service's own state of the level): part of every level's bytes under the budget."""
         self.load_wait_s = float(load_wait_s)
         self.loader: Callable[[str, str], LoadedMap | None] | None = None
         """Loads a level's current version and installs it (``MapStore.load_level``)."""
@@ -167,7 +175,7 @@ class MapRegistry:
         other levels (``budget_bytes``).
         """
         key = (entry.site_id, entry.level_name)
-        nbytes = resident_bytes(entry.map)
+        nbytes = resident_bytes(entry.map) + self.level_overhead_bytes
         with self._lock:
             old = self._maps.get(key)
             if (old is not None and entry.version <= old.version) or entry.version < self._floor.get(key, 0):
@@ -186,34 +194,39 @@ class MapRegistry:
             log.info("evicted %s/%s v%d (LAMP_MAP_MEMORY_MB)", k[0], k[1], e.version)
         if evicted:
             del e
-            evicted.clear()
-            # A map holds reference cycles (field modules, planner): without a full collection an
-            # evicted one waits for a rare generation-2 pass, and RSS grew by a level per eviction
-            # (measured: 8 loads in a 2-level budget, 587 -> 647 MB; with this, flat at 587 MB).
-            gc.collect()
-            release_free_heap()
+            self._free(evicted)
         self._notify(entry.site_id, entry.level_name, entry)
         return old
 
-    def _enforce_budget(self, keep: tuple[str, str]) -> list[tuple[tuple[str, str], LoadedMap]]:
-        """Evict least recently used levels (never ``keep``) until the resident bytes fit the
-        budget; under the lock. Returns what was evicted."""
+    @staticmethod
+    def _free(evicted: list[tuple[tuple[str, str], LoadedMap]]) -> None:
+        """Let go of evicted maps at once (outside the lock)."""
+        evicted.clear()
+        # A map holds reference cycles (field modules, planner): without a full collection an
+        # evicted one waits for a rare generation-2 pass, and RSS grew by a level per eviction
+        # (measured: 8 loads in a 2-level budget, 587 -> 647 MB; with this, flat at 587 MB).
+        gc.collect()
+        release_free_heap()
+
+    def _enforce_budget(self, keep: tuple[str, str], reserve: int = 0) -> list[tuple[tuple[str, str], LoadedMap]]:
+        """Evict least recently used levels (never ``keep``) until the resident bytes and ``reserve``
+        (room for a level about to load) fit the budget; under the lock. Returns what was evicted."""
         out: list[tuple[tuple[str, str], LoadedMap]] = []
         if self.budget_bytes is None:
             return out
-        while sum(self._bytes.values()) > self.budget_bytes:
+        while sum(self._bytes.values()) + reserve > self.budget_bytes:
             victim = next((k for k in self._maps if k != keep), None)
             if victim is None:  # one level larger than the budget: it stays alone
                 break
             e = self._maps.pop(victim)
-            self._bytes.pop(victim, None)
+            nbytes = self._bytes.pop(victim, 0)
             summary = None
             if self.summarize is not None:
                 try:
                     summary = self.summarize(e)
                 except Exception:  # noqa: BLE001 - a listing detail
                     summary = None
-            self._evicted[victim] = Evicted(e.version, e.sha256, e.bundle_path, summary)
+            self._evicted[victim] = Evicted(e.version, e.sha256, e.bundle_path, summary, nbytes=nbytes)
             self.stats["evictions"] += 1
             out.append((victim, e))
         return out
@@ -292,6 +305,12 @@ class MapRegistry:
                 raise RuntimeError("the registry has no loader")
             with self._lock:
                 entry = self._maps.get(key)
+                ev = self._evicted.get(key)
+                # Room first: loading before evicting held the budget plus one level at the peak.
+                made = self._enforce_budget(keep=key, reserve=ev.nbytes) if entry is None and ev is not None else []
+            if made:
+                log.info("evicted %d level(s) to make room for %s/%s", len(made), key[0], key[1])
+                self._free(made)
             if entry is None:
                 entry = self.loader(*key)
             self.stats["loads"] += 1
@@ -423,6 +442,7 @@ class MapRegistry:
             stats = dict(self.stats)
             loading = [f"{k[0]}/{k[1]}" for k in self._loading]
         return {"budget_bytes": self.budget_bytes, "resident_bytes": sum(r["bytes"] for r in resident),
+                "level_overhead_bytes": self.level_overhead_bytes,
                 "load_wait_s": self.load_wait_s, "resident": resident, "evicted": sorted(
                     evicted, key=lambda r: (r["site_id"], r["level_name"])), "loading": loading, **stats}
 

@@ -102,7 +102,8 @@ class Services:
     def create(cls, settings: Settings, db: Engine, sessions: sessionmaker[Session]) -> "Services":
         metrics = Metrics()
         budget = settings.map_memory_mb << 20 if settings.map_memory_mb else None
-        registry = MapRegistry(budget_bytes=budget, load_wait_s=settings.map_load_wait_s)
+        registry = MapRegistry(budget_bytes=budget, load_wait_s=settings.map_load_wait_s,
+                               level_overhead_bytes=int(settings.map_level_overhead_mb * (1 << 20)))
         readiness = Readiness()
         if settings.worker_slot is not None:  # one of lamp serve's workers: others read its state (app.slots)
             slot, wdir = settings.worker_slot, settings.resolved_data_dir / "workers"

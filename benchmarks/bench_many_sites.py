@@ -85,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sites", type=int, default=50)
     ap.add_argument("--budget-mb", type=int, default=512)
     ap.add_argument("--load-wait-s", type=float, default=None, help="LAMP_MAP_LOAD_WAIT_S (default: the service's)")
+    ap.add_argument("--level-overhead-mb", type=float, default=None,
+                    help="LAMP_MAP_LEVEL_OVERHEAD_MB (default: the service's); 0 measures what levels cost beyond their count")
+    ap.add_argument("--malloc-arena-max", type=int, default=None, help="MALLOC_ARENA_MAX for the server (the image sets 2)")
     ap.add_argument("--queries", type=int, default=300)
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--seconds", type=float, default=30.0)
@@ -110,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
                PYTHONPATH=str(args.server_root), OMP_NUM_THREADS="1")
     if args.load_wait_s is not None:
         env["LAMP_MAP_LOAD_WAIT_S"] = str(args.load_wait_s)
+    if args.level_overhead_mb is not None:
+        env["LAMP_MAP_LEVEL_OVERHEAD_MB"] = str(args.level_overhead_mb)
+    if args.malloc_arena_max is not None:
+        env["MALLOC_ARENA_MAX"] = str(args.malloc_arena_max)
     auth = {"Authorization": f"Bearer {ADMIN_KEY}"}
     log = open(work / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "app", "serve", "--host", "127.0.0.1", "--port", str(args.port)],
@@ -205,6 +212,10 @@ def main(argv: list[str] | None = None) -> int:
             f.stat().st_size for f in args.bundle.iterdir() if f.is_file()) / 1e6, 2),
         "sites": args.sites, "budget_mb": args.budget_mb, "load_wait_s": mem_end.get("load_wait_s"),
         "level_resident_mb": round(statistics.median(level_bytes) / (1 << 20), 1) if level_bytes else None,
+        "level_overhead_mb": round((mem_end.get("level_overhead_bytes") or 0) / (1 << 20), 2),
+        "rss_growth_per_level_mb": round((seq_max - (base_mb or 0.0)) / max(1, len(level_bytes)), 2)
+        if level_bytes else None,
+        "malloc_arena_max": env.get("MALLOC_ARENA_MAX"),
         "resident_levels_end": len(mem_end["resident"]), "evicted_levels_end": len(mem_end["evicted"]),
         "import_s_median": round(statistics.median(import_s), 2),
         "rss_mb": {"ready_no_maps": round(rss_ready, 1), "base": round(base_mb or 0.0, 1), "bound": round(bound, 1),
@@ -235,7 +246,9 @@ def markdown(r: dict) -> str:
         f"One bundle (`{r['bundle']}`, {r['bundle_mb']} MB at rest) imported under {r['sites']} site ids into one "
         f"`lamp serve` process (one worker, no viewer) with `LAMP_MAP_MEMORY_MB={r['budget_mb']}` "
         f"(`LAMP_MAP_LOAD_WAIT_S={r['load_wait_s']}`). A resident level holds {r['level_resident_mb']} MB "
-        f"(`/healthz` memory); {r['resident_levels_end']} levels resident, {r['evicted_levels_end']} evicted at the end. "
+        f"(`/healthz` memory, of which {r.get('level_overhead_mb', 0)} MB `LAMP_MAP_LEVEL_OVERHEAD_MB`; RSS grew "
+        f"{r.get('rss_growth_per_level_mb')} MB a resident level over the base; "
+        f"`MALLOC_ARENA_MAX={r.get('malloc_arena_max')}`); {r['resident_levels_end']} levels resident, {r['evicted_levels_end']} evicted at the end. "
         f"Import (copy, verify, store, load) median {r['import_s_median']} s. Machine: {r['machine']['cpus']} CPUs, "
         f"load average at the end {r['machine']['loadavg_end']}. Command: `{r['command']}`.", "",
         "| | value |", "|---|---:|",

@@ -250,7 +250,7 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
     except Exception as e:  # noqa: BLE001 - surface as a bundle error
         raise BundleError(f"{root}: cannot load field: {e}") from e
     try:
-        graph = TopoGraph.load(root / "graph.npz")
+        graph = TopoGraph.load(root / "graph.npz", lazy_scores=True)
     except Exception as e:  # noqa: BLE001
         raise BundleError(f"{root}: cannot load graph: {e}") from e
     if int(meta["field"]["dim"]) != int(meta["embedding_dim"]):

@@ -43,8 +43,22 @@ ALIGN = 64
 KEEP = 4
 """Cache files of one kind kept per directory (the newest); older keys are removed on a write."""
 
-Expect = dict[str, tuple[str, tuple[int, ...]]]
-"""Expected ``{name: (dtype string, shape)}`` of a cache's arrays."""
+Expect = dict[str, tuple["str | tuple[str, ...]", tuple[int, ...]]]
+"""Expected ``{name: (dtype string, shape)}`` of a cache's arrays: a tuple of dtype strings allows any
+of them, a dimension of -1 any length."""
+
+
+def conforms(got: dict[str, tuple[str, tuple[int, ...]]], expect: Expect) -> bool:
+    """Whether arrays of ``{name: (dtype string, shape)}`` are what ``expect`` allows."""
+    if set(got) != set(expect):
+        return False
+    for name, (dt, shape) in expect.items():
+        gdt, gshape = got[name]
+        if gdt not in {np.dtype(d).str for d in ((dt,) if isinstance(dt, str) else dt)}:
+            return False
+        if len(gshape) != len(shape) or any(w not in (-1, g) for g, w in zip(gshape, shape)):
+            return False
+    return True
 
 
 def content_key(*parts: object) -> str:
@@ -181,10 +195,9 @@ def read(path: str | os.PathLike, key: str, expect: Expect, lazy: tuple[str, ...
         if size != start + int(header.get("data_bytes", -1)):
             return _stale(path, f"size {size} is not the header's")
         metas = {m["name"]: m for m in header.get("arrays", [])}
-        want = {k: (np.dtype(d).str, tuple(s)) for k, (d, s) in expect.items()}
         got = {k: (m["dtype"], tuple(m["shape"])) for k, m in metas.items()}
-        if got != want:
-            return _stale(path, f"arrays {got} are not {want}")
+        if not conforms(got, expect):
+            return _stale(path, f"arrays {got} are not {expect}")
         if _file_sha256(fd, start, size - start) != header.get("data_sha256"):
             return _stale(path, "data hash mismatch")
         mm = mmap.mmap(fd, 0, access=mmap.ACCESS_READ) if set(metas) - set(lazy) else None
@@ -251,9 +264,8 @@ def load_or_build(directory: str | os.PathLike | None, kind: str, key: str, expe
 
 def _checked(arrays: dict[str, np.ndarray], expect: Expect) -> dict[str, np.ndarray]:
     got = {k: (np.asarray(a).dtype.str, tuple(np.shape(a))) for k, a in arrays.items()}
-    want = {k: (np.dtype(d).str, tuple(s)) for k, (d, s) in expect.items()}
-    if got != want:
-        raise ValueError(f"cache build gave {got}, expected {want}")
+    if not conforms(got, expect):
+        raise ValueError(f"cache build gave {got}, expected {expect}")
     return arrays
 
 

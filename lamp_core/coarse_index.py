@@ -28,6 +28,12 @@ computed from the graph when it is needed, never cached.
   (``how == "memory"``) the rows are not kept and the re-rank evaluates the field at the rows instead
   (the same means up to fp16 rounding).
 
+  Rows whose ``(codes, scale, resid)`` are the same bytes are stored once: ``codes``, ``scale`` and
+  ``resid`` hold the ``U`` distinct ones and ``row_of [R]`` the distinct row of every row (uint16 when
+  ``U < 65536``). The cameras of one robot pose turned to the rig's headings are the same poses, so a
+  city level's 133,280 rows have ~40,500 distinct sketches. The scan runs over the distinct rows and
+  gathers; every row's approximation and bound are the same numbers as without the sharing.
+
 Both forms are a :mod:`lamp_core.coarse_cache` file beside the bundle, mapped read-only (one copy in
 the page cache for every worker), keyed by the field's weights, the graph and these settings.
 
@@ -49,7 +55,7 @@ from .coarse import support_geometry, turned
 from .fine import _np_qmul, _np_yaw_quat
 from .geometry import canonicalize_quat
 
-FORMAT = "lamp-coarse/2"
+FORMAT = "lamp-coarse/3"
 """Part of every index key: a change of how the index is computed changes this."""
 SAMPLE_ROWS = 16384
 """Rows (seeded sample) the sketch's basis is fitted to."""
@@ -102,6 +108,7 @@ class CoarseIndex:
     kappa: np.ndarray
     basis: np.ndarray
     codes: np.ndarray
+    row_of: np.ndarray
     scale: np.ndarray
     resid: np.ndarray
     kappa0: np.ndarray
@@ -130,6 +137,10 @@ class CoarseIndex:
             setattr(self, k, a)
         if self.mode == "sketch":
             self.kappa0 = arrays["kappa0"]
+            u = len(self.codes)
+            if not (len(self.scale) == len(self.resid) == u) or len(self.row_of) != self.R or \
+                    (self.R and int(self.row_of.max()) >= u):
+                raise ValueError(f"coarse index {key[:12]}: {u} distinct sketch rows do not match its row map")
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -151,9 +162,9 @@ class CoarseIndex:
                                        *([np.asarray(node_mu), np.asarray(node_kappa)] if given else []))
         expect: coarse_cache.Expect
         if r:
-            expect = {"basis": ("<f4", (d, r)), "codes": ("|i1", (R, r)), "scale": ("<f2", (R,)),
-                      "resid": ("<f2", (R,)), "kappa0": ("<f4", (K + S,)), "rows": ("<f2", (R, d)),
-                      "rows_kappa": ("<f4", (R,))}
+            expect = {"basis": ("<f4", (d, r)), "codes": ("|i1", (-1, r)), "scale": ("<f2", (-1,)),
+                      "resid": ("<f2", (-1,)), "row_of": (("<u2", "<i4"), (R,)), "kappa0": ("<f4", (K + S,)),
+                      "rows": ("<f2", (R, d)), "rows_kappa": ("<f4", (R,))}
         else:
             expect = {"mu": ("<f4", (R, d)), "kappa": ("<f4", (R,))}
         base_s = np.concatenate([sup_pos, graph.poses[sup_node, 3:]], 1) if S else np.zeros((0, 7))
@@ -218,9 +229,10 @@ class CoarseIndex:
             return self.mu @ Z, None
         # One goal at a time (a matrix-vector product each): its scores are the same batched or alone.
         W = np.stack([self.basis.T @ Z[:, b] for b in range(Z.shape[1])], 1).astype(np.float32)  # [r, B]
-        out = np.empty((self.R, Z.shape[1]), dtype=np.float32)
+        U = len(self.codes)
+        out = np.empty((U, Z.shape[1]), dtype=np.float32)
         codes = as_tensor(self.codes)
-        for a in range(0, self.R, SCAN_ROWS):  # torch converts int8 blocks to float32 ~10x faster than numpy
+        for a in range(0, U, SCAN_ROWS):  # torch converts int8 blocks to float32 ~10x faster than numpy
             block = codes[a:a + SCAN_ROWS].float()
             for b in range(W.shape[1]):
                 out[a:a + SCAN_ROWS, b] = (block @ torch.from_numpy(W[:, b].copy())).numpy()
@@ -228,7 +240,8 @@ class CoarseIndex:
         out *= scale[:, None]
         zperp = np.sqrt(np.maximum(0.0, 1.0 - (W * W).sum(0)))  # [B]
         width = resid[:, None] * zperp[None] + (0.5 * scale)[:, None] * np.abs(W).sum(0)[None]
-        return out, width
+        at = self.row_of
+        return out[at], width[at]  # every row its distinct row's numbers
 
     def spread(self, Z: np.ndarray) -> np.ndarray:
         """The sketch's typical error ``[R, B]`` (one standard deviation) for unit goals ``Z [d, B]``: the
@@ -237,8 +250,9 @@ class CoarseIndex:
         W = np.stack([self.basis.T @ Z[:, b] for b in range(Z.shape[1])], 1)  # per goal, as in approx
         zperp = np.sqrt(np.maximum(0.0, 1.0 - (W * W).sum(0)))
         r = self.basis.shape[1]
-        return (_f32(self.resid)[:, None] * (zperp / np.sqrt(max(1, self.dim - r)))[None]
-                + (_f32(self.scale) / np.sqrt(12.0))[:, None] * np.linalg.norm(W, axis=0)[None])
+        s = (_f32(self.resid)[:, None] * (zperp / np.sqrt(max(1, self.dim - r)))[None]
+             + (_f32(self.scale) / np.sqrt(12.0))[:, None] * np.linalg.norm(W, axis=0)[None])
+        return s[self.row_of]
 
     def exact(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The field at ``rows``: ``(mu [n, d], kappa [n])``."""
@@ -308,7 +322,7 @@ class CoarseIndex:
 
     def nbytes(self) -> int:
         """Bytes of the index's arrays held or mapped (not the exact rows read from the file)."""
-        names = ("basis", "codes", "scale", "resid", "kappa0") if self.mode == "sketch" else ("mu", "kappa")
+        names = ("basis", "codes", "scale", "resid", "row_of", "kappa0") if self.mode == "sketch" else ("mu", "kappa")
         return int(sum(getattr(self, n).nbytes for n in names))
 
     def disk_nbytes(self) -> int:
@@ -411,5 +425,26 @@ def _sketch_arrays(field, node_poses, base_s, offsets, r, node_mu, node_kappa) -
         codes[sl], scale[sl] = q.astype(np.int8), s
         resid[sl] = _fp16_up(res * (1 + 1e-4) + 1e-6)  # rounded up: the bound stays a bound
         kappa0[a:b] = kp.reshape(-1, H)[:, 0]
-    return {"basis": basis, "codes": codes, "scale": scale, "resid": resid, "kappa0": kappa0, "rows": rows,
-            "rows_kappa": rows_kappa}
+    codes, scale, resid, row_of = _distinct(codes, scale, resid)
+    return {"basis": basis, "codes": codes, "scale": scale, "resid": resid, "row_of": row_of, "kappa0": kappa0,
+            "rows": rows, "rows_kappa": rows_kappa}
+
+
+def _distinct(codes: np.ndarray, scale: np.ndarray, resid: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The distinct ``(codes, scale, resid)`` rows, in order of first appearance, and the distinct row
+    of every row (``row_of [R]``, uint16 when fewer than 65,536 are distinct, else int32)."""
+    R = len(codes)
+    if not R:
+        return codes, scale, resid, np.zeros(0, np.uint16)
+    raw = np.concatenate([codes.view(np.uint8), scale.view(np.uint8).reshape(R, 2),
+                          resid.view(np.uint8).reshape(R, 2)], 1)
+    keys = np.ascontiguousarray(raw).view(np.dtype((np.void, raw.shape[1]))).reshape(-1)
+    _, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # distinct rows by first appearance (a stable layout)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    keep = first[order]
+    row_of = rank[inv.reshape(-1)].astype(np.uint16 if len(keep) < 2**16 else np.int32)
+    return (np.ascontiguousarray(codes[keep]), np.ascontiguousarray(scale[keep]),
+            np.ascontiguousarray(resid[keep]), row_of)

@@ -14,21 +14,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .graph import GraphError
+from .graph import FlatPolylines, GraphError
 
 LOCATOR_SPACING_M = 1.0
 """Spacing (m) of the index points along the polylines: the nearest index point is within
 half of it of the nearest polyline point, and the answer is then projected exactly."""
 
 
-def _flat_points(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def _flat_points(polylines: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """``(points [P, 3] float64, first row of each polyline in it)``: the one array the polylines
     are row slices of (a loaded graph's), else their concatenation."""
+    if isinstance(polylines, FlatPolylines):
+        return polylines.points, polylines.offsets[:-1].copy()
     rows = [p for p in polylines if len(p)]
     base = rows[0].base if rows else None
     if isinstance(base, np.ndarray) and base.dtype == np.float64 and base.size % 3 == 0 and base.flags.c_contiguous \
@@ -65,7 +67,7 @@ class EdgeLocator:
     find the candidate segment; the position is then projected onto it and its neighbours.
     """
 
-    def __init__(self, node_pos: np.ndarray, edges: np.ndarray, polylines: list[np.ndarray],
+    def __init__(self, node_pos: np.ndarray, edges: np.ndarray, polylines: Sequence[np.ndarray],
                  spacing_m: float = LOCATOR_SPACING_M):
         node_pos = np.asarray(node_pos, dtype=np.float64)
         self.node_pos = node_pos if node_pos.ndim == 2 and node_pos.shape[1] == 3 else node_pos.reshape(-1, 3)  # a view: no copy
@@ -109,7 +111,8 @@ class EdgeLocator:
         pts = self.seg_a[owner, :2] + (self.seg_b - self.seg_a)[owner, :2] * t[:, None]
         self._owner = owner.astype(np.int32)
         self._tree = cKDTree(pts) if len(pts) else None
-        self._node_tree = cKDTree(self.node_pos[:, :2]) if len(self.node_pos) else None
+        # Only a graph without segments is located by its nodes (a city level's tree was 0.77 MB).
+        self._node_tree = cKDTree(self.node_pos[:, :2]) if self._tree is None and len(self.node_pos) else None
         self.spacing_m = float(spacing_m)
 
     @property
@@ -227,7 +230,7 @@ def edge_ends(locator: EdgeLocator, gp: GraphPoint) -> list[tuple[int, float]]:
     return [(u, gp.arc), (v, float(locator.lengths[gp.edge]) - gp.arc)]
 
 
-def to_end(locator: EdgeLocator, polylines: list[np.ndarray], gp: GraphPoint, end: int) -> np.ndarray:
+def to_end(locator: EdgeLocator, polylines: Sequence[np.ndarray], gp: GraphPoint, end: int) -> np.ndarray:
     """The driven points from graph point ``gp`` along its edge to the edge's end ``end`` (``[0, 3]`` when
     ``gp`` is a node)."""
     if gp.node >= 0 or gp.edge < 0:
@@ -236,7 +239,7 @@ def to_end(locator: EdgeLocator, polylines: list[np.ndarray], gp: GraphPoint, en
     return locator.piece(polylines[gp.edge], gp.edge, gp.arc, 0.0 if end == u else float(locator.lengths[gp.edge]))
 
 
-def route_between(locator: EdgeLocator, polylines: list[np.ndarray], shortest_paths: ShortestPaths,
+def route_between(locator: EdgeLocator, polylines: Sequence[np.ndarray], shortest_paths: ShortestPaths,
                   node_polyline: Callable[[list[int]], np.ndarray], a: GraphPoint, b: GraphPoint,
                   path_nodes: Callable[[int, int], list[int]]) -> Route | None:
     """The shortest route from ``a`` to ``b`` over the graph, or None when none exists.

@@ -16,6 +16,7 @@ goal stays within ``max_offset_from_visited_m`` of a visited position. Last, the
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -73,6 +74,10 @@ class QueryResult:
         return self.coarse_length_m + self.fine_length_m
 
 
+ROUTE_CACHE_BYTES = 1 << 20
+"""Bytes of Dijkstra trees (12 a node: distances and predecessors) a planner keeps, the most recent
+start nodes' (at least one): 2 trees on a 32,000-node city level, 43 on a 2,000-node campus. The
+bound once was 256 trees, which a city level's varied starts could grow to 98 MB."""
 RANK_DECIMALS = 5
 """Scores are compared at this many decimals when nodes are ranked (ties by node id). The cameras
 of one robot pose become nodes at one position with the same rig headings, so their scores are
@@ -120,7 +125,7 @@ class Planner:
             self.splat = splat_grid(cfg.coarse_splat_cell_m, cfg.coarse_splat_range_m,
                                     np.concatenate([self.heading_poses.reshape(-1, 7), self.sup_poses.reshape(-1, 7)]),
                                     mu_all, self.node_pos, self.sup_pos)
-        self._node_tree = cKDTree(self.node_pos)
+        self._node_tree: cKDTree | None = None  # built on first use (:meth:`nearest_node`): 1 MB on a city level
         self.locator = EdgeLocator(self.node_pos, graph.edges, graph.polylines)
         """Nearest points of the driven graph (nodes and edge polylines) for starts and goals."""
         self.kf_poses, self.kf_emb, self.kf_anchor = keyframe_memory(keyframes, self.dim, self.node_pos, self.sup_pos)
@@ -131,7 +136,8 @@ class Planner:
         self._visited_tree_xy = cKDTree(self.visited[:, :2])
         self.fine_stage = FineStage(field_model, self.visited, self._offsets)
         self._adj = graph.adjacency(weighted=True, eps=1e-9)  # [K, K] edge lengths
-        self._sp_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._sp_cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._sp_cache_most = max(1, ROUTE_CACHE_BYTES // max(1, 12 * len(self.node_pos)))
         self.device = next(field_model.parameters()).device
 
     # ---------------------------------------------------------------- coarse (lamp_core.coarse)
@@ -248,6 +254,8 @@ class Planner:
         return z / n
 
     def nearest_node(self, position: np.ndarray) -> int:
+        if self._node_tree is None:
+            self._node_tree = cKDTree(self.node_pos)
         return int(self._node_tree.query(np.asarray(position, dtype=np.float64)[:3])[1])
 
     def locate(self, position: np.ndarray) -> GraphPoint:
@@ -279,16 +287,19 @@ class Planner:
 
     def shortest_paths(self, start: int) -> tuple[np.ndarray, np.ndarray]:
         """Shortest traversed distance from ``start`` to every node and the predecessor tree
-        (``[K]``, ``[K]``), cached per start node. scipy's Dijkstra runs in C: on the campus
-        map's 2000 nodes it answers in about a millisecond, where networkx's pure-Python A*
-        took tens of milliseconds per route; the paths are the same shortest paths."""
+        (``[K]``, ``[K]``), the most recent start nodes' kept (:data:`ROUTE_CACHE_BYTES` in all).
+        scipy's Dijkstra runs in C: about a millisecond on the campus map's 2000 nodes, 2.2 ms on a
+        city level's 32,000, where networkx's pure-Python A* took tens of milliseconds per route; the
+        paths are the same shortest paths."""
         hit = self._sp_cache.get(start)
         if hit is None:
             dist, pred = dijkstra(self._adj, directed=False, indices=int(start), return_predecessors=True)
             hit = (dist, pred)
-            if len(self._sp_cache) >= 256:
-                self._sp_cache.clear()
+            while len(self._sp_cache) >= self._sp_cache_most:
+                self._sp_cache.popitem(last=False)
             self._sp_cache[start] = hit
+        else:
+            self._sp_cache.move_to_end(start)
         return hit
 
     def route(self, start: int, goal: int) -> list[int]:

@@ -217,3 +217,42 @@ def test_start_under_a_budget_registers_levels_without_loading_them(served_app, 
             assert c2.post("/v1/query", json={**tiny_query, "site_id": site}).status_code == 200
     finally:
         c2.__exit__(None, None, None)
+
+
+def test_each_level_counts_its_overhead_under_the_budget():
+    """``level_overhead_bytes`` (LAMP_MAP_LEVEL_OVERHEAD_MB) is part of every resident level's bytes:
+    two 100-byte maps with 60 bytes of overhead each do not fit a 300-byte budget."""
+    reg = MapRegistry(budget_bytes=300, level_overhead_bytes=60)
+    reg.install(entry("a"))
+    reg.install(entry("b"))  # 160 + 160 > 300: a goes
+    assert [e.site_id for e in reg.entries()] == ["b"] and set(reg.evicted()) == {("a", "L1")}
+    mem = reg.memory()
+    assert mem["resident_bytes"] == 160 and mem["level_overhead_bytes"] == 60
+    assert mem["resident"][0]["bytes"] == 160
+    plain = MapRegistry(budget_bytes=300)  # without overhead both fit
+    plain.install(entry("a"))
+    plain.install(entry("b"))
+    assert len(plain.entries()) == 2
+    reg.close()
+    plain.close()
+
+
+def test_room_is_made_before_an_evicted_level_loads_again():
+    """A level evicted once is known by its bytes: before it loads again, least recently used levels
+    go until it fits, so the resident bytes never pass the budget by a level during the load."""
+    reg, calls = registry_with_loader(budget=250)
+    seen: list[int] = []
+    inner = reg.loader
+
+    def loader(site_id, level_name):
+        seen.append(reg.resident_total())  # what is resident while the level loads
+        return inner(site_id, level_name)
+
+    reg.loader = loader
+    for s in ("a", "b", "c"):
+        reg.install(entry(s))  # c evicts a (100 bytes)
+    assert set(reg.evicted()) == {("a", "L1")} and reg.evicted()[("a", "L1")].nbytes == 100
+    got = reg.get("a", "L1")
+    assert got.site_id == "a" and seen == [100]  # b went before a loaded (200 + 100 > 250)
+    assert {e.site_id for e in reg.entries()} == {"a", "c"} and reg.resident_total() == 200
+    reg.close()

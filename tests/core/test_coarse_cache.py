@@ -144,3 +144,14 @@ def test_sketch_reranks_from_the_file_rows_without_the_field(toy_field, toy_grap
     monkeypatch.undo()
     m = planner(toy_field, toy_graph, None)  # no cache file: no rows held, the field re-ranks
     assert m.index.how == "memory" and m.index.rows is None and m.index.disk_nbytes() == 0
+
+
+def test_expected_shapes_may_leave_a_length_open(tmp_path):
+    """-1 in an expected shape takes any length; a tuple of dtypes takes any of them."""
+    p = tmp_path / "c.lampcache"
+    p.write_bytes(coarse_cache.encode("k", {"x": np.zeros((5, 2), np.int8), "y": np.zeros(3, np.uint16)}))
+    ok = coarse_cache.read(p, "k", {"x": ("|i1", (-1, 2)), "y": (("<u2", "<i4"), (3,))})
+    assert ok is not None and ok["x"].shape == (5, 2)
+    assert coarse_cache.read(p, "k", {"x": ("|i1", (-1, 3)), "y": (("<u2", "<i4"), (3,))}) is None
+    assert coarse_cache.read(p, "k", {"x": ("|i1", (-1, 2)), "y": ("<i4", (3,))}) is None
+    assert coarse_cache.read(p, "k", {"x": ("|i1", (-1, 2))}) is None  # an array the caller does not expect

@@ -282,6 +282,36 @@ def test_save_load_round_trip(tmp_path):
     assert h2.step is None and h2.scores == {}
 
 
+def test_loaded_polylines_are_one_array_and_scores_read_when_asked(tmp_path):
+    """A loaded graph holds its polylines as the file's one points array (views made when asked, not a
+    list of E view objects) and, with ``lazy_scores``, reads its score terms from the file."""
+    from lamp_core.graph import FileScores, FlatPolylines
+
+    poses, steps = loop_traversal(120)
+    g = build_graph(poses, steps)
+    g = TopoGraph(g.poses, g.source_index, g.edges, g.lengths, g.polylines,
+                  {"total": np.linspace(0, 1, g.num_nodes), "view_coverage": np.ones(g.num_nodes)}, g.step)
+    path = g.save(tmp_path / "graph.npz")
+    h = TopoGraph.load(path, lazy_scores=True)
+    assert isinstance(h.polylines, FlatPolylines) and len(h.polylines) == g.num_edges
+    for a, b in zip(h.polylines, g.polylines):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(h.polylines[-1], g.polylines[-1])
+    assert [len(p) for p in h.polylines[1:3]] == [len(p) for p in g.polylines[1:3]]
+    with pytest.raises(IndexError):
+        h.polylines[g.num_edges]
+    assert h.polyline(0, int(h.edges[0, 1]))[0].tolist() == g.polylines[0][-1].tolist()
+    assert isinstance(h.scores, FileScores) and sorted(h.scores) == ["total", "view_coverage"]
+    np.testing.assert_array_equal(h.scores["total"], g.scores["total"])
+    assert "missing" not in h.scores and h.nbytes() == g.nbytes()
+    again = TopoGraph.load(h.save(tmp_path / "again.npz"))  # saves from the flat form and lazy scores
+    np.testing.assert_array_equal(again.flat_polylines()[0], g.flat_polylines()[0])
+    np.testing.assert_array_equal(again.scores["view_coverage"], 1.0)
+    path.unlink()  # a loaded map's file removed under it: a clear error, not a crash
+    with pytest.raises(BundleError, match="cannot read score 'total'"):
+        h.scores["total"]
+
+
 def test_load_errors(tmp_path):
     with pytest.raises(BundleError, match="not found"):
         TopoGraph.load(tmp_path / "missing.npz")

@@ -309,3 +309,21 @@ def test_route_polyline_is_the_edges_polylines_oriented_along_the_route(toy_fiel
     far = [0, int(np.argmax(np.linalg.norm(p.node_pos - p.node_pos[0], axis=1)))]
     with pytest.raises(GraphError, match="not joined"):
         p.route_polyline(far)
+
+
+def test_route_trees_kept_within_their_byte_bound(toy_field, toy_graph, monkeypatch):
+    """Dijkstra trees are kept for the most recent start nodes, at most ROUTE_CACHE_BYTES of them
+    (12 bytes a node), least recently used dropped first; the routes stay the same."""
+    from lamp_core import planner as planner_mod
+
+    monkeypatch.setattr(planner_mod, "ROUTE_CACHE_BYTES", 12 * toy_graph.num_nodes * 3)
+    p = Planner(toy_field, toy_graph)
+    fresh = Planner(toy_field, toy_graph)
+    assert p._sp_cache_most == 3 and p._node_tree is None  # the 3-D node tree waits for its first use
+    for s in (0, 1, 2, 0, 3):
+        p.shortest_paths(s)
+    assert list(p._sp_cache) == [2, 0, 3]  # 1 was the least recently used
+    for s in range(toy_graph.num_nodes):
+        assert p.route(s, toy_graph.num_nodes - 1) == fresh.route(s, toy_graph.num_nodes - 1)
+    assert len(p._sp_cache) == 3
+    assert p.nearest_node(toy_graph.poses[5, :3]) == 5 and p._node_tree is not None
