@@ -46,7 +46,7 @@ from lamp_core.bundle import load_bundle  # noqa: E402
 from lamp_core.capture import Capture, read_capture, write_capture  # noqa: E402
 from lamp_core.encoders import get_encoder  # noqa: E402
 from lamp_core.evaluate import truth_starts  # noqa: E402
-from lamp_core.sim.scenario import ScenarioConfig, write_repeated, write_scenario  # noqa: E402
+from lamp_core.sim.scenario import ScenarioConfig, write_fresh, write_repeated, write_scenario  # noqa: E402
 from lamp_core.threads import set_threads  # noqa: E402
 from lamp_core.update import UpdateConfig, update_map  # noqa: E402
 
@@ -136,17 +136,28 @@ def paired_ci(a: list[dict], b: list[dict], key: str, n_boot: int = 2000, seed: 
     return [float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))]
 
 
+def fresh_map(work: Path, kind: str, args, scfg: ScenarioConfig) -> dict | None:
+    """With ``--fresh``: the map built from the preset's full route driven anew on the site as the
+    scenario ends (``lamp_core.sim.scenario.write_fresh``; a reference, not a fleet's update), else None."""
+    if not getattr(args, "fresh", False):
+        return None
+    if not (work / "fresh" / "capture.json").is_file():
+        write_fresh(work, kind, args.preset, args.seed, scfg)
+    return build(work / "fresh", work / "fresh_map", args.preset, work / "fresh_map.json")
+
+
 def run_scenario(kind: str, args, cfg: UpdateConfig) -> dict:
     work = Path(args.work) / f"{args.preset}-{kind}-seed{args.seed}"
+    scfg = ScenarioConfig(kind=kind, **json.loads(args.scenario_config))
     if not (work / "scenario.json").is_file():
-        write_scenario(work, args.preset, args.seed, kind,
-                       scenario=ScenarioConfig(kind=kind, **json.loads(args.scenario_config)))
+        write_scenario(work, args.preset, args.seed, kind, scenario=scfg)
     if not (work / "union" / "capture.json").is_file():
         union_capture(work / "original", work / "update", out=work / "union")
     t_before = build(work / "original", work / "before", args.preset, work / "before.json")
     t_rebuild = build(work / "union", work / "rebuild", args.preset, work / "rebuild.json")
     tag = args.tag or "updated"
     t_update = update(work / "before", work / "update", work / tag, cfg, work / f"{tag}.json")
+    t_fresh = fresh_map(work, kind, args, scfg) if kind == "change" else None
     sc = json.loads((work / "scenario.json").read_text())
     before_t = json.loads((work / "original" / "truth.json").read_text())
     after_t = json.loads((work / "update" / "truth.json").read_text())
@@ -154,10 +165,12 @@ def run_scenario(kind: str, args, cfg: UpdateConfig) -> dict:
     _, starts = truth_starts(before_t, args.starts)
     enc = get_encoder(after_t["encoder"])
     maps = {name: load_bundle(work / d, evaluation=False)
-            for name, d in (("before", "before"), ("update", tag), ("rebuild", "rebuild"))}
+            for name, d in (("before", "before"), ("update", tag), ("rebuild", "rebuild"))
+            + ((("fresh", "fresh_map"),) if t_fresh else ())}
     out: dict = {"scenario": kind, "preset": args.preset, "seed": args.seed, "success_radius_m": R,
                  "starts": len(starts), "queries_per_object": args.per_object,
-                 "timing": {"before": t_before, "rebuild": t_rebuild, "update": t_update},
+                 "timing": {"before": t_before, "rebuild": t_rebuild, "update": t_update}
+                 | ({"fresh": t_fresh} if t_fresh else {}),
                  "update_config": {k: v for k, v in cfg.__dict__.items() if k != "merge"} | {
                      "merge": cfg.merge.__dict__}}
     q = lambda m, objs: ask(maps[m], objs, starts, enc, R, args.per_object)  # noqa: E731
@@ -216,9 +229,9 @@ def run_repeated(args, cfg: UpdateConfig) -> dict:
     revisits of each corner in turn; ``lamp_core.sim.scenario.simulate_repeated``), against the
     rebuild on the union of all drives, on the site as the last drive left it."""
     work = Path(args.work) / f"{args.preset}-repeated-seed{args.seed}"
+    scfg = ScenarioConfig(kind="change", **(REPEATED_CHANGES | json.loads(args.scenario_config)))
     if not (work / "scenario.json").is_file():
-        write_repeated(work, args.preset, args.seed, changes=args.changes,
-                       scenario=ScenarioConfig(kind="change", **(REPEATED_CHANGES | json.loads(args.scenario_config))))
+        write_repeated(work, args.preset, args.seed, changes=args.changes, scenario=scfg)
     sc = json.loads((work / "scenario.json").read_text())
     n = len(sc["steps"])
     drives = [work / "original"] + [work / f"step{i}" for i in range(1, n + 1)]
@@ -230,6 +243,7 @@ def run_repeated(args, cfg: UpdateConfig) -> dict:
     if not (work / "union" / "capture.json").is_file():
         union_capture(*drives, out=work / "union")
     t_rebuild = build(work / "union", work / "rebuild", args.preset, work / "rebuild.json")
+    t_fresh = fresh_map(work, "repeated", args, scfg)
     final = json.loads((drives[-1] / "truth.json").read_text())
     R = float(final["success_radius_m"])
     _, starts = truth_starts(json.loads((drives[0] / "truth.json").read_text()), args.starts)
@@ -247,6 +261,8 @@ def run_repeated(args, cfg: UpdateConfig) -> dict:
 
     groups = {"untouched": untouched, "moved": moved, "removed": removed, "added": added, "absent": absent}
     res_by = {"before": rows("before", groups), "update": rows(names[-1], groups), "rebuild": rows("rebuild", groups)}
+    if t_fresh:
+        res_by["fresh"] = rows("fresh_map", groups)
     res = {g: {m: res_by[m][g] for m in res_by} for g in groups}
     by_step = [rate(rows(d, {"untouched": untouched})["untouched"], "success") for d in names[1:-1]]
     by_step.append(rate(res["untouched"]["update"], "success"))
@@ -260,7 +276,7 @@ def run_repeated(args, cfg: UpdateConfig) -> dict:
                                if "changes" in s}} for s in sc["steps"]],
                  "timing": {"before": t_before, "rebuild": t_rebuild,
                             "update": {"timing": {"cpu_s": cpu, "wall_s": wall}, "nodes": t_steps[-1]["nodes"]},
-                            "update_steps": t_steps},
+                            "update_steps": t_steps} | ({"fresh": t_fresh} if t_fresh else {}),
                  "lineage": {"updates": lin["updates"], "parents": [h["parent"]["bundle_sha256"]
                                                                     for h in lin["history"]] + [
                      lin["parent"]["bundle_sha256"]]},
@@ -320,7 +336,7 @@ def report_md(results: list[dict], cmd: str) -> str:
                   f"success radius {r['success_radius_m']} m, {r['starts']} starts x {r['queries_per_object']} "
                   f"phrasings per object", "",
                   "| map | CPU s | wall s | nodes |", "|---|---|---|---|"]
-        for m in ("before", "rebuild", "update"):
+        for m in ("before", "rebuild", "update", "fresh")[:3 + ("fresh" in t)]:
             lines.append(f"| {m} | {t[m]['timing']['cpu_s']:.1f} | {t[m]['timing']['wall_s']:.1f} | {t[m]['nodes']} |")
         for i, (st, ts) in enumerate(zip(r.get("steps", []), t.get("update_steps", []))):
             what = st["kind"] + (f" {st['corner']}: moved {len(st['moved'])}, removed {len(st['removed'])}, "
@@ -345,6 +361,9 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--scenarios", nargs="+", default=["extend", "change"], choices=["extend", "change", "repeated"])
     p.add_argument("--changes", type=int, default=4, help="repeated: change steps after the extend (5 updates)")
+    p.add_argument("--fresh", action="store_true",
+                   help="change, repeated: also a map built from the full route driven anew on the final site "
+                        "(a reference: what a map that never saw the removed objects answers)")
     p.add_argument("--work", required=True)
     p.add_argument("--out", required=True, help="results path without extension (.md and .json are written)")
     p.add_argument("--starts", type=int, default=3)

@@ -179,9 +179,10 @@ def _obj_dict(o: SimObject) -> dict[str, Any]:
             "queries": list(o.queries)}
 
 
-def simulate_scenario(cfg: SimConfig, scfg: ScenarioConfig, encoder=None) -> dict[str, Any]:
+def simulate_scenario(cfg: SimConfig, scfg: ScenarioConfig, encoder=None, fresh: bool = False) -> dict[str, Any]:
     """Both drives of the scenario: ``{"original": (capture, truth), "update": (capture, truth),
-    "scenario": dict}`` (see the module docstring)."""
+    "scenario": dict}`` (see the module docstring); with ``fresh`` also ``"fresh"``
+    (:func:`_fresh_drive` on the site after)."""
     encoder = encoder or get_encoder(MINILM_ID)
     streams = _rng_streams(cfg.seed)
     world = build_world(cfg, streams["layout"], streams["objects"])
@@ -230,7 +231,22 @@ def simulate_scenario(cfg: SimConfig, scfg: ScenarioConfig, encoder=None) -> dic
                     o["previous_center"] = moved[o["id"]]["from"]
     if scfg.kind == "extend":
         info["areas"] = {a: sum(o["area"] == a for o in t1["objects"]) for a in ("old", "new", "both")}
-    return {"original": (cap0, t0), "update": (cap1, t1), "scenario": info}
+    out = {"original": (cap0, t0), "update": (cap1, t1), "scenario": info}
+    if fresh:
+        out["fresh"] = _fresh_drive(cfg, after, encoder, starts, scfg.kind)
+    return out
+
+
+def _fresh_drive(cfg: SimConfig, world: World, encoder, starts: np.ndarray, kind: str) -> tuple[Capture, dict]:
+    """The preset's full route driven anew in ``world`` (the site as the scenario's last drive left
+    it; own random streams ``SeedSequence([seed, 27, 100])``): what a fleet that re-captured the
+    whole level would build from (a reference for the benchmark, never given to an update)."""
+    rng = {n: np.random.default_rng(s) for n, s in
+           zip(("trajectory", "noise"), np.random.SeedSequence([cfg.seed, 27, 100]).spawn(2))}
+    cap, traj, _ = _drive(cfg, world, encoder, route_waypoints(cfg), rng["trajectory"], rng["noise"])
+    truth = truth_dict(cfg, world, traj, starts, encoder.id)
+    truth["scenario"] = {"kind": kind, "when": "fresh"}
+    return cap, truth
 
 
 def _change_world(cfg: SimConfig, scfg: ScenarioConfig, world: World, encoder, cap0: Capture | _Views,
@@ -362,7 +378,8 @@ def corner_route(p: list[float], a: int, corner: str) -> np.ndarray:
     return grid_route(xs, ys)
 
 
-def simulate_repeated(cfg: SimConfig, scfg: ScenarioConfig, changes: int = 4, encoder=None) -> dict[str, Any]:
+def simulate_repeated(cfg: SimConfig, scfg: ScenarioConfig, changes: int = 4, encoder=None,
+                      fresh: bool = False) -> dict[str, Any]:
     """A site driven ``2 + changes`` times (the repeated-updates scenario).
 
     - ``original``: the extend scenario's first drive (the west columns and the ring road);
@@ -377,7 +394,8 @@ def simulate_repeated(cfg: SimConfig, scfg: ScenarioConfig, changes: int = 4, en
 
     Returns ``{"original": (capture, truth), "steps": [(capture, truth), ...], "scenario": dict}``;
     the last truth's objects say ``change`` (``moved`` / ``added`` / ``none`` over the whole sequence)
-    and moved ones their ``previous_centers``.
+    and moved ones their ``previous_centers``. With ``fresh`` also ``"fresh"`` (:func:`_fresh_drive`
+    on the site as the last drive left it).
     """
     encoder = encoder or get_encoder(MINILM_ID)
     streams = _rng_streams(cfg.seed)
@@ -449,7 +467,10 @@ def simulate_repeated(cfg: SimConfig, scfg: ScenarioConfig, changes: int = 4, en
                      "untouched": sum(o["change"] == "none" for o in steps[-1][1]["objects"])}
     t0 = truth_dict(cfg, world0, traj0, starts, encoder.id)
     t0["scenario"] = {"kind": "repeated", "when": "before"}
-    return {"original": (cap0, t0), "steps": steps, "scenario": info}
+    out = {"original": (cap0, t0), "steps": steps, "scenario": info}
+    if fresh:
+        out["fresh"] = _fresh_drive(cfg, world, encoder, starts, "repeated")
+    return out
 
 
 def write_repeated(out_dir, preset: str = "tiny", seed: int = 0, changes: int = 4,
@@ -466,3 +487,32 @@ def write_repeated(out_dir, preset: str = "tiny", seed: int = 0, changes: int = 
     res = simulate_repeated(cfg, scenario or ScenarioConfig(kind="change"), changes, encoder)
     parts = [("original", res["original"])] + [(f"step{i + 1}", s) for i, s in enumerate(res["steps"])]
     return _write_drives(out_dir, cfg, parts, res["scenario"])
+
+
+def write_fresh(out_dir, kind: str, preset: str = "tiny", seed: int = 0, scenario: ScenarioConfig | None = None,
+                encoder=None) -> Path:
+    """Add ``fresh/`` (capture + truth.json + Nav2 map; :func:`_fresh_drive`) to the scenario
+    ``out_dir`` written by :func:`write_scenario` (``kind`` change) or :func:`write_repeated`
+    (``kind`` repeated; its step count from ``scenario.json``) with the same arguments; refused when
+    the site it ends on is not that scenario's last truth."""
+    out = Path(out_dir)
+    cfg = sim_config(preset, seed)
+    scfg = scenario or ScenarioConfig(kind="change")
+    if kind == "repeated":
+        n = len(json.loads((out / "scenario.json").read_text())["steps"])
+        res, last = simulate_repeated(cfg, scfg, n - 1, encoder, fresh=True), f"step{n}"
+    elif kind == "change":
+        res, last = simulate_scenario(cfg, replace(scfg, kind="change"), encoder, fresh=True), "update"
+    else:
+        raise ConfigError(f"a fresh drive is for the change and repeated scenarios, not {kind!r}", pointer="kind")
+    cap, truth = res["fresh"]
+    want = json.loads((out / last / "truth.json").read_text())["objects"]
+    if [(o["id"], o["center"]) for o in truth["objects"]] != [(o["id"], o["center"]) for o in want]:
+        raise LampError(f"{out}: the fresh drive's site is not {last}'s: other scenario arguments?",
+                        code="SIM_PLACEMENT")
+    with staging_dir(out / "fresh") as tmp:
+        d = write_capture(cap, tmp / "fresh")
+        (d / "truth.json").write_text(json.dumps(truth, indent=1))
+        write_nav2_map(world_floorplan(cfg), d)
+        replace_dir(d, out / "fresh")
+    return out / "fresh"

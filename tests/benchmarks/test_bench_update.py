@@ -12,7 +12,8 @@ import pytest
 
 from lamp_core.bundle import bundle_digest, read_meta
 from lamp_core.capture import read_capture
-from lamp_core.sim.scenario import ScenarioConfig, write_repeated, write_scenario
+from lamp_core.errors import LampError
+from lamp_core.sim.scenario import ScenarioConfig, write_fresh, write_repeated, write_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 _spec = importlib.util.spec_from_file_location("bench_update_script", ROOT / "benchmarks" / "bench_update.py")
@@ -58,6 +59,25 @@ def test_the_sequence_starts_with_the_extend_drive_and_untouched_means_never_cha
     assert all(a[-1] < b[0] for a, b in zip(stamps, stamps[1:]))
 
 
+def test_the_fresh_drive_is_the_whole_route_on_the_final_site_and_must_match_it(repeated):
+    scfg = ScenarioConfig(kind="change", **TINY)
+    other = ScenarioConfig(kind="change", **(TINY | {"moved": 0}))
+    with pytest.raises(LampError, match="not step4's"):  # other arguments: another site at the end
+        write_fresh(repeated, "repeated", "tiny", 0, other)
+    assert not (repeated / "fresh").exists()
+    d = write_fresh(repeated, "repeated", "tiny", 0, scfg)
+    fresh = json.loads((d / "truth.json").read_text())
+    final = json.loads((repeated / "step4" / "truth.json").read_text())
+    assert [(o["id"], o["center"]) for o in fresh["objects"]] == [(o["id"], o["center"]) for o in final["objects"]]
+    sc = json.loads((repeated / "scenario.json").read_text())
+    assert not {o["name"] for o in sc["final"]["removed"]} & {o["name"] for o in fresh["objects"]}
+    # The preset's full route, not a revisit: as long as the first drive of the change scenario.
+    full = write_scenario(repeated.parent / "full", "tiny", 0, "change", scenario=scfg)
+    assert fresh["trajectory"]["length_m"] == pytest.approx(
+        json.loads((full / "original" / "truth.json").read_text())["trajectory"]["length_m"], rel=0.05)
+    assert (d / "map.yaml").is_file() and read_capture(d).meta["sim_config"]["seed"] == 0
+
+
 def test_the_union_of_several_drives_keeps_every_view_in_order(repeated, tmp_path):
     parts = [repeated / d for d in ("original", "step1", "step2")]
     u = read_capture(bu.union_capture(*parts, out=tmp_path / "u"))
@@ -70,7 +90,7 @@ def test_the_union_of_several_drives_keeps_every_view_in_order(repeated, tmp_pat
 @pytest.mark.slow
 def test_five_updates_in_a_row_chain_their_lineage_and_score_the_final_site(tmp_path):
     args = argparse.Namespace(work=str(tmp_path), preset="tiny", seed=0, changes=4, starts=2, per_object=1,
-                              tag=None, scenario_config=json.dumps(TINY))
+                              tag=None, scenario_config=json.dumps(TINY), fresh=True)
     res = bu.run_repeated(args, bu.UpdateConfig(epochs=1, min_steps=1))
     work = tmp_path / "tiny-repeated-seed0"
     chain = ["before"] + [f"updated{i}" for i in range(1, 5)]
@@ -83,5 +103,7 @@ def test_five_updates_in_a_row_chain_their_lineage_and_score_the_final_site(tmp_
     assert len(res["untouched_sr_by_update"]) == 5 and res["untouched_sr_by_update"][-1] == g["untouched"]["update_sr"]
     assert len(read_capture(work / "union")) == sum(
         len(read_capture(work / d)) for d in ["original"] + [f"step{i}" for i in range(1, 6)])
+    assert set(res["rows"]["removed"]) == {"before", "update", "rebuild", "fresh"}
+    assert res["timing"]["fresh"]["poses"] == len(read_capture(work / "fresh"))
     md = bu.report_md([res], "cmd")
-    assert "update 5 (change nw" in md and "untouched_sr_update_minus_rebuild" in md
+    assert "update 5 (change nw" in md and "untouched_sr_update_minus_rebuild" in md and "| fresh |" in md
