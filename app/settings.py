@@ -99,11 +99,13 @@ class Settings(BaseSettings):
     """Memory budget of the resident level maps, per process (MiB; ``app.registry``). Unset: every
     served level stays in memory. Set: levels load on first use and the least recently used are
     evicted when the resident ones exceed it."""
-    map_level_overhead_mb: float = Field(3.0, ge=0.0, le=1024.0, allow_inf_nan=False)
+    map_level_overhead_mb: float = Field(3.5, ge=0.0, le=1024.0, allow_inf_nan=False)
     """What each resident level costs the process beyond the arrays its map counts (MiB), added to
     every level's bytes under ``map_memory_mb``: Python objects, the allocator's slack and the
-    service's own state of the level. 3 MiB is measured: 50 campus levels in one server grew its RSS
-    by ~2.7 MB a level more than they counted (``benchmarks/results/many_sites_campus_50_arena2.md``)."""
+    service's own state of the level. Measured with 50 campus levels in one server
+    (``benchmarks/bench_many_sites.py``): their RSS grew 2.75 MiB a level beyond their count with all
+    resident (``many_sites_campus_50_arena2.md``), 3.26 MiB with evictions and loads on use
+    (``many_sites_campus_50_overhead3.md``)."""
     map_load_wait_s: float = Field(10.0, ge=0.0, le=600.0, allow_inf_nan=False)
     """How long a request for an evicted level waits for its load; a longer load answers ``503
     MAP_LOADING`` with ``Retry-After`` while it goes on."""
