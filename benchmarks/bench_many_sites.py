@@ -13,7 +13,7 @@ loads the level, so the budget evicts as it goes), then
 
 The server's RSS is sampled every 0.2 s throughout; reported against the budget plus the
 process's *base*: its RSS after the first query on the first site (encoder loaded, one level
-resident) less that level's resident bytes. Writes ``benchmarks/results/many_sites_<name>.json``
+resident) less that level's counted arrays (its bytes less ``LAMP_MAP_LEVEL_OVERHEAD_MB``). Writes ``benchmarks/results/many_sites_<name>.json``
 and ``.md``.
 
     python benchmarks/bench_many_sites.py --bundle B --truth T --sites 50 --budget-mb 512
@@ -151,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
                 assert c.post("/v1/query", json=body(site)).status_code == 200
                 time.sleep(0.5)
                 mem = c.get("/healthz").json()["memory"]
-                level_mb = mem["resident"][0]["bytes"] / (1 << 20)
+                # the level's counted arrays, not LAMP_MAP_LEVEL_OVERHEAD_MB: an estimate of what the count
+                # misses must not lower the base it is checked against
+                level_mb = (mem["resident"][0]["bytes"] - (mem.get("level_overhead_bytes") or 0)) / (1 << 20)
                 base_mb = rss_mb(proc.pid) - level_mb
         mem = c.get("/healthz").json()["memory"]
         level_bytes = [r["bytes"] for r in mem["resident"]]
@@ -253,7 +255,7 @@ def markdown(r: dict) -> str:
         f"load average at the end {r['machine']['loadavg_end']}. Command: `{r['command']}`.", "",
         "| | value |", "|---|---:|",
         f"| RSS ready, no maps (MB) | {m['ready_no_maps']} |",
-        f"| process base: RSS after the first query less its level (MB) | {m['base']} |",
+        f"| process base: RSS after the first query less its level's counted arrays (MB) | {m['base']} |",
         f"| bound: budget + base (MB) | {m['bound']} |",
         f"| RSS max, sequential phase (MB) | {m['max_sequential']} |",
         f"| RSS max, concurrent phase (MB) | {m['max_concurrent']} |",

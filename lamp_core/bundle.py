@@ -264,7 +264,7 @@ def load_bundle(path: str | os.PathLike, *, device: str = "cpu", verify: bool = 
     from .keyframes import KEYFRAMES_FILE, load_keyframes
 
     if KEYFRAMES_FILE in meta["files"]:
-        keyframes = load_keyframes(root / KEYFRAMES_FILE, int(meta["embedding_dim"]))
+        keyframes = load_keyframes(root / KEYFRAMES_FILE, int(meta["embedding_dim"]), half=True)  # as LampMap holds them
     from .atoms import ATOMS_FILE, load_atoms
 
     atoms = load_atoms(root / ATOMS_FILE, int(meta["embedding_dim"])) if ATOMS_FILE in meta["files"] else None

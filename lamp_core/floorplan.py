@@ -216,12 +216,15 @@ def occupancy_from_image(image_path: Path, *, mode: str = "trinary", negate: boo
             if w * h > MAX_CELLS:
                 raise FloorPlanError(f"{image_path}: {w} x {h} pixels is more than {MAX_CELLS} cells")
             has_alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
-            rgba = np.asarray(im.convert("RGBA"), dtype=np.float64)  # [H, W, 4]
+            rgba = np.asarray(im.convert("RGBA"))  # [H, W, 4] uint8 (float64 of it was 8x the bytes at load)
     except FloorPlanError:
         raise
     except (OSError, UnidentifiedImageError, ValueError) as e:
         raise FloorPlanError(f"{image_path}: cannot read the map image: {e}") from None
-    shade = rgba[..., :3].mean(-1) / 255.0  # [H, W] in [0, 1]
+    # The channels' mean as float64, computed as numpy's mean of them would be (an exact integer sum / 3).
+    shade = rgba[..., :3].sum(-1, dtype=np.int32).astype(np.float64)
+    shade /= 3.0
+    shade /= 255.0  # [H, W] in [0, 1]
     occ = shade if negate else 1.0 - shade
     out = np.full(shade.shape, UNKNOWN, dtype=np.int16)
     if mode == "raw":

@@ -109,8 +109,11 @@ def save_keyframes(path: Path, poses: np.ndarray, embeddings: np.ndarray) -> Non
                "embeddings": np.ascontiguousarray(normalize_rows(embeddings).astype(np.float16))}, str(path))
 
 
-def load_keyframes(path: Path, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(poses [M, 7] float64, embeddings [M, d] float32, unit rows)``; BundleError if malformed."""
+def load_keyframes(path: Path, dim: int, *, half: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``(poses [M, 7] float64, embeddings [M, d] float32, unit rows)``; BundleError if malformed.
+    ``half``: the embeddings as float16 (the unit rows rounded, as a served map holds them), made
+    :data:`LOAD_CHUNK` rows at a time: a campus bundle's load peaked 7 MiB higher through the float32
+    copies of all rows."""
     from safetensors.numpy import load_file
 
     from .errors import BundleError
@@ -118,11 +121,21 @@ def load_keyframes(path: Path, dim: int) -> tuple[np.ndarray, np.ndarray]:
     try:
         t = load_file(str(path))
         poses = np.asarray(t["poses"], dtype=np.float64)
-        emb = np.asarray(t["embeddings"], dtype=np.float32)
+        raw = t["embeddings"]
     except Exception as e:  # noqa: BLE001 - a bad file is a bad bundle
         raise BundleError(f"{path}: cannot read the keyframes: {e}") from None
-    if poses.ndim != 2 or poses.shape[1] != 7 or emb.shape != (len(poses), dim) or \
-            not (np.all(np.isfinite(poses)) and np.all(np.isfinite(emb))):
+    if poses.ndim != 2 or poses.shape[1] != 7 or raw.shape != (len(poses), dim) or \
+            not (np.all(np.isfinite(poses)) and all(np.all(np.isfinite(raw[a:a + LOAD_CHUNK]))
+                                                    for a in range(0, len(raw), LOAD_CHUNK))):
         raise BundleError(f"{path}: keyframes must be poses [M, 7] and embeddings [M, {dim}] of finite numbers, "
-                          f"got {poses.shape} and {emb.shape}")
-    return poses, normalize_rows(emb)
+                          f"got {poses.shape} and {raw.shape}")
+    if not half:
+        return poses, normalize_rows(np.asarray(raw, dtype=np.float32))
+    out = np.empty(raw.shape, dtype=np.float16)
+    for a in range(0, len(raw), LOAD_CHUNK):  # rows are normalised one by one: the same values as all at once
+        out[a:a + LOAD_CHUNK] = normalize_rows(np.asarray(raw[a:a + LOAD_CHUNK], dtype=np.float32))
+    return poses, out
+
+
+LOAD_CHUNK = 512
+"""Keyframe rows converted at a time by :func:`load_keyframes` (``half``)."""

@@ -170,3 +170,32 @@ def test_cli_attaches_a_nav2_map_to_a_bundle_and_refuses_the_wrong_level(tiny_si
     assert load_bundle(bundle).floorplan.shape == (3, 4)
     assert main(["import", "nav2-map", str(y), "--site", "sim-tiny", "--level", "L2", "--bundle", str(bundle)]) == 2
     assert "not of --site sim-tiny --level L2" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("mode", ["trinary", "scale", "raw"])
+def test_pixel_rule_reads_uint8_as_the_float64_mean_did(tmp_path, mode):
+    """The image is read as uint8 (not an 8x float64 copy at load); every cell is the one the float64
+    channel mean gives, on random RGBA pixels."""
+    from lamp_core.floorplan import occupancy_from_image
+
+    rng = np.random.default_rng(5)
+    rgba = rng.integers(0, 256, size=(37, 53, 4), dtype=np.uint8)
+    rgba[..., 3] = np.where(rng.random((37, 53)) < 0.2, 128, 255)
+    Image.fromarray(rgba, mode="RGBA").save(tmp_path / "m.png")
+    got = occupancy_from_image(tmp_path / "m.png", mode=mode, occupied_thresh=0.65, free_thresh=0.25)
+    f = rgba.astype(np.float64)
+    shade = f[..., :3].mean(-1) / 255.0
+    occ = 1.0 - shade
+    want = np.full(shade.shape, UNKNOWN, dtype=np.int16)
+    if mode == "raw":
+        v = np.round(shade * 255.0)
+        ok = (v >= FREE) & (v <= OCCUPIED)
+        want[ok] = v[ok]
+    else:
+        want[occ > 0.65] = OCCUPIED
+        want[occ < 0.25] = FREE
+        if mode == "scale":
+            mid = (occ >= 0.25) & (occ <= 0.65)
+            want[mid] = np.rint((occ[mid] - 0.25) / 0.4 * 100.0)
+            want[f[..., 3] < 255] = UNKNOWN
+    np.testing.assert_array_equal(got, want[::-1].astype(np.int8))

@@ -165,3 +165,21 @@ def test_build_config_keyframe_choice_is_checked_and_recorded_only_when_not_the_
                 {"keyframe_spread_cos": 1.5}):
         with pytest.raises(ConfigError):
             BuildConfig(**bad)
+
+
+def test_half_load_gives_the_float32_rows_rounded(tmp_path):
+    """``load_keyframes(half=True)`` (a served map) normalises in chunks and rounds to fp16: the same
+    values as normalising all rows in float32 and rounding."""
+    from safetensors.numpy import save_file
+
+    from lamp_core import keyframes as kf
+
+    rng = np.random.default_rng(2)
+    emb = rng.normal(size=(kf.LOAD_CHUNK * 2 + 7, 16)).astype(np.float16)
+    poses = np.tile([0.0, 0.0, 1.2, 0.0, 0.0, 0.0, 1.0], (len(emb), 1))
+    save_file({"poses": poses, "embeddings": emb}, str(tmp_path / "k.safetensors"))
+    p32, e32 = kf.load_keyframes(tmp_path / "k.safetensors", 16)
+    p16, e16 = kf.load_keyframes(tmp_path / "k.safetensors", 16, half=True)
+    assert e32.dtype == np.float32 and e16.dtype == np.float16
+    np.testing.assert_array_equal(p16, p32)
+    np.testing.assert_array_equal(e16, e32.astype(np.float16))
