@@ -183,19 +183,23 @@ def test_pixel_rule_reads_uint8_as_the_float64_mean_did(tmp_path, mode):
     rgba[..., 3] = np.where(rng.random((37, 53)) < 0.2, 128, 255)
     Image.fromarray(rgba, mode="RGBA").save(tmp_path / "m.png")
     got = occupancy_from_image(tmp_path / "m.png", mode=mode, occupied_thresh=0.65, free_thresh=0.25)
-    f = rgba.astype(np.float64)
-    shade = f[..., :3].mean(-1) / 255.0
-    occ = 1.0 - shade
-    want = np.full(shade.shape, UNKNOWN, dtype=np.int16)
-    if mode == "raw":
-        v = np.round(shade * 255.0)
-        ok = (v >= FREE) & (v <= OCCUPIED)
-        want[ok] = v[ok]
-    else:
-        want[occ > 0.65] = OCCUPIED
-        want[occ < 0.25] = FREE
-        if mode == "scale":
-            mid = (occ >= 0.25) & (occ <= 0.65)
-            want[mid] = np.rint((occ[mid] - 0.25) / 0.4 * 100.0)
-            want[f[..., 3] < 255] = UNKNOWN
-    np.testing.assert_array_equal(got, want[::-1].astype(np.int8))
+    want = np.empty(rgba.shape[:2], dtype=np.int8)
+    for (i, j), _ in np.ndenumerate(want):  # Nav2's map_io rule, pixel by pixel, from float64 channels
+        px = [float(c) for c in rgba[i, j]]
+        shade = sum(px[:3]) / 3.0 / 255.0
+        occ = 1.0 - shade
+        if mode == "raw":
+            v = round(shade * 255.0)
+            cell = v if FREE <= v <= OCCUPIED else UNKNOWN
+        elif mode == "scale" and px[3] < 255:  # scale: a transparent pixel is unknown
+            cell = UNKNOWN
+        elif occ > 0.65:
+            cell = OCCUPIED
+        elif occ < 0.25:
+            cell = FREE
+        elif mode == "scale":
+            cell = int(np.rint((occ - 0.25) / 0.4 * 100.0))
+        else:
+            cell = UNKNOWN
+        want[i, j] = cell
+    np.testing.assert_array_equal(got, want[::-1])
