@@ -11,7 +11,9 @@ starts and scoring), beside each bundle's field-only row and the dense node map:
 - ``best``: a mixture field's pose rated by its best component, so that the views its minor
   component explains (and a dominant-scored query never sees) do not take the memory's places;
 - ``...+spread``: worst first, skipping a pose within ``--spread-m`` of a kept keyframe whose
-  embedding it nearly repeats (cosine > ``--spread-cos``); the same count.
+  embedding it nearly repeats (cosine > ``--spread-cos``); the same count;
+
+each at every ``--margins`` value of ``PlannerConfig.keyframe_margin`` (default 0 only).
 
 A choice is what ``BuildConfig(keyframe_fit=..., keyframe_spread_m=...)`` builds (the same
 functions, the same field), without training again. Choose on the tuning seeds 0 and 4; pool seeds
@@ -59,6 +61,11 @@ def choice_label(bundle_label: str, fit: str, spread: bool) -> str:
     return f"{bundle_label}, keyframes {fit}" + ("+spread" if spread else "")
 
 
+def margin_label(label: str, margin: float) -> str:
+    """A row's build label with a keyframe margin other than the planner's default 0 appended."""
+    return label if margin == 0 else f"{label}, margin {margin:g}"
+
+
 def fp16_rows(emb: np.ndarray) -> np.ndarray:
     """Unit rows as the bundle stores and loads them (fp16, renormalised in float32)."""
     e = np.asarray(emb, np.float32)
@@ -97,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bundle", action="append", required=True, metavar="LABEL=DIR",
                     help="a built bundle of this seed (LABEL e.g. C=1, C=2; the first is the reference)")
     ap.add_argument("--choices", default="dominant,best,dominant+spread,best+spread")
+    ap.add_argument("--margins", default="0", help="PlannerConfig.keyframe_margin values each choice is asked with "
+                                                   "(a keyframe becomes the goal when it beats the field by more)")
     ap.add_argument("--spread-m", type=float, default=2.0)
     ap.add_argument("--spread-cos", type=float, default=0.95)
     ap.add_argument("--no-dense", action="store_true")
@@ -113,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     poses, emb = sr.capture.poses, sr.emb
     bundles = [(lab, Path(d)) for lab, d in (b.rsplit("=", 1) for b in args.bundle)]
     choices = [parse_choice(c) for c in args.choices.split(",")]
+    margins = [float(x) for x in args.margins.split(",")]
     doc = seed_doc(sr, args.preset, args.seed, args.capture, build_extra={}, builds=[], choices=[],
                    spread_m=args.spread_m, spread_cos=args.spread_cos)
     answers: dict[tuple[str, str], list[dict]] = {}
@@ -162,7 +172,6 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             seen[key] = clabel
             m.keyframes = stored if idx is base_idx else (poses[idx], fp16_rows(emb[idx]))
-            lm, info = sr.prepare(Variant(DEFAULT_ROW, "coarse", "implicit"), build, {}, {})
             dfit = fits["dominant"]
             ch = {"build": clabel, "fit": fit_kind, "spread": spread, "count": int(len(idx)),
                   "overlap_with_today": None if base_idx is None else int(np.isin(idx, base_idx).sum()),
@@ -170,15 +179,19 @@ def main(argv: list[str] | None = None) -> int:
                   "minor_explained_kept": int((fits["best"][idx] > dfit[idx] + 1e-6).sum())}
             doc["choices"].append(ch)
             print(json.dumps(ch), flush=True)
-            record(DEFAULT_ROW, clabel, lm, info, **facts)
-            if clabel != label:
-                doc["builds"].append(clabel)
+            for mg in margins:
+                planner = {"keyframe_margin": mg} if mg else {}
+                lm, info = sr.prepare(Variant(DEFAULT_ROW, "coarse", "implicit", planner=planner), build, {}, planner)
+                mlabel = margin_label(clabel, mg)
+                record(DEFAULT_ROW, mlabel, lm, info, keyframe_margin=mg, **facts)
+                if mlabel != label:
+                    doc["builds"].append(mlabel)
         m.keyframes = stored
     first = doc["builds"][0]
     for (name, label), rows in answers.items():
         if name == dense.name:
             continue
-        own = label.split(",")[0]  # a new choice: also against its bundle's own keyframes
+        own = label.split(",")[0]  # a new choice or margin: also against its bundle's own keyframes
         refs = [r for r in dict.fromkeys([first, own]) if r != label] + [dense.name]
         for ref in refs:
             add_paired(doc, name, label, ref, rows, answers.get((dense.name if ref == dense.name else name, ref)))

@@ -33,6 +33,8 @@ def test_choices_parse_and_label():
     assert ks.choice_label("C=2", "dominant", False) == "C=2"  # today's choice pairs with the plain build
     assert ks.choice_label("C=2", "best", True) == "C=2, keyframes best+spread"
     assert ks.choice_label("C=1", "dominant", True) == "C=1, keyframes dominant+spread"
+    assert ks.margin_label("C=2", 0.0) == "C=2" and ks.margin_label("C=2, keyframes best", 0.02) == \
+        "C=2, keyframes best, margin 0.02"
 
 
 def test_fp16_rows_are_unit_and_what_the_bundle_stores():
