@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -139,13 +139,7 @@ class EdgeLocator:
         if len(nv) < 2:
             return head.copy()
         a, b = nv[:-1], nv[1:]
-        key = np.minimum(a, b) * len(self.node_pos) + np.maximum(a, b)
-        at = np.searchsorted(self._edge_keys, key, side="right") - 1  # the last of equal keys, as a dict kept
-        bad = (at < 0) | (self._edge_keys[np.maximum(at, 0)] != key)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise GraphError(f"nodes {int(a[i])} and {int(b[i])} are not joined by an edge")
-        e = self._edge_ids[at]
+        e = self.edges_between(a, b)
         fwd = self.edges[e, 0] == a
         start, length = self.starts[e].astype(np.int64), self.counts[e].astype(np.int64)
         m = np.maximum(length - 1, 0)  # points each edge adds
@@ -153,6 +147,18 @@ class EdgeLocator:
         j = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)  # 0.. within each edge
         idx = np.where(fwd[own], start[own] + 1 + j, start[own] + length[own] - 2 - j)
         return np.concatenate([head, self._pts[idx]], 0)
+
+    def edges_between(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The edge joining each pair ``a[i]``, ``b[i]`` of nodes ``[n]`` (one sorted-key search);
+        GraphError naming the first pair that no edge joins."""
+        a, b = np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64)
+        key = np.minimum(a, b) * len(self.node_pos) + np.maximum(a, b)
+        at = np.searchsorted(self._edge_keys, key, side="right") - 1  # the last of equal keys, as a dict kept
+        bad = (at < 0) | (self._edge_keys[np.maximum(at, 0)] != key)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise GraphError(f"nodes {int(a[i])} and {int(b[i])} are not joined by an edge")
+        return self._edge_ids[at]
 
     def locate(self, position) -> GraphPoint:
         """The point of the graph nearest ``position`` (``[>=2]``, floor plane)."""
@@ -201,8 +207,9 @@ class EdgeLocator:
         return out if a0 <= a1 else out[::-1].copy()
 
 
-ShortestPaths = Callable[[int], "tuple[np.ndarray, np.ndarray]"]
-"""``shortest_paths(node) -> (dist [K], pred [K])``: Dijkstra from one node (cached by the planner)."""
+ShortestPaths = Callable[[int], "tuple[Any, np.ndarray]"]
+"""``shortest_paths(node) -> (dist, pred [K])``: Dijkstra from one node (cached by the planner); ``dist[i]``
+is the distance to node ``i`` (an array, or ``lamp_core.planner.TreeDistances``)."""
 
 
 @dataclass(frozen=True)

@@ -15,10 +15,11 @@ goal stays within ``max_offset_from_visited_m`` of a visited position. Last, the
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import torch
@@ -75,9 +76,39 @@ class QueryResult:
 
 
 ROUTE_CACHE_BYTES = 1 << 20
-"""Bytes of Dijkstra trees (12 a node: distances and predecessors) a planner keeps, the most recent
-start nodes' (at least one): 2 trees on a 32,000-node city level, 43 on a 2,000-node campus. The
-bound once was 256 trees, which a city level's varied starts could grow to 98 MB."""
+"""Bytes of Dijkstra trees (4 a node: the predecessors, :class:`TreeDistances`) a planner keeps, the
+most recent start nodes' (at least one): 8 trees on a 32,000-node city level, 131 on a 2,000-node
+campus. The bound once was 256 trees of 12 bytes a node, which a city level's varied starts could
+grow to 98 MB."""
+ADJ_EPS = 1e-9
+"""Added to every edge length in the planner's Dijkstra graph (a zero-length edge still counts)."""
+
+
+class TreeDistances:
+    """Shortest distances from the root of a Dijkstra tree, computed when asked from its predecessors
+    ``pred [K]``: the edge weights along the tree path added root outwards, the same float64
+    additions Dijkstra made (``np.add.accumulate`` is sequential), so the same numbers, for 4 bytes
+    a node kept instead of 12. ``weights(nodes)`` gives the weights of a path's edges."""
+
+    def __init__(self, start: int, pred: np.ndarray, weights: Callable[[list[int]], np.ndarray]):
+        self.start, self.pred, self._weights = int(start), pred, weights
+
+    def path(self, node: int) -> list[int] | None:
+        """Nodes from the root to ``node``, or None when it cannot be reached."""
+        node = int(node)
+        if node != self.start and self.pred[node] < 0:
+            return None
+        out, pred = [node], self.pred
+        while out[-1] != self.start:
+            out.append(int(pred[out[-1]]))
+        return out[::-1]
+
+    def __getitem__(self, node: int) -> float:
+        p = self.path(node)
+        if p is None:
+            return math.inf
+        return float(np.add.accumulate(self._weights(p))[-1]) if len(p) > 1 else 0.0
+
 RANK_DECIMALS = 5
 """Scores are compared at this many decimals when nodes are ranked (ties by node id). The cameras
 of one robot pose become nodes at one position with the same rig headings, so their scores are
@@ -135,9 +166,9 @@ class Planner:
         self.visited = np.unique(np.concatenate(pts, 0).round(3), axis=0)
         self._visited_tree_xy = cKDTree(self.visited[:, :2])
         self.fine_stage = FineStage(field_model, self.visited, self._offsets)
-        self._adj = graph.adjacency(weighted=True, eps=1e-9)  # [K, K] edge lengths
-        self._sp_cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._sp_cache_most = max(1, ROUTE_CACHE_BYTES // max(1, 12 * len(self.node_pos)))
+        self._adj = graph.adjacency(weighted=True, eps=ADJ_EPS)  # [K, K] edge lengths
+        self._sp_cache: OrderedDict[int, TreeDistances] = OrderedDict()
+        self._sp_cache_most = max(1, ROUTE_CACHE_BYTES // max(1, 4 * len(self.node_pos)))
         self.device = next(field_model.parameters()).device
 
     # ---------------------------------------------------------------- coarse (lamp_core.coarse)
@@ -285,33 +316,40 @@ class Planner:
             return int(gp.node)
         return nearer_end(self.graph.edges, self.locator.lengths, gp.edge, gp.arc)
 
-    def shortest_paths(self, start: int) -> tuple[np.ndarray, np.ndarray]:
-        """Shortest traversed distance from ``start`` to every node and the predecessor tree
-        (``[K]``, ``[K]``), the most recent start nodes' kept (:data:`ROUTE_CACHE_BYTES` in all).
+    def shortest_paths(self, start: int) -> tuple[TreeDistances, np.ndarray]:
+        """Shortest traversed distance from ``start`` to every node (:class:`TreeDistances`, indexed
+        by node) and the predecessor tree ``[K]``, the most recent start nodes' kept
+        (:data:`ROUTE_CACHE_BYTES` in all).
         scipy's Dijkstra runs in C: about a millisecond on the campus map's 2000 nodes, 2.2 ms on a
         city level's 32,000, where networkx's pure-Python A* took tens of milliseconds per route; the
         paths are the same shortest paths."""
         hit = self._sp_cache.get(start)
         if hit is None:
-            dist, pred = dijkstra(self._adj, directed=False, indices=int(start), return_predecessors=True)
-            hit = (dist, pred)
+            # The adjacency is symmetric by construction (``TopoGraph.adjacency``): as a directed graph it
+            # gives the same distances and predecessors (checked on every 160th start of a city level and
+            # every 10th of campus) without scipy symmetrising it on each call (3.6 -> 2.0 ms on a city level).
+            _, pred = dijkstra(self._adj, directed=True, indices=int(start), return_predecessors=True)
+            hit = TreeDistances(start, pred.astype(np.int32, copy=False), self._path_weights)
             while len(self._sp_cache) >= self._sp_cache_most:
                 self._sp_cache.popitem(last=False)
             self._sp_cache[start] = hit
         else:
             self._sp_cache.move_to_end(start)
-        return hit
+        return hit, hit.pred
+
+    def _path_weights(self, nodes: list[int]) -> np.ndarray:
+        """The Dijkstra graph's weights of the edges of a node path ``[len - 1]`` (the adjacency's own
+        values: length + :data:`ADJ_EPS`)."""
+        nv = np.asarray(nodes, dtype=np.int64)
+        return self.graph.lengths[self.locator.edges_between(nv[:-1], nv[1:])] + ADJ_EPS
 
     def route(self, start: int, goal: int) -> list[int]:
         """Node sequence of a shortest traversable route from ``start`` to ``goal``."""
-        dist, pred = self.shortest_paths(start)
-        if not np.isfinite(dist[goal]):
+        path = self.shortest_paths(start)[0].path(goal)
+        if path is None:
             raise QueryError(f"no traversable route from node {start} to node {goal} on this level",
                              code="NO_VALID_ROUTE")
-        path = [int(goal)]
-        while path[-1] != start:
-            path.append(int(pred[path[-1]]))
-        return path[::-1]
+        return path
 
     def route_polyline(self, nodes: list[int]) -> np.ndarray:
         """The driven points of a node route ``[P, 3]`` (:meth:`lamp_core.driven.EdgeLocator.node_route`)."""

@@ -313,10 +313,10 @@ def test_route_polyline_is_the_edges_polylines_oriented_along_the_route(toy_fiel
 
 def test_route_trees_kept_within_their_byte_bound(toy_field, toy_graph, monkeypatch):
     """Dijkstra trees are kept for the most recent start nodes, at most ROUTE_CACHE_BYTES of them
-    (12 bytes a node), least recently used dropped first; the routes stay the same."""
+    (4 bytes a node), least recently used dropped first; the routes stay the same."""
     from lamp_core import planner as planner_mod
 
-    monkeypatch.setattr(planner_mod, "ROUTE_CACHE_BYTES", 12 * toy_graph.num_nodes * 3)
+    monkeypatch.setattr(planner_mod, "ROUTE_CACHE_BYTES", 4 * toy_graph.num_nodes * 3)
     p = Planner(toy_field, toy_graph)
     fresh = Planner(toy_field, toy_graph)
     assert p._sp_cache_most == 3 and p._node_tree is None  # the 3-D node tree waits for its first use
@@ -327,3 +327,30 @@ def test_route_trees_kept_within_their_byte_bound(toy_field, toy_graph, monkeypa
         assert p.route(s, toy_graph.num_nodes - 1) == fresh.route(s, toy_graph.num_nodes - 1)
     assert len(p._sp_cache) == 3
     assert p.nearest_node(toy_graph.poses[5, :3]) == 5 and p._node_tree is not None
+
+
+def test_tree_distances_are_dijkstras_own_numbers(toy_field):
+    """Distances computed from a kept predecessor tree equal scipy's Dijkstra distances bit for bit
+    (the same additions, root outwards), unreachable nodes inf, on a graph of irregular lengths and
+    two components."""
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(7)
+    n = 40
+    pos = np.concatenate([rng.random((n, 2)) * 20, np.full((n, 1), 1.2)], 1)
+    edges = sorted({(min(a, b), max(a, b)) for a, b in rng.integers(0, 30, size=(70, 2)) if a != b}
+                   | {(30 + i, 31 + i) for i in range(9)})  # nodes 30..39: a second component
+    polys = [np.stack([pos[a], (pos[a] + pos[b]) / 2 + [0.3, -0.2, 0.0], pos[b]]) for a, b in edges]
+    lengths = [float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) for p in polys]
+    poses = np.concatenate([pos, camera_quat_from_yaw(np.zeros(n))], 1)
+    g = TopoGraph(poses=poses, source_index=np.arange(n), edges=np.array(edges), lengths=np.array(lengths),
+                  polylines=polys)
+    p = Planner(toy_field, g)
+    A = g.adjacency(weighted=True, eps=1e-9)
+    for s in (0, 5, 17, 33):
+        dist, pred = p.shortest_paths(s)
+        want, want_pred = dijkstra(A, directed=False, indices=s, return_predecessors=True)
+        assert [dist[i] for i in range(n)] == want.tolist()  # exact, inf included
+        np.testing.assert_array_equal(pred, want_pred)
+        for t in range(n):
+            assert (dist.path(t) is None) == (not np.isfinite(want[t]))
