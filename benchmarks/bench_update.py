@@ -309,6 +309,31 @@ def run_repeated(args, cfg: UpdateConfig) -> dict:
     return out
 
 
+def pool_repeated(results: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
+    """Untouched SR of several seeds' ``repeated`` results pooled (every query once), and the 95%
+    bootstrap interval of update − rebuild resampling objects within each seed (paired)."""
+    parts, maps = [], [m for m in ("before", "update", "rebuild", "fresh")
+                       if all(m in r["rows"]["untouched"] for r in results)]
+    for r in results:
+        a, b = r["rows"]["untouched"]["update"], r["rows"]["untouched"]["rebuild"]
+        if len(a) != len(b) or [x["object"] for x in a] != [x["object"] for x in b]:
+            raise ValueError(f"seed {r['seed']}: the update's and the rebuild's untouched rows differ")
+        objs = sorted({x["object"] for x in a})
+        by = [np.array([i for i, x in enumerate(a) if x["object"] == o]) for o in objs]
+        parts.append((by, np.array([float(x["success"]) - float(y["success"]) for x, y in zip(a, b)])))
+    rng = np.random.default_rng(seed)
+    stats = []
+    for _ in range(n_boot):
+        idx = [(d, np.concatenate([by[i] for i in rng.choice(len(by), len(by))])) for by, d in parts]
+        stats.append(sum(d[i].sum() for d, i in idx) / sum(len(i) for _, i in idx))
+    rows = {m: [x for r in results for x in r["rows"]["untouched"][m]] for m in maps}
+    return {"seeds": [r["seed"] for r in results], "objects": sum(len(by) for by, _ in parts),
+            "queries": len(rows["update"]), **{f"{m}_sr": rate(rows[m], "success") for m in maps},
+            "per_seed": {str(r["seed"]): r["checks"]["untouched_sr_update_minus_rebuild"] for r in results},
+            "update_minus_rebuild": _diff(rows, "update", "rebuild"),
+            "ci95": [float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))]}
+
+
 def _sub(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None else a - b
 
@@ -323,6 +348,14 @@ def _f(v, pct=False) -> str:
     if isinstance(v, list):
         return "[" + ", ".join(_f(x, pct) for x in v) + "]"
     return f"{100 * v:+.1f} pp" if pct else f"{v:.3f}"
+
+
+def _cell(v) -> str:
+    if isinstance(v, dict):
+        return ", ".join(f"{k}: {_cell(x)}" for k, x in v.items())
+    if isinstance(v, list) and v and all(isinstance(x, int) for x in v):
+        return ", ".join(map(str, v))
+    return _f(v) if isinstance(v, (float, list)) or v is None else str(v)
 
 
 def report_md(results: list[dict], cmd: str) -> str:
@@ -364,7 +397,7 @@ def main() -> int:
     p.add_argument("--fresh", action="store_true",
                    help="change, repeated: also a map built from the full route driven anew on the final site "
                         "(a reference: what a map that never saw the removed objects answers)")
-    p.add_argument("--work", required=True)
+    p.add_argument("--work", help="work dir (required unless --pool)")
     p.add_argument("--out", required=True, help="results path without extension (.md and .json are written)")
     p.add_argument("--starts", type=int, default=3)
     p.add_argument("--per-object", type=int, default=2)
@@ -372,7 +405,23 @@ def main() -> int:
     p.add_argument("--update", default="{}", help="UpdateConfig fields as JSON (tuning on seed 0 only)")
     p.add_argument("--scenario-config", default="{}",
                    help="ScenarioConfig fields as JSON, e.g. '{\"revisit_fraction\": 1.0}' on tiny (2 x 2 blocks)")
+    p.add_argument("--pool", nargs="+", default=None, metavar="RESULTS_JSON",
+                   help="pool the untouched rows of these repeated results (one per seed) and write --out; no run")
     args = p.parse_args()
+    if args.pool:
+        res = [r for f in args.pool for r in json.loads(Path(f).read_text())["results"] if r["scenario"] == "repeated"]
+        pooled = pool_repeated(res)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        cmd = "python benchmarks/bench_update.py " + " ".join(sys.argv[1:])
+        out.with_suffix(".json").write_text(json.dumps({"command": cmd, "pooled": pooled}, indent=1))
+        out.with_suffix(".md").write_text(
+            f"# Five updates in a row, untouched objects, pooled\n\n`{cmd}`\n\n| measure | value |\n|---|---|\n"
+            + "".join(f"| {k} | {_cell(v)} |\n" for k, v in pooled.items()))
+        print(out.with_suffix(".md").read_text())
+        return 0
+    if not args.work:
+        p.error("--work is required (unless --pool)")
     set_threads("bench", 1)
     cfg = UpdateConfig(**json.loads(args.update))
     results = [run_repeated(args, cfg) if k == "repeated" else run_scenario(k, args, cfg) for k in args.scenarios]

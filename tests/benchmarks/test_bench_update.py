@@ -107,3 +107,25 @@ def test_five_updates_in_a_row_chain_their_lineage_and_score_the_final_site(tmp_
     assert res["timing"]["fresh"]["poses"] == len(read_capture(work / "fresh"))
     md = bu.report_md([res], "cmd")
     assert "update 5 (change nw" in md and "untouched_sr_update_minus_rebuild" in md and "| fresh |" in md
+
+
+def _repeated(seed: int, upd: list[bool], reb: list[bool], per_object: int = 2) -> dict:
+    rows = lambda s: [{"object": f"o{i // per_object}", "success": v} for i, v in enumerate(s)]  # noqa: E731
+    return {"scenario": "repeated", "seed": seed,
+            "rows": {"untouched": {"update": rows(upd), "rebuild": rows(reb), "before": rows(reb)}},
+            "checks": {"untouched_sr_update_minus_rebuild": float(np.mean(upd) - np.mean(reb))}}
+
+
+def test_pooling_weighs_every_query_once_and_resamples_objects_within_each_seed():
+    a = _repeated(1, [True, True, False, False], [True, False, False, False])  # +1 of 4
+    b = _repeated(2, [False] * 8, [True, True] + [False] * 6)  # -2 of 8
+    p = bu.pool_repeated([a, b], n_boot=500)
+    assert p["queries"] == 12 and p["objects"] == 6 and p["seeds"] == [1, 2] and "fresh_sr" not in p
+    assert p["update_minus_rebuild"] == pytest.approx((1 - 2) / 12)
+    assert p["update_sr"] == pytest.approx(2 / 12) and p["per_seed"] == {"1": 0.25, "2": -0.25}
+    lo, hi = p["ci95"]
+    assert lo <= p["update_minus_rebuild"] <= hi and lo < 0 < hi
+    same = bu.pool_repeated([_repeated(1, [True, False] * 3, [True, False] * 3)], n_boot=50)
+    assert same["ci95"] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="differ"):
+        bu.pool_repeated([_repeated(1, [True] * 4, [True] * 2)])
