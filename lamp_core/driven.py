@@ -229,6 +229,14 @@ def nearer_end(edges: np.ndarray, lengths: np.ndarray, edge: int, arc: float) ->
     return u if float(arc) <= float(lengths[edge]) - float(arc) else v
 
 
+def _route(nodes: list, pts: np.ndarray) -> Route:
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]) if len(pts) > 1 else \
+        np.ones(len(pts), dtype=bool)
+    pts = pts[keep]
+    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
+    return Route(list(nodes), pts, length)
+
+
 def edge_ends(locator: EdgeLocator, gp: GraphPoint) -> list[tuple[int, float]]:
     """``(node, metres along the edge from the point to it)`` for the ends a point can leave by."""
     if gp.node >= 0 or gp.edge < 0:
@@ -246,22 +254,33 @@ def to_end(locator: EdgeLocator, polylines: Sequence[np.ndarray], gp: GraphPoint
     return locator.piece(polylines[gp.edge], gp.edge, gp.arc, 0.0 if end == u else float(locator.lengths[gp.edge]))
 
 
+PointTree = Callable[["GraphPoint"], "tuple[np.ndarray, np.ndarray, int]"]
+"""``point_tree(gp) -> (dist, pred, root)``: one Dijkstra from a point inside an edge (a root joined to
+both ends by the metres along the edge); ``dist`` and ``pred`` cover the nodes and the root."""
+
+
 def route_between(locator: EdgeLocator, polylines: Sequence[np.ndarray], shortest_paths: ShortestPaths,
                   node_polyline: Callable[[list[int]], np.ndarray], a: GraphPoint, b: GraphPoint,
-                  path_nodes: Callable[[int, int], list[int]]) -> Route | None:
+                  path_nodes: Callable[[int, int], list[int]], point_tree: PointTree | None = None) -> Route | None:
     """The shortest route from ``a`` to ``b`` over the graph, or None when none exists.
 
     Leaves ``a``'s edge by the cheaper end and enters ``b``'s edge by the cheaper end (the
     candidates are each end's Dijkstra distances plus the metres along the edges); when both lie
-    on one edge, staying on it is a candidate too.
+    on one edge, staying on it is a candidate too. With ``point_tree``, a start inside an edge is
+    one Dijkstra from the point itself (which end it leaves by is that search's), not one per end.
     """
     # The cheapest way first (costs only), then its points: building every cheaper-so-far route's
     # polyline cost a city query several milliseconds.
-    best: tuple[float, int, int] | None = None  # (metres, leave by, enter by); -1, -1: stay on the edge
+    best: tuple[float, int | None, int] | None = None  # (metres, leave by, enter by); -1, -1: stay on the edge
     if a.edge >= 0 and a.edge == b.edge and a.node < 0 and b.node < 0:
         best = (abs(b.arc - a.arc), -1, -1)
-    for na, la in edge_ends(locator, a):
-        dist, _ = shortest_paths(na)
+    tree = None
+    if point_tree is not None and a.edge >= 0 and a.node < 0:
+        tree = point_tree(a)
+        leaves: list[tuple[int | None, float, Any]] = [(None, 0.0, tree[0])]  # the search's own end
+    else:
+        leaves = [(na, la, shortest_paths(na)[0]) for na, la in edge_ends(locator, a)]
+    for na, la, dist in leaves:
         for nb, lb in edge_ends(locator, b):
             c = la + float(dist[nb]) + lb
             if not math.isfinite(c) or (best is not None and c >= best[0] - 1e-9):
@@ -269,16 +288,19 @@ def route_between(locator: EdgeLocator, polylines: Sequence[np.ndarray], shortes
             best = (c, na, nb)
     if best is None:
         return None
-    if best[1] < 0:
+    if best[1] is not None and best[1] < 0:
         nodes: list = []
         pts = locator.piece(polylines[a.edge], a.edge, a.arc, b.arc)
     else:
-        na, nb = best[1], best[2]
-        nodes = path_nodes(na, nb)
-        pts = np.concatenate([to_end(locator, polylines, a, na), node_polyline(nodes),
+        nb = best[2]
+        if tree is not None:  # back from nb to the point's root
+            _, pred, root = tree
+            nodes = [nb]
+            while int(pred[nodes[-1]]) != root:
+                nodes.append(int(pred[nodes[-1]]))
+            nodes.reverse()
+        else:
+            nodes = path_nodes(int(best[1]), nb)  # type: ignore[arg-type]
+        pts = np.concatenate([to_end(locator, polylines, a, nodes[0]), node_polyline(nodes),
                               to_end(locator, polylines, b, nb)[::-1]], 0)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]) if len(pts) > 1 else \
-        np.ones(len(pts), dtype=bool)
-    pts = pts[keep]
-    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
-    return Route(list(nodes), pts, length)
+    return _route(nodes, pts)

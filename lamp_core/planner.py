@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import torch
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
@@ -304,7 +305,7 @@ class Planner:
         """The shortest driven route from graph point ``a`` to graph point ``b``; NO_VALID_ROUTE when
         they lie on parts of the graph that do not connect."""
         r = route_between(self.locator, self.graph.polylines, self.shortest_paths, self.route_polyline, a, b,
-                          self.route)
+                          self.route, self.point_tree)
         if r is None:
             raise QueryError(f"no traversable route from ({a.point[0]:.1f}, {a.point[1]:.1f}) to "
                              f"({b.point[0]:.1f}, {b.point[1]:.1f}) on this level", code="NO_VALID_ROUTE")
@@ -336,6 +337,21 @@ class Planner:
         else:
             self._sp_cache.move_to_end(start)
         return hit, hit.pred
+
+    def point_tree(self, gp: GraphPoint) -> tuple[np.ndarray, np.ndarray, int]:
+        """One Dijkstra from a point inside an edge: the graph plus a root (index K) joined to the edge's
+        ends by the metres along it (+ :data:`ADJ_EPS`, as every edge). A start inside an edge took a
+        search from each end (2 × 2 ms on a city level), and the route cache could not keep every
+        start's trees within its bound. Returns ``(dist [K + 1], pred [K + 1], K)``."""
+        A, K = self._adj, self._adj.shape[0]
+        u, v = (int(x) for x in self.graph.edges[gp.edge])
+        length = float(self.locator.lengths[gp.edge])
+        ext = csr_matrix((np.concatenate([A.data, [gp.arc + ADJ_EPS, length - gp.arc + ADJ_EPS]]),
+                          np.concatenate([A.indices, np.array([u, v], dtype=A.indices.dtype)]),
+                          np.append(A.indptr, A.indptr[-1] + 2).astype(A.indptr.dtype)),  # row K: the root's 2 edges
+                         shape=(K + 1, K + 1))
+        dist, pred = dijkstra(ext, directed=True, indices=K, return_predecessors=True)
+        return dist, pred, K
 
     def _path_weights(self, nodes: list[int]) -> np.ndarray:
         """The Dijkstra graph's weights of the edges of a node path ``[len - 1]`` (the adjacency's own

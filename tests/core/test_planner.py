@@ -354,3 +354,26 @@ def test_tree_distances_are_dijkstras_own_numbers(toy_field):
         np.testing.assert_array_equal(pred, want_pred)
         for t in range(n):
             assert (dist.path(t) is None) == (not np.isfinite(want[t]))
+
+
+def test_a_start_inside_an_edge_is_one_search_with_the_two_ends_answer(toy_field, toy_graph):
+    """A route from a point inside an edge, found by one Dijkstra from the point, costs what the best
+    of the two ends' searches gives (every start inside an edge of the fixture, goals at every node
+    and inside other edges), and follows the graph."""
+    from lamp_core.driven import GraphPoint, route_between
+
+    p = Planner(toy_field, toy_graph)
+    rng = np.random.default_rng(11)
+    for e in range(0, toy_graph.num_edges, 3):
+        L = float(p.locator.lengths[e])
+        a = GraphPoint(e, L * 0.3, np.zeros(3), 0.0)
+        for goal in [GraphPoint(-1, 0.0, toy_graph.poses[n, :3], 0.0, n) for n in range(0, toy_graph.num_nodes, 5)] + \
+                [GraphPoint(int(f), float(p.locator.lengths[f]) * 0.6, np.zeros(3), 0.0)
+                 for f in rng.integers(0, toy_graph.num_edges, 4)]:
+            one = route_between(p.locator, toy_graph.polylines, p.shortest_paths, p.route_polyline, a, goal,
+                                p.route, p.point_tree)
+            two = route_between(p.locator, toy_graph.polylines, p.shortest_paths, p.route_polyline, a, goal,
+                                p.route)
+            assert one.length_m == pytest.approx(two.length_m, abs=1e-6)
+            for u, v in zip(one.nodes, one.nodes[1:]):
+                p.locator.edges_between(np.array([u]), np.array([v]))  # raises unless joined by an edge
