@@ -96,8 +96,8 @@ class LampMap:
         return self._planner
 
     def resident_breakdown(self) -> dict[str, int]:
-        """Bytes this level holds in RAM, by part: ``planner`` (everything it answers with: the field's
-        weights, the graph, the coarse index, trees, keyframes; 0 before the first query or
+        """Bytes this level holds in RAM, by part: ``planner`` (everything it answers with, its route
+        cache at its bound: the field's weights, the graph, the coarse index, trees, keyframes; 0 before the first query or
         :attr:`planner`), ``coarse_index`` (its part of ``planner``), ``coarse_index_shared`` (the part
         of ``coarse_index`` mapped from a cache file: one page-cache copy for every worker),
         ``heatmap_grids`` (the grid cache), ``other`` (what else the map holds: floor plan,
@@ -114,7 +114,8 @@ class LampMap:
             ix = self._planner.index
             out["coarse_index"] = ix.nbytes()
             out["coarse_index_shared"] = ix.nbytes() if ix.how in ("mapped", "built") else 0
-            out["planner"] = count(self._planner)
+            # the route cache counted at its bound: it grows with the starts asked after this count
+            out["planner"] = count(self._planner) + self._planner.route_cache_reserve
         out["heatmap_grids"] = count(self._grids)
         out["other"] = count(self)
         out["total"] = out["planner"] + out["heatmap_grids"] + out["other"]

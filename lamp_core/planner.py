@@ -76,11 +76,14 @@ class QueryResult:
         return self.coarse_length_m + self.fine_length_m
 
 
-ROUTE_CACHE_BYTES = 1 << 20
+ROUTE_CACHE_BYTES = 1 << 18
 """Bytes of Dijkstra trees (4 a node: the predecessors, :class:`TreeDistances`) a planner keeps, the
-most recent start nodes' (at least one): 8 trees on a 32,000-node city level, 131 on a 2,000-node
-campus. The bound once was 256 trees of 12 bytes a node, which a city level's varied starts could
-grow to 98 MB."""
+most recent start nodes' (at least one): 2 trees on a 32,000-node city level, 32 on a 2,000-node
+campus; a level's resident bytes count the cache at this bound (:attr:`Planner.route_cache_reserve`).
+A start inside an edge is one search of its own (:meth:`Planner.point_tree`), not cached. The bound
+once was 256 trees of 12 bytes a node, which a city level's varied starts could grow to 98 MB."""
+ROUTE_CACHE_MOST = 256
+"""At most this many route trees a planner keeps, however small its graph."""
 ADJ_EPS = 1e-9
 """Added to every edge length in the planner's Dijkstra graph (a zero-length edge still counts)."""
 
@@ -169,7 +172,7 @@ class Planner:
         self.fine_stage = FineStage(field_model, self.visited, self._offsets)
         self._adj = graph.adjacency(weighted=True, eps=ADJ_EPS)  # [K, K] edge lengths
         self._sp_cache: OrderedDict[int, TreeDistances] = OrderedDict()
-        self._sp_cache_most = max(1, ROUTE_CACHE_BYTES // max(1, 4 * len(self.node_pos)))
+        self._sp_cache_most = max(1, min(ROUTE_CACHE_MOST, ROUTE_CACHE_BYTES // max(1, 4 * len(self.node_pos))))
         self.device = next(field_model.parameters()).device
 
     # ---------------------------------------------------------------- coarse (lamp_core.coarse)
@@ -352,6 +355,12 @@ class Planner:
                          shape=(K + 1, K + 1))
         dist, pred = dijkstra(ext, directed=True, indices=K, return_predecessors=True)
         return dist, pred, K
+
+    @property
+    def route_cache_reserve(self) -> int:
+        """Bytes the route cache may still grow by (its bound less what it holds)."""
+        held = sum(int(t.pred.nbytes) for t in list(self._sp_cache.values()))
+        return max(0, self._sp_cache_most * 4 * len(self.node_pos) - held)
 
     def _path_weights(self, nodes: list[int]) -> np.ndarray:
         """The Dijkstra graph's weights of the edges of a node path ``[len - 1]`` (the adjacency's own

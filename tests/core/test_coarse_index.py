@@ -88,8 +88,9 @@ def test_resident_breakdown_counts_everything_once(toy_field, toy_graph):
     rb = lm.resident_breakdown()
     assert rb["coarse_index"] == lm.planner.index.nbytes() and rb["coarse_index_shared"] == 0  # no cache dir
     assert rb["total"] == rb["planner"] + rb["heatmap_grids"] + rb["other"] == lm.resident_nbytes()
-    assert rb["total"] == ram_nbytes(lm)  # the same objects, each once
-    assert rb["planner"] == ram_nbytes(lm.planner)
+    reserve = lm.planner.route_cache_reserve  # the route cache is counted at its bound
+    assert reserve > 0 and rb["total"] == ram_nbytes(lm) + reserve  # the same objects, each once
+    assert rb["planner"] == ram_nbytes(lm.planner) + reserve
     ex = _lampmap(toy_field, toy_graph, coarse_sketch_dims=0)
     _ = ex.planner
     assert ex.resident_nbytes() - lm.resident_nbytes() == ex.planner.index.nbytes() - lm.planner.index.nbytes()

@@ -325,7 +325,8 @@ def test_route_trees_kept_within_their_byte_bound(toy_field, toy_graph, monkeypa
     assert list(p._sp_cache) == [2, 0, 3]  # 1 was the least recently used
     for s in range(toy_graph.num_nodes):
         assert p.route(s, toy_graph.num_nodes - 1) == fresh.route(s, toy_graph.num_nodes - 1)
-    assert len(p._sp_cache) == 3
+    assert len(p._sp_cache) == 3 and p.route_cache_reserve == 0
+    assert Planner(toy_field, toy_graph).route_cache_reserve == 4 * toy_graph.num_nodes * 3  # empty: all its bound
     assert p.nearest_node(toy_graph.poses[5, :3]) == 5 and p._node_tree is not None
 
 
