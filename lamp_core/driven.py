@@ -209,7 +209,7 @@ class EdgeLocator:
 
 ShortestPaths = Callable[[int], "tuple[Any, np.ndarray]"]
 """``shortest_paths(node) -> (dist, pred [K])``: Dijkstra from one node (cached by the planner); ``dist[i]``
-is the distance to node ``i`` (an array, or ``lamp_core.planner.TreeDistances``)."""
+is the distance to node ``i`` (an array, or :class:`TreeDistances`)."""
 
 
 @dataclass(frozen=True)
@@ -252,6 +252,32 @@ def to_end(locator: EdgeLocator, polylines: Sequence[np.ndarray], gp: GraphPoint
         return np.zeros((0, 3))
     u = int(locator.edges[gp.edge][0])
     return locator.piece(polylines[gp.edge], gp.edge, gp.arc, 0.0 if end == u else float(locator.lengths[gp.edge]))
+
+
+class TreeDistances:
+    """Shortest distances from the root of a Dijkstra tree, computed when asked from its predecessors
+    ``pred [K]``: the edge weights along the tree path added root outwards, the same float64
+    additions Dijkstra made (``np.add.accumulate`` is sequential), so the same numbers, for 4 bytes
+    a node kept instead of 12. ``weights(nodes)`` gives the weights of a path's edges."""
+
+    def __init__(self, start: int, pred: np.ndarray, weights: Callable[[list[int]], np.ndarray]):
+        self.start, self.pred, self._weights = int(start), pred, weights
+
+    def path(self, node: int) -> list[int] | None:
+        """Nodes from the root to ``node``, or None when it cannot be reached."""
+        node = int(node)
+        if node != self.start and self.pred[node] < 0:
+            return None
+        out, pred = [node], self.pred
+        while out[-1] != self.start:
+            out.append(int(pred[out[-1]]))
+        return out[::-1]
+
+    def __getitem__(self, node: int) -> float:
+        p = self.path(node)
+        if p is None:
+            return math.inf
+        return float(np.add.accumulate(self._weights(p))[-1]) if len(p) > 1 else 0.0
 
 
 PointTree = Callable[["GraphPoint"], "tuple[np.ndarray, np.ndarray, int]"]

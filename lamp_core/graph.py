@@ -46,7 +46,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence, overload
+from typing import Any, Mapping, Sequence
 
 import networkx as nx
 import numpy as np
@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 from .config import require, require_int
 from .errors import BundleError, LampError
 from .fsio import atomic_write_bytes
+from .graph_parts import FileScores, FlatPolylines
 from .geometry import canonicalize_quat, wrap_angle, yaw_from_camera_quat
 
 GRAPH_FORMAT = "lamp-graph/1"
@@ -394,61 +395,6 @@ class TopoGraph:
         if ne:  # the file's one array (no copy when it is float64, as written), not E view objects
             g.polylines = FlatPolylines(np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 3), off)
         return g
-
-
-class FlatPolylines(Sequence[np.ndarray]):
-    """A loaded graph's polylines as the one array they are row slices of: ``points [P, 3]`` and
-    ``offsets [E + 1]`` (edge ``i`` is ``points[offsets[i]:offsets[i + 1]]``, a view made when asked).
-    A list of E views held ~100 bytes of Python object each: 3.4 MB on a 32,000-edge city level."""
-
-    def __init__(self, points: np.ndarray, offsets: np.ndarray):
-        self.points, self.offsets = points, np.asarray(offsets, dtype=np.int64)
-
-    def __len__(self) -> int:
-        return len(self.offsets) - 1
-
-    @overload
-    def __getitem__(self, i: int) -> np.ndarray: ...
-
-    @overload
-    def __getitem__(self, i: slice) -> list[np.ndarray]: ...
-
-    def __getitem__(self, i: int | slice) -> np.ndarray | list[np.ndarray]:
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
-        j = int(i)
-        if j < 0:
-            j += len(self)
-        if not 0 <= j < len(self):
-            raise IndexError(f"polyline {i} outside [0, {len(self)})")
-        return self.points[self.offsets[j]:self.offsets[j + 1]]
-
-    def __iter__(self) -> Iterator[np.ndarray]:
-        pts, off = self.points, self.offsets
-        return (pts[a:b] for a, b in zip(off[:-1].tolist(), off[1:].tolist()))
-
-
-class FileScores(Mapping[str, np.ndarray]):
-    """A graph's score terms read from its ``.npz`` when asked, not held (validated when the graph
-    was loaded; a bundle's files do not change once written). Each read is a float64 copy."""
-
-    def __init__(self, path: str | os.PathLike, names: list[str]):
-        self.path, self._names = Path(path), list(names)
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        if name not in self._names:
-            raise KeyError(name)
-        try:
-            with np.load(self.path, allow_pickle=False) as z:
-                return np.asarray(z[f"score__{name}"], dtype=np.float64).reshape(-1)
-        except Exception as e:  # noqa: BLE001 - removed or replaced under a loaded map
-            raise BundleError(f"{self.path}: cannot read score '{name}': {e}") from e
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._names)
-
-    def __len__(self) -> int:
-        return len(self._names)
 
 
 def _canonical_stable(q: np.ndarray, norm: np.ndarray) -> np.ndarray:

@@ -15,11 +15,10 @@ goal stays within ``max_offset_from_visited_m`` of a visited position. Last, the
 
 from __future__ import annotations
 
-import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -31,7 +30,7 @@ from .errors import QueryError
 from .confidence import FOUND_CALIBRATION, FOUND_CALIBRATION_ATOMS, calibration_for, confidence, found_features  # noqa: F401
 from .coarse import keyframe_memory, keyframe_scores, splat_grid, splat_region, turned
 from .coarse_index import CoarseIndex, Scores, field_dim
-from .driven import EdgeLocator, GraphPoint, Route, nearer_end, route_between
+from .driven import EdgeLocator, GraphPoint, Route, TreeDistances, nearer_end, route_between
 from .fine import FineStage
 from .mixture import SCORE_MIN_WEIGHT, best_component_scores, scoring_directions
 from .planner_config import PlannerConfig
@@ -87,31 +86,6 @@ ROUTE_CACHE_MOST = 256
 ADJ_EPS = 1e-9
 """Added to every edge length in the planner's Dijkstra graph (a zero-length edge still counts)."""
 
-
-class TreeDistances:
-    """Shortest distances from the root of a Dijkstra tree, computed when asked from its predecessors
-    ``pred [K]``: the edge weights along the tree path added root outwards, the same float64
-    additions Dijkstra made (``np.add.accumulate`` is sequential), so the same numbers, for 4 bytes
-    a node kept instead of 12. ``weights(nodes)`` gives the weights of a path's edges."""
-
-    def __init__(self, start: int, pred: np.ndarray, weights: Callable[[list[int]], np.ndarray]):
-        self.start, self.pred, self._weights = int(start), pred, weights
-
-    def path(self, node: int) -> list[int] | None:
-        """Nodes from the root to ``node``, or None when it cannot be reached."""
-        node = int(node)
-        if node != self.start and self.pred[node] < 0:
-            return None
-        out, pred = [node], self.pred
-        while out[-1] != self.start:
-            out.append(int(pred[out[-1]]))
-        return out[::-1]
-
-    def __getitem__(self, node: int) -> float:
-        p = self.path(node)
-        if p is None:
-            return math.inf
-        return float(np.add.accumulate(self._weights(p))[-1]) if len(p) > 1 else 0.0
 
 RANK_DECIMALS = 5
 """Scores are compared at this many decimals when nodes are ranked (ties by node id). The cameras
