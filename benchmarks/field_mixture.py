@@ -174,7 +174,7 @@ def seed_doc(sr, preset: str, seed: int, capture: Path | None, **extra) -> dict:
 def asked_row(sr, method, info: dict, **fields) -> tuple[dict, list[dict]]:
     """``(row, present answers)``: ``method`` asked every query of ``sr``; the row holds ``fields``,
     SR easy / hard / all, the absent-target figures, bytes at rest, seconds and each query's success."""
-    from lamp_core.bench.report import _absent_stats
+    from lamp_core.bench.report import _absent_stats  # late, as in seed_run: the tests import this module without torch
 
     t = time.perf_counter()
     rows, absent, _ = sr.ask(method)

@@ -20,12 +20,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from lamp_core.bench.config import BENCH_PRESETS  # noqa: E402 - after the path insert
+from lamp_core.bundle import load_bundle  # noqa: E402
+from lamp_core.coarse import keyframe_scores  # noqa: E402
+from lamp_core.encoders import get_encoder, normalize_rows  # noqa: E402
+
 
 def wins(lm, truth: dict, queries_per_object: int) -> dict:
     """``{size class: figures}`` of map ``lm`` (a loaded bundle) on the objects of ``truth``."""
-    from lamp_core.coarse import keyframe_scores
-    from lamp_core.encoders import get_encoder, normalize_rows
-
     items = [(o, q) for o in truth["objects"] for q in o["queries"][:queries_per_object]]
     r = float(truth["success_radius_m"])
     Z = normalize_rows(np.asarray(get_encoder(lm.meta["encoder"]).embed_text([q for _, q in items]), np.float32)).T
@@ -62,9 +64,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from lamp_core.bench.config import BENCH_PRESETS
-    from lamp_core.bundle import load_bundle
-
     args = sys.argv[1:] if argv is None else argv
     truth = json.loads((Path(args[0]) / "truth.json").read_text())
     for label, path in (a.rsplit("=", 1) for a in args[1:]):

@@ -15,7 +15,7 @@ from .capture import Capture
 from .config import require, require_int
 from .errors import CaptureError
 from .graph import GraphConfig, build_graph
-from .keyframes import KEYFRAME_FITS
+from .keyframes import KEYFRAME_FITS, field_fit, keyframe_choice_meta, select_keyframes
 from .presets import fields as preset_fields
 from .replay import REPLAY_STEP_M, replay_poses
 from .sampling import SamplingConfig, sample_graph
@@ -252,8 +252,6 @@ def build_map(capture: Capture, cfg: BuildConfig, out_dir: str | Path, *, progre
     explicit = emb[sampled.source_index] if with_baseline else None
     keyframes, kf_meta = None, None
     if cfg.keyframe_fraction > 0:
-        from .keyframes import field_fit, keyframe_choice_meta, select_keyframes
-
         with stages("keyframes", f"{cfg.keyframe_fraction:.1%} of {len(capture)} poses"):
             fit = field_fit(field_model, capture.poses, emb, fit=cfg.keyframe_fit)
             idx = select_keyframes(fit, int(round(cfg.keyframe_fraction * len(capture))), capture.poses, emb,

@@ -187,13 +187,21 @@ class TopoGraph:
 
         if len(self.polylines) != e:
             raise GraphError(f"{len(self.polylines)} polylines for {e} edges")
-        polys = []
-        for i, p in enumerate(self.polylines):
-            p = np.asarray(p, dtype=np.float64)
-            if p.ndim != 2 or p.shape[1] != 3 or len(p) < 2:
-                raise GraphError(f"polyline of edge {i} has shape {p.shape}, expected [k >= 2, 3]")
-            polys.append(p)
-        self.polylines = polys
+        if isinstance(self.polylines, FlatPolylines):  # a loaded graph's: checked as the one array it is
+            flat = self.polylines
+            counts = np.diff(flat.offsets)
+            if flat.points.ndim != 2 or flat.points.shape[1] != 3 or np.any(counts < 2):
+                i = int(np.flatnonzero(counts < 2)[0]) if np.any(counts < 2) else 0
+                raise GraphError(f"polyline of edge {i} has shape {(int(counts[i]), *flat.points.shape[1:])}, "
+                                 f"expected [k >= 2, 3]")
+        else:
+            polys = []
+            for i, p in enumerate(self.polylines):
+                p = np.asarray(p, dtype=np.float64)
+                if p.ndim != 2 or p.shape[1] != 3 or len(p) < 2:
+                    raise GraphError(f"polyline of edge {i} has shape {p.shape}, expected [k >= 2, 3]")
+                polys.append(p)
+            self.polylines = polys
         if e:
             pts, off = self.flat_polylines()
             if not np.all(np.isfinite(pts)):
@@ -245,7 +253,9 @@ class TopoGraph:
 
     def flat_polylines(self) -> tuple[np.ndarray, np.ndarray]:
         """All polylines stacked: ``points [P, 3]`` and ``offsets [E + 1]`` (edge ``i`` is
-        ``points[offsets[i]:offsets[i + 1]]``)."""
+        ``points[offsets[i]:offsets[i + 1]]``; a loaded graph's own arrays, not copies)."""
+        if isinstance(self.polylines, FlatPolylines):
+            return self.polylines.points, self.polylines.offsets
         counts = np.fromiter((len(p) for p in self.polylines), dtype=np.int64, count=len(self.polylines))
         off = np.zeros(len(counts) + 1, dtype=np.int64)
         np.cumsum(counts, out=off[1:])
@@ -385,15 +395,16 @@ class TopoGraph:
                 raise BundleError(f"{path}: missing array 'score__{name}'")
             scores[name] = data[f"score__{name}"]
         try:
+            if pts.ndim != 2 or pts.shape[1:] != (3,):
+                raise BundleError(f"{path}: poly_points has shape {pts.shape}, expected [P, 3]")
+            # the file's one array (no copy when float64, as written), not E view objects
             g = cls(poses=data["poses"], source_index=data["source_index"], edges=data["edges"],
-                    lengths=data["lengths"], polylines=[pts[off[i]:off[i + 1]] for i in range(ne)],
+                    lengths=data["lengths"], polylines=FlatPolylines(np.ascontiguousarray(pts, dtype=np.float64), off),
                     scores=scores, step=data.get("step"))
         except GraphError as e:
             raise BundleError(f"{path}: {e}") from e
         if lazy_scores and g.scores:
             g.scores = FileScores(path, list(g.scores))
-        if ne:  # the file's one array (no copy when it is float64, as written), not E view objects
-            g.polylines = FlatPolylines(np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 3), off)
         return g
 
 

@@ -15,6 +15,7 @@ goal stays within ``max_offset_from_visited_m`` of a visited position. Last, the
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -144,7 +145,15 @@ class Planner:
         self.visited = np.unique(np.concatenate(pts, 0).round(3), axis=0)
         self._visited_tree_xy = cKDTree(self.visited[:, :2])
         self.fine_stage = FineStage(field_model, self.visited, self._offsets)
-        self._adj = graph.adjacency(weighted=True, eps=ADJ_EPS)  # [K, K] edge lengths
+        A = graph.adjacency(weighted=True, eps=ADJ_EPS)  # [K, K] edge lengths
+        K = A.shape[0]
+        # The graph plus a root (row K) whose two edges :meth:`point_tree` sets for each search. No
+        # node reaches the root, so a search from a node is the graph's alone; and a start inside an
+        # edge needs no copy of the graph per query (1.3 MB of temporaries on a city level).
+        self._adj = csr_matrix((np.concatenate([A.data, [1.0, 1.0]]),
+                                np.concatenate([A.indices, np.array([0, min(1, K - 1)], dtype=A.indices.dtype)]),
+                                np.append(A.indptr, A.indptr[-1] + 2).astype(A.indptr.dtype)), shape=(K + 1, K + 1))
+        self._root_lock = threading.Lock()
         self._sp_cache: OrderedDict[int, TreeDistances] = OrderedDict()
         self._sp_cache_most = max(1, min(ROUTE_CACHE_MOST, ROUTE_CACHE_BYTES // max(1, 4 * len(self.node_pos))))
         self.device = next(field_model.parameters()).device
@@ -307,7 +316,7 @@ class Planner:
             # gives the same distances and predecessors (checked on every 160th start of a city level and
             # every 10th of campus) without scipy symmetrising it on each call (3.6 -> 2.0 ms on a city level).
             _, pred = dijkstra(self._adj, directed=True, indices=int(start), return_predecessors=True)
-            hit = TreeDistances(start, pred.astype(np.int32, copy=False), self._path_weights)
+            hit = TreeDistances(start, pred.astype(np.int32, copy=False)[:-1], self._path_weights)  # not the root
             while len(self._sp_cache) >= self._sp_cache_most:
                 self._sp_cache.popitem(last=False)
             self._sp_cache[start] = hit
@@ -320,14 +329,13 @@ class Planner:
         ends by the metres along it (+ :data:`ADJ_EPS`, as every edge). A start inside an edge took a
         search from each end (2 × 2 ms on a city level), and the route cache could not keep every
         start's trees within its bound. Returns ``(dist [K + 1], pred [K + 1], K)``."""
-        A, K = self._adj, self._adj.shape[0]
-        u, v = (int(x) for x in self.graph.edges[gp.edge])
+        A, K = self._adj, self._adj.shape[0] - 1
+        u, v = (int(x) for x in self.graph.edges[gp.edge])  # u < v: the root's row stays sorted
         length = float(self.locator.lengths[gp.edge])
-        ext = csr_matrix((np.concatenate([A.data, [gp.arc + ADJ_EPS, length - gp.arc + ADJ_EPS]]),
-                          np.concatenate([A.indices, np.array([u, v], dtype=A.indices.dtype)]),
-                          np.append(A.indptr, A.indptr[-1] + 2).astype(A.indptr.dtype)),  # row K: the root's 2 edges
-                         shape=(K + 1, K + 1))
-        dist, pred = dijkstra(ext, directed=True, indices=K, return_predecessors=True)
+        with self._root_lock:  # the root's edges are this search's
+            A.indices[-2:] = (u, v)
+            A.data[-2:] = (gp.arc + ADJ_EPS, length - gp.arc + ADJ_EPS)
+            dist, pred = dijkstra(A, directed=True, indices=K, return_predecessors=True)
         return dist, pred, K
 
     @property

@@ -2,7 +2,9 @@ import numpy as np
 import pytest
 
 from lamp_core.baselines import ram_nbytes
+from lamp_core.coarse_index import _distinct
 from lamp_core.geometry import camera_quat_from_yaw
+from lamp_core.graph import TopoGraph
 from lamp_core.lampmap import LampMap
 from lamp_core.planner import Planner, PlannerConfig
 
@@ -99,8 +101,6 @@ def test_resident_breakdown_counts_everything_once(toy_field, toy_graph):
 def test_distinct_sketch_rows_are_stored_once():
     """Rows with the same (codes, scale, resid) bytes share one stored row; every row gets its own
     values back through ``row_of``, in order of first appearance."""
-    from lamp_core.coarse_index import _distinct
-
     rng = np.random.default_rng(3)
     base_c = rng.integers(-127, 128, size=(5, 8)).astype(np.int8)
     base_s = rng.random(5).astype(np.float16)
@@ -119,8 +119,6 @@ def test_distinct_sketch_rows_are_stored_once():
 def rig_graph(n: int = 3, spacing: float = 2.0):
     """An n × n grid of robot poses, each with the four cameras of RIG4 (one node each, the same
     position), the first cameras of neighbouring poses joined, the others joined to their first."""
-    from lamp_core.graph import TopoGraph
-
     xs, ys = np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing)
     pos = np.repeat(np.stack([xs.ravel(), ys.ravel(), np.full(n * n, 1.2)], 1), 4, axis=0)
     yaws = np.tile(RIG4, n * n) + 0.3

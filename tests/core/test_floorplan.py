@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from lamp_core.floorplan import (FREE, OCCUPIED, UNKNOWN, FloorPlan, FloorPlanError, plan_from_boxes,
+from lamp_core.floorplan import (FREE, OCCUPIED, UNKNOWN, FloorPlan, FloorPlanError, occupancy_from_image, plan_from_boxes,
                                  read_nav2_map, write_nav2_map)
 
 
@@ -176,8 +176,6 @@ def test_cli_attaches_a_nav2_map_to_a_bundle_and_refuses_the_wrong_level(tiny_si
 def test_pixel_rule_reads_uint8_as_the_float64_mean_did(tmp_path, mode):
     """The image is read as uint8 (not an 8x float64 copy at load); every cell is the one the float64
     channel mean gives, on random RGBA pixels."""
-    from lamp_core.floorplan import occupancy_from_image
-
     rng = np.random.default_rng(5)
     rgba = rng.integers(0, 256, size=(37, 53, 4), dtype=np.uint8)
     rgba[..., 3] = np.where(rng.random((37, 53)) < 0.2, 128, 255)

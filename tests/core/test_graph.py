@@ -7,7 +7,7 @@ import pytest
 
 from lamp_core.errors import BundleError, ConfigError
 from lamp_core.geometry import camera_quat_from_yaw, polyline_length
-from lamp_core.graph import GraphConfig, GraphError, TopoGraph, build_graph
+from lamp_core.graph import FileScores, FlatPolylines, GraphConfig, GraphError, TopoGraph, build_graph
 from traversals import RIG, RIG_OFFSET_M, rig_capture
 
 
@@ -285,8 +285,6 @@ def test_save_load_round_trip(tmp_path):
 def test_loaded_polylines_are_one_array_and_scores_read_when_asked(tmp_path):
     """A loaded graph holds its polylines as the file's one points array (views made when asked, not a
     list of E view objects) and, with ``lazy_scores``, reads its score terms from the file."""
-    from lamp_core.graph import FileScores, FlatPolylines
-
     poses, steps = loop_traversal(120)
     g = build_graph(poses, steps)
     g = TopoGraph(g.poses, g.source_index, g.edges, g.lengths, g.polylines,

@@ -6,10 +6,12 @@ import json
 import numpy as np
 import pytest
 
+from lamp_core import keyframes as kf
+from lamp_core.build import BuildConfig
 from lamp_core.bundle import load_bundle, save_bundle
-from lamp_core.errors import BundleError
+from lamp_core.errors import BundleError, ConfigError
 from lamp_core.geometry import camera_quat_from_yaw
-from lamp_core.keyframes import KEYFRAMES_FILE, field_fit, select_keyframes
+from lamp_core.keyframes import KEYFRAMES_FILE, field_fit, keyframe_choice_meta, select_keyframes
 from lamp_core.planner import Planner, PlannerConfig
 
 META = {"site": "toy", "level": "L1", "elevation": 0.0, "encoder": "test:enc", "embedding_dim": 32}
@@ -154,10 +156,6 @@ def test_spread_skips_near_repeats_and_keeps_the_count():
 
 
 def test_build_config_keyframe_choice_is_checked_and_recorded_only_when_not_the_default():
-    from lamp_core.build import BuildConfig
-    from lamp_core.errors import ConfigError
-    from lamp_core.keyframes import keyframe_choice_meta
-
     assert keyframe_choice_meta(BuildConfig()) == {}
     assert keyframe_choice_meta(BuildConfig(keyframe_fit="best", keyframe_spread_m=2.0)) == \
         {"fit": "best", "spread_m": 2.0, "spread_cos": 0.95}
@@ -171,8 +169,6 @@ def test_half_load_gives_the_float32_rows_rounded(tmp_path):
     """``load_keyframes(half=True)`` (a served map) normalises in chunks and rounds to fp16: the same
     values as normalising all rows in float32 and rounding."""
     from safetensors.numpy import save_file
-
-    from lamp_core import keyframes as kf
 
     rng = np.random.default_rng(2)
     emb = rng.normal(size=(kf.LOAD_CHUNK * 2 + 7, 16)).astype(np.float16)

@@ -4,6 +4,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from lamp_core import planner as planner_mod
+from lamp_core.driven import GraphPoint, route_between
 from lamp_core.errors import QueryError
 from lamp_core.geometry import camera_quat_from_yaw
 from lamp_core.graph import GraphError, TopoGraph
@@ -314,8 +316,6 @@ def test_route_polyline_is_the_edges_polylines_oriented_along_the_route(toy_fiel
 def test_route_trees_kept_within_their_byte_bound(toy_field, toy_graph, monkeypatch):
     """Dijkstra trees are kept for the most recent start nodes, at most ROUTE_CACHE_BYTES of them
     (4 bytes a node), least recently used dropped first; the routes stay the same."""
-    from lamp_core import planner as planner_mod
-
     monkeypatch.setattr(planner_mod, "ROUTE_CACHE_BYTES", 4 * toy_graph.num_nodes * 3)
     p = Planner(toy_field, toy_graph)
     fresh = Planner(toy_field, toy_graph)
@@ -361,8 +361,6 @@ def test_a_start_inside_an_edge_is_one_search_with_the_two_ends_answer(toy_field
     """A route from a point inside an edge, found by one Dijkstra from the point, costs what the best
     of the two ends' searches gives (every start inside an edge of the fixture, goals at every node
     and inside other edges), and follows the graph."""
-    from lamp_core.driven import GraphPoint, route_between
-
     p = Planner(toy_field, toy_graph)
     rng = np.random.default_rng(11)
     for e in range(0, toy_graph.num_edges, 3):

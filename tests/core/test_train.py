@@ -14,7 +14,7 @@ from lamp_core import vmf
 from lamp_core.errors import CaptureError, ConfigError
 from lamp_core.field import field_preset
 from lamp_core.geometry import camera_quat_from_yaw
-from lamp_core.train import TRAIN_PRESETS, TrainConfig, TrainReport, train_field
+from lamp_core.train import TRAIN_PRESETS, TrainConfig, TrainReport, hard_view_weights, train_field
 
 D = 32
 N = 2000
@@ -223,8 +223,6 @@ def test_rare_view_weights_favour_views_unlike_their_neighbours():
 
 
 def test_hard_view_weights_mark_the_worst_share_at_mean_one():
-    from lamp_core.train import hard_view_weights
-
     last = torch.tensor([0.0, 5.0, 1.0, 9.0, 2.0, 3.0, 4.0, 8.0, 6.0, 7.0])
     w = hard_view_weights(last, share=0.2, weight=3.0)
     assert w.mean().item() == pytest.approx(1.0, rel=1e-6)
